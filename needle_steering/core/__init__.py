@@ -1,0 +1,1 @@
+"""The functional core: plain numpy/scipy modules that never import ROS."""
