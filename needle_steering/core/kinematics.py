@@ -209,9 +209,14 @@ def arc_to_point(pose: np.ndarray, point: np.ndarray, planar: bool = False) -> A
     :param point: target positions, shape (..., 3); broadcast against `pose`
     """
     pose = np.asarray(pose, dtype=float)
-    point = np.asarray(point, dtype=float)
-    delta = point - pose[..., :3, 3]
-    local = np.einsum('...ji,...j->...i', pose[..., :3, :3], delta)
+    return arc_to_point_rp(pose[..., :3, :3], pose[..., :3, 3], point, planar)
+
+
+def arc_to_point_rp(rotation: np.ndarray, position: np.ndarray, point: np.ndarray,
+                    planar: bool = False) -> ArcToPoint:
+    """Do `arc_to_point` with frames given as rotations (..., 3, 3) and positions (..., 3)."""
+    delta = np.asarray(point, dtype=float) - position
+    local = np.einsum('...ji,...j->...i', rotation, delta)
     x, y, z = local[..., 0], local[..., 1], local[..., 2]
     if planar:
         rho = np.abs(y)

@@ -1,0 +1,325 @@
+"""
+Preoperative multi-target planning: MT-RRT (thesis 4.3 and 5.4) and the sequential baseline.
+
+MT-RRT, in the shape of the pseudocode:
+
+    while S_T != {}:
+        T_RRT <- farthest_target(P_0, S_T)               Euclidean
+        P <- ST-RRT(P_0, T_RRT)                          best of many trees
+        S_r <- retraction_states(T_RRT, P, P_0)          equally spaced along each arc
+        for r_i in S_r:                                   from the target back to the entry
+            Q_reach <- collision_free_reachable(r_i, S_T)
+            while Q_reach:
+                q_near <- closest_target(r_i, Q_reach)   arc length
+                insert r_i -> q_near                     a single arc
+                second level: targets reachable from q_near (2D, Fig. 4.6), or from the
+                retraction states r_i2 along that branch (3D, MT-RRT_3D)
+
+The sequential planner (Fig. 4.5) plans each target with its own full insertion and
+retraction. Both write a core.plan.Plan. The same code serves 2D (plane x = 0) and 3D.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+import time
+
+import numpy as np
+
+from .kinematics import arc_transform, frame_from_direction, make_pose
+from .plan import Plan, PlanBuilder
+from .rrt import PathArc, PlanStatus, Problem, RRTConfig, RRTResult, single_arcs, st_rrt
+from .validity import ArcChecker
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """
+    Parameters of the multi-target and sequential planners.
+
+    :param rrt: the ST-RRT forest used for each full insertion
+    :param retraction_spacing: distance between retraction states along an arc [m]
+    :param branch_max_length: longest single arc accepted from a retraction state [m]
+        (4.3.1: "the length of each circular arc is further limited")
+    :param second_level: 'target' tries the remaining targets from each reached target
+        (MT-RRT_2D, Fig. 4.6); 'branch' from every retraction state along the branch
+        (MT-RRT_3D, S_r2)
+    :param candidates: how many of the forest's paths to the first target are tried as the
+        trunk; the one with the smallest whole-plan insertion length is kept
+    :param kappa_min: lower bound on path curvature (section 4.4); 0 = duty cycling
+    :param retry_factor: budget multiplier of the second ST-RRT attempt before a target is
+        set aside as unreachable
+    """
+
+    rrt: RRTConfig = RRTConfig(trees=32, max_iterations=200, quorum=0.5)
+    retraction_spacing: float = 0.005
+    branch_max_length: float = np.inf
+    second_level: str = 'target'
+    candidates: int = 8
+    kappa_min: float = 0.0
+    collision_step: float = 5e-4
+    retry_factor: int = 3
+    unreachable_test: bool = True
+
+
+@dataclass
+class _Branch:
+    """A single arc from a retraction state to a target, and what hangs off it."""
+
+    state: int                 # index into the trunk's retraction states
+    target: int                # scene target index
+    arc: tuple[float, float, float]
+    second: list = field(default_factory=list)   # (branch state k, target, arc)
+
+
+def checker_for(scene, config: PlannerConfig, t: float = 0.0) -> ArcChecker:
+    """Return the arc checker for the scene at time t (obstacles inflated by the margin)."""
+    return ArcChecker(scene.obstacles_at(t), scene.workspace, scene.safety_margin,
+                      config.collision_step)
+
+
+def entry_pose(scene) -> np.ndarray:
+    """Return the entry frame: along `entry.direction`, or the thesis' X_0 = [I | P_0]."""
+    if scene.entry_direction is not None:
+        return make_pose(frame_from_direction(scene.entry_direction), scene.entry_position)
+    return make_pose(np.eye(3), scene.entry_position)
+
+
+def _split(arc: PathArc, spacing: float) -> list[np.ndarray]:
+    """Return the poses at the piece ends of one arc (as PlanBuilder.add_path splits it)."""
+    pieces = max(1, int(np.ceil(arc.length / spacing - 1e-9)))
+    lengths = arc.length * np.arange(1, pieces + 1) / pieces
+    turned = arc.start @ arc_transform(0.0, 0.0, arc.phi)
+    return list(turned @ arc_transform(lengths, arc.curvature, 0.0))
+
+
+def retraction_states(arcs: tuple[PathArc, ...], spacing: float) -> np.ndarray:
+    """
+    Return the retraction states of a path, from the target back to the entry, (R, 4, 4).
+
+    They are the ends of the pieces each arc is split into (equally spaced per arc, 4.3.1),
+    then the entry pose itself.
+    """
+    poses = [p for arc in arcs for p in _split(arc, spacing)]
+    return np.array(poses[::-1] + [arcs[0].start])
+
+
+class _Planner:
+    """One planning call over a scene: the shared state of MT-RRT and the sequential plan."""
+
+    def __init__(self, scene, config: PlannerConfig, rng: np.random.Generator) -> None:
+        self.scene = scene
+        self.config = config
+        self.rng = rng
+        self.checker = checker_for(scene, config)
+        self.targets = scene.target_positions(0.0)
+        self.names = scene.target_names()
+        self.planar = scene.dimension == 2
+        self.start = entry_pose(scene)
+        self.unreached: list[str] = []
+        self._proven: np.ndarray | None = None
+
+    def problem(self, goal: np.ndarray, start: np.ndarray | None = None) -> Problem:
+        free = start is None and self.scene.entry_direction is None
+        return Problem(self.start if start is None else start, goal, self.scene.target_radius,
+                       self.scene.kappa0, self.checker, free_orientation=free,
+                       planar=self.planar, max_turn=self.scene.max_turn,
+                       kappa_min=self.config.kappa_min)
+
+    def proven_unreachable(self, j: int) -> bool:
+        """Whether target j is provably unreachable (computed once for all targets)."""
+        if not self.config.unreachable_test or not self.planar:
+            return False
+        if self._proven is None:
+            from .unreachability import prove_unreachable_2d
+            heading = None
+            if self.scene.entry_direction is not None:
+                d = self.scene.entry_direction
+                heading = float(np.arctan2(d[1], d[2]))
+            result = prove_unreachable_2d(
+                self.scene.entry_position[1:], heading, self.targets[:, 1:],
+                self.scene.target_radius, self.scene.kappa0, self.scene.workspace.min[1:],
+                self.scene.workspace.max[1:], self.scene.obstacles_at(0.0),
+                self.scene.safety_margin)
+            self._proven = np.asarray(result.unreachable, dtype=bool)
+        return bool(self._proven[j])
+
+    def full_insertion(self, j: int) -> RRTResult | None:
+        """ST-RRT from the entry to target j; None when it is set aside (4.3.2, Fig. 4.9)."""
+        problem = self.problem(self.targets[j])
+        result = st_rrt(problem, self.config.rrt, self.rng)
+        if result.ok:
+            return result
+        if result.status in (PlanStatus.INVALID_GOAL, PlanStatus.INVALID_START):
+            return None
+        if self.proven_unreachable(j):
+            return None
+        rrt = self.config.rrt
+        retry = replace(rrt, max_iterations=rrt.max_iterations * self.config.retry_factor)
+        result = st_rrt(problem, retry, self.rng)
+        return result if result.ok else None
+
+    def branch_out(self, states: np.ndarray, remaining: set[int]) -> tuple[list[_Branch], float]:
+        """
+        Reach what can be reached from the retraction states, greedily (MT-RRT lines 8-27).
+
+        :param states: retraction states (R, 4, 4), deepest first
+        :param remaining: targets not yet reached; updated in place
+        :returns: the branches and their insertion length [m]
+        """
+        cfg = self.config
+        order = sorted(remaining)
+        if not order:
+            return [], 0.0
+        arcs, ok = single_arcs(states, self.targets[order], self.scene.kappa0, self.checker,
+                               self.planar, self.scene.max_turn, cfg.kappa_min,
+                               cfg.branch_max_length)
+        branches, cost = [], 0.0
+        for r in range(len(states)):
+            q_reach = [c for c in np.flatnonzero(ok[r]) if order[c] in remaining]
+            while q_reach:
+                c = min(q_reach, key=lambda c: arcs.length[r, c])
+                q_reach.remove(c)
+                j = order[c]
+                arc = (float(arcs.length[r, c]), float(arcs.curvature[r, c]),
+                       float(arcs.phi[r, c]))
+                remaining.discard(j)
+                branch = _Branch(r, j, arc)
+                cost += arc[0] + self._second_level(states[r], branch, remaining)
+                branches.append(branch)
+                reached = {order[c] for c in q_reach} - remaining
+                q_reach = [c for c in q_reach if order[c] not in reached]
+        return branches, cost
+
+    def _second_level(self, start: np.ndarray, branch: _Branch, remaining: set[int]) -> float:
+        """Reach targets from the branch's target (2D) or its retraction states (3D)."""
+        if not remaining:
+            return 0.0
+        cfg = self.config
+        arc = PathArc(start, *branch.arc, start @ arc_transform(*branch.arc))
+        if cfg.second_level == 'branch':
+            states = np.array(_split(arc, cfg.retraction_spacing)[::-1])
+        else:
+            states = arc.end[None]
+        order = sorted(remaining)
+        arcs, ok = single_arcs(states, self.targets[order], self.scene.kappa0, self.checker,
+                               self.planar, self.scene.max_turn, cfg.kappa_min,
+                               cfg.branch_max_length)
+        cost = 0.0
+        for k in range(len(states)):
+            for c in sorted(np.flatnonzero(ok[k]), key=lambda c: arcs.length[k, c]):
+                j = order[c]
+                if j not in remaining:
+                    continue
+                remaining.discard(j)
+                branch.second.append((k, j, (float(arcs.length[k, c]),
+                                             float(arcs.curvature[k, c]),
+                                             float(arcs.phi[k, c]))))
+                cost += float(arcs.length[k, c])
+        return cost
+
+    def commit_trunk(self, builder: PlanBuilder, target: int, arcs: tuple[PathArc, ...],
+                     branches: list[_Branch]) -> None:
+        """Write one trunk, its branches and second-level arcs into the plan."""
+        spacing = self.config.retraction_spacing
+        ids = builder.add_path(None, arcs, spacing)
+        for sid in ids:
+            builder.insert(sid)
+        builder.reach(self.names[target])
+        state_ids = ids[::-1] + [None]   # retraction states, deepest first; None = entry
+        states = retraction_states(arcs, spacing)
+        for b in branches:
+            parent = state_ids[b.state]
+            arc = PathArc(states[b.state], *b.arc, states[b.state] @ arc_transform(*b.arc))
+            split = spacing if self.config.second_level == 'branch' else None
+            pieces = builder.add_path(parent, (arc,), split)
+            for sid in pieces:
+                builder.insert(sid)
+            builder.reach(self.names[b.target])
+            branch_states = pieces[::-1]
+            for k, j, arc2 in b.second:
+                seg = builder.segments[branch_states[k]]
+                sid = builder.add_segment(seg.id, seg.end, *arc2)
+                builder.insert(sid)
+                builder.reach(self.names[j])
+
+
+def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) -> Plan:
+    """Plan a tree-like path to every reachable target (MT-RRT_2D / MT-RRT_3D)."""
+    t0 = time.perf_counter()
+    planner = _Planner(scene, config, rng)
+    builder = PlanBuilder()
+    remaining = set(range(len(planner.targets)))
+    origin = scene.entry_position
+    while remaining:
+        far = max(remaining, key=lambda j: np.linalg.norm(planner.targets[j] - origin))
+        result = planner.full_insertion(far)
+        remaining.discard(far)
+        if result is None:
+            planner.unreached.append(planner.names[far])
+            continue
+        # Try the shortest few trunks of the forest; keep the cheapest whole plan.
+        paths = sorted(result.tree_paths, key=lambda p: sum(a.length for a in p))
+        best = None
+        for arcs in paths[:max(1, config.candidates)]:
+            left = set(remaining)
+            states = retraction_states(arcs, config.retraction_spacing)
+            branches, cost = planner.branch_out(states, left)
+            trunk = sum(a.length for a in arcs)
+            # Rank by the length still needed: a trunk that leaves targets unreached will cost
+            # at least their distance from the entry later.
+            rest = sum(np.linalg.norm(planner.targets[j] - origin) for j in left)
+            score = trunk + cost + rest
+            if best is None or score < best[0]:
+                best = (score, arcs, branches, left)
+        _, arcs, branches, remaining = best
+        planner.commit_trunk(builder, far, arcs, branches)
+    elapsed = time.perf_counter() - t0
+    return builder.build(scene.name, scene.dimension, scene.kappa0, 'multi-target',
+                         planner.unreached, elapsed)
+
+
+def plan_sequential(scene, config: PlannerConfig, rng: np.random.Generator) -> Plan:
+    """Plan one full insertion and retraction per target (today's practice, Fig. 4.5)."""
+    t0 = time.perf_counter()
+    planner = _Planner(scene, config, rng)
+    builder = PlanBuilder()
+    for j in range(len(planner.targets)):
+        result = planner.full_insertion(j)
+        if result is None:
+            planner.unreached.append(planner.names[j])
+            continue
+        for sid in builder.add_path(None, result.arcs):
+            builder.insert(sid)
+        builder.reach(planner.names[j])
+        builder.move_to(None)
+    elapsed = time.perf_counter() - t0
+    return builder.build(scene.name, scene.dimension, scene.kappa0, 'sequential',
+                         planner.unreached, elapsed)
+
+
+def plan_scene(scene, strategy: str = 'multi', config: PlannerConfig | None = None,
+               seed: int | None = None) -> Plan:
+    """
+    Plan a scene preoperatively (targets and obstacles at t = 0).
+
+    :param strategy: 'multi' (MT-RRT) or 'sequential'
+    """
+    if config is None:
+        config = default_config(scene)
+    rng = np.random.default_rng(seed)
+    if strategy == 'multi':
+        plan = plan_multi_target(scene, config, rng)
+    elif strategy == 'sequential':
+        plan = plan_sequential(scene, config, rng)
+    else:
+        raise ValueError(f'unknown strategy {strategy!r}')
+    plan.extras['seed'] = seed
+    return plan
+
+
+def default_config(scene) -> PlannerConfig:
+    """Return the planner configuration tuned for the scene's dimension."""
+    if scene.dimension == 3:
+        return PlannerConfig(second_level='branch')
+    return PlannerConfig()
