@@ -1,0 +1,2 @@
+- name: T1
+  position: [0.0, 0.05]

@@ -1,0 +1,3 @@
+name: x
+dimension: 2
+  workspace: 3
