@@ -1,9 +1,116 @@
-"""The `needle-steering` command line (../contracts/cli.md)."""
+"""
+The `needle-steering` command line (../contracts/cli.md).
 
+Exit codes: 0 success, 2 bad input (one line naming what is wrong, nothing written),
+1 a failure of the run itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
 import sys
 
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
-def main(argv=None) -> int:
-    """Run the command line."""
-    print('needle-steering: not yet implemented', file=sys.stderr)
-    return 1
+
+class BadInput(Exception):
+    """Input the user can fix; reported on one line with exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose errors are one line (no usage dump) and exit 2."""
+
+    def error(self, message: str) -> None:  # noqa: D102 (argparse API)
+        self.exit(EXIT_BAD_INPUT, f'{self.prog}: error: {message}\n')
+
+
+def _load_scene(path: str):
+    from .core.scene import load_scene
+    return load_scene(path)
+
+
+def _check_output(path: str | None, what: str) -> None:
+    """Refuse an output path that cannot be written, before any work is done."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise BadInput(f'{what} {path}: is a directory')
+    parent = p.parent if str(p.parent) else Path('.')
+    existing = parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir() or not os.access(existing, os.W_OK):
+        raise BadInput(f'{what} {path}: cannot write there')
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    """Plan a scene preoperatively and write the plan (and its figure)."""
+    from .core.multi_target import plan_scene
+    from .core.plan import write_plan
+    _check_output(args.output, '-o')
+    _check_output(args.plot, '--plot')
+    scene = _load_scene(args.scene)
+    strategy = 'multi' if args.strategy == 'multi' else 'sequential'
+    plan = plan_scene(scene, strategy, seed=args.seed)
+    reached = plan.reached
+    print(f'scene {scene.name} ({scene.dimension}D), strategy {plan.strategy}, seed {args.seed}')
+    print(f'reached {len(reached)}/{len(scene.targets)} targets in order: {" ".join(reached)}')
+    if plan.unreached:
+        print(f'unreachable (set aside): {" ".join(plan.unreached)}')
+    print(f'insertion length {plan.insertion_length * 100:.2f} cm '
+          f'({plan.insertion_length:.5f} m), {len(plan.segments)} segments')
+    print(f'planning time {plan.planning_time_s * 1e3:.1f} ms')
+    if args.output:
+        write_plan(plan, args.output)
+        print(f'plan written to {args.output}')
+    if args.plot:
+        from .plotting import plot_plan
+        plot_plan(plan, scene, args.plot)
+        print(f'figure written to {args.plot}')
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser of every subcommand."""
+    parser = _Parser(prog='needle-steering',
+                     description='Bevel-tip needle steering: planning, closed loop, bags.')
+    sub = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
+    p = sub.add_parser('plan', help='preoperative plan of a scene (2D or 3D), as plan.md')
+    p.add_argument('scene', help='scene YAML file (contracts/scene.md)')
+    p.add_argument('--strategy', choices=['multi', 'sequential'], default='multi',
+                   help='multi-target tree (MT-RRT) or one insertion per target')
+    p.add_argument('--seed', type=int, default=0, help='random seed (same seed, same plan)')
+    p.add_argument('-o', '--output', metavar='PLAN.json', help='write the plan as JSON')
+    p.add_argument('--plot', metavar='FILE.png', help='draw the plan')
+    p.set_defaults(func=cmd_plan)
+    try:
+        from . import bench
+    except ImportError:  # pragma: no cover - the bench module lands separately
+        bench = None
+    if bench is not None:
+        b = sub.add_parser('bench', help='the benchmark suite (thesis tables and figures)')
+        bench.add_arguments(b)
+        b.set_defaults(func=bench.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; return the exit code."""
+    from .core.scene import SceneError
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (SceneError, BadInput) as exc:
+        print(f'needle-steering {args.command}: error: {exc}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f'needle-steering {args.command}: interrupted', file=sys.stderr)
+        return EXIT_FAILURE
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -159,62 +159,63 @@ class _Planner:
         result = st_rrt(problem, retry, self.rng)
         return result if result.ok else None
 
-    def branch_out(self, states: np.ndarray, remaining: set[int]) -> tuple[list[_Branch], float]:
+    def reach_table(self, states: np.ndarray, order: list[int]) -> tuple[object, np.ndarray]:
+        """Return the single arcs from states (S, 4, 4) to targets `order`, and which are ok."""
+        cfg = self.config
+        return single_arcs(states, self.targets[order], self.scene.kappa0, self.checker,
+                           self.planar, self.scene.max_turn, cfg.kappa_min,
+                           cfg.branch_max_length)
+
+    def branch_states(self, start: np.ndarray, arc: tuple[float, float, float]) -> np.ndarray:
+        """Second-level states of a branch, deepest (its target) first (S_r2 of MT-RRT_3D)."""
+        end = start @ arc_transform(*arc)
+        if self.config.second_level != 'branch':
+            return end[None]
+        return np.array(_split(PathArc(start, *arc, end), self.config.retraction_spacing)[::-1])
+
+    def branch_out(self, states: np.ndarray, remaining: set[int], order: list[int],
+                   table: tuple[object, np.ndarray]) -> tuple[list[_Branch], float]:
         """
         Reach what can be reached from the retraction states, greedily (MT-RRT lines 8-27).
 
         :param states: retraction states (R, 4, 4), deepest first
         :param remaining: targets not yet reached; updated in place
+        :param order: target index of each table column
+        :param table: `reach_table(states, order)`
         :returns: the branches and their insertion length [m]
         """
-        cfg = self.config
-        order = sorted(remaining)
-        if not order:
-            return [], 0.0
-        arcs, ok = single_arcs(states, self.targets[order], self.scene.kappa0, self.checker,
-                               self.planar, self.scene.max_turn, cfg.kappa_min,
-                               cfg.branch_max_length)
+        arcs, ok = table
         branches, cost = [], 0.0
         for r in range(len(states)):
             q_reach = [c for c in np.flatnonzero(ok[r]) if order[c] in remaining]
             while q_reach:
                 c = min(q_reach, key=lambda c: arcs.length[r, c])
                 q_reach.remove(c)
-                j = order[c]
-                arc = (float(arcs.length[r, c]), float(arcs.curvature[r, c]),
-                       float(arcs.phi[r, c]))
-                remaining.discard(j)
-                branch = _Branch(r, j, arc)
-                cost += arc[0] + self._second_level(states[r], branch, remaining)
+                remaining.discard(order[c])
+                branch = _Branch(r, order[c], (float(arcs.length[r, c]),
+                                               float(arcs.curvature[r, c]),
+                                               float(arcs.phi[r, c])))
+                cost += branch.arc[0] + self._second_level(states[r], branch, remaining)
                 branches.append(branch)
-                reached = {order[c] for c in q_reach} - remaining
-                q_reach = [c for c in q_reach if order[c] not in reached]
+                q_reach = [c for c in q_reach if order[c] in remaining]
         return branches, cost
 
     def _second_level(self, start: np.ndarray, branch: _Branch, remaining: set[int]) -> float:
-        """Reach targets from the branch's target (2D) or its retraction states (3D)."""
+        """Reach targets from the branch's target (2D, Fig. 4.6) or along it (3D, S_r2)."""
         if not remaining:
             return 0.0
-        cfg = self.config
-        arc = PathArc(start, *branch.arc, start @ arc_transform(*branch.arc))
-        if cfg.second_level == 'branch':
-            states = np.array(_split(arc, cfg.retraction_spacing)[::-1])
-        else:
-            states = arc.end[None]
         order = sorted(remaining)
-        arcs, ok = single_arcs(states, self.targets[order], self.scene.kappa0, self.checker,
-                               self.planar, self.scene.max_turn, cfg.kappa_min,
-                               cfg.branch_max_length)
+        states = self.branch_states(start, branch.arc)
+        arcs, ok = self.reach_table(states, order)
         cost = 0.0
         for k in range(len(states)):
             for c in sorted(np.flatnonzero(ok[k]), key=lambda c: arcs.length[k, c]):
-                j = order[c]
-                if j not in remaining:
+                if order[c] not in remaining:
                     continue
-                remaining.discard(j)
-                branch.second.append((k, j, (float(arcs.length[k, c]),
-                                             float(arcs.curvature[k, c]),
-                                             float(arcs.phi[k, c]))))
+                remaining.discard(order[c])
+                branch.second.append((k, order[c], (float(arcs.length[k, c]),
+                                                    float(arcs.curvature[k, c]),
+                                                    float(arcs.phi[k, c]))))
                 cost += float(arcs.length[k, c])
         return cost
 
@@ -244,6 +245,11 @@ class _Planner:
                 builder.reach(self.names[j])
 
 
+def _rows(arcs, rows: slice):
+    """Return the rows of an ArcToPoint table."""
+    return type(arcs)(arcs.length[rows], arcs.curvature[rows], arcs.phi[rows], arcs.theta[rows])
+
+
 def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) -> Plan:
     """Plan a tree-like path to every reachable target (MT-RRT_2D / MT-RRT_3D)."""
     t0 = time.perf_counter()
@@ -260,11 +266,21 @@ def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) ->
             continue
         # Try the shortest few trunks of the forest; keep the cheapest whole plan.
         paths = sorted(result.tree_paths, key=lambda p: sum(a.length for a in p))
-        best = None
-        for arcs in paths[:max(1, config.candidates)]:
+        paths = paths[:max(1, config.candidates)]
+        all_states = [retraction_states(arcs, config.retraction_spacing) for arcs in paths]
+        order = sorted(remaining)
+        if order:
+            # One vectorized reachability test for the retraction states of every candidate.
+            arcs_all, ok_all = planner.reach_table(np.concatenate(all_states), order)
+        best, offset = None, 0
+        for arcs, states in zip(paths, all_states):
             left = set(remaining)
-            states = retraction_states(arcs, config.retraction_spacing)
-            branches, cost = planner.branch_out(states, left)
+            branches, cost = [], 0.0
+            if order:
+                rows = slice(offset, offset + len(states))
+                table = (_rows(arcs_all, rows), ok_all[rows])
+                branches, cost = planner.branch_out(states, left, order, table)
+            offset += len(states)
             trunk = sum(a.length for a in arcs)
             # Rank by the length still needed: a trunk that leaves targets unreached will cost
             # at least their distance from the entry later.

@@ -332,7 +332,7 @@ def validate_plan(plan: Plan, scene) -> list[str]:
     except ValueError as exc:
         problems.append(str(exc))
         return problems
-    targets = {t.name: t.position for t in scene.targets}
+    targets = dict(zip(scene.target_names(), scene.target_positions(0.0)))
     for name, tip in reached:
         if name not in targets:
             problems.append(f'reach {name}: no such target')

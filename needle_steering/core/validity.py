@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kinematics import arc_points
+from .kinematics import arc_local_position, rot_z
 
 
 @dataclass(frozen=True)
@@ -50,14 +50,26 @@ class ArcChecker:
         """
         Return whether each arc is valid, shape (K,).
 
+        Points are laid per arc (about length/step each, not the longest arc's count for all),
+        flattened into one array so that the test is a single pass of numpy calls.
+
         :param start: start poses (K, 4, 4)
         :param length: (K,) [m]; curvature (K,) [1/m]; phi (K,) [rad]
         """
-        length = np.asarray(length, dtype=float)
+        length = np.asarray(length, dtype=float).reshape(-1)
         if length.size == 0:
             return np.zeros(0, dtype=bool)
-        n = max(2, int(np.ceil(float(np.max(length)) / self.step)) + 1)
-        points = arc_points(start, length, curvature, phi, n)
+        start = np.asarray(start, dtype=float).reshape(-1, 4, 4)
+        curvature = np.broadcast_to(np.asarray(curvature, dtype=float), length.shape)
+        phi = np.broadcast_to(np.asarray(phi, dtype=float), length.shape)
         # The start point of each arc was checked as the end of its parent (or is the entry,
-        # which lies on the workspace boundary), so it is skipped.
-        return np.all(self.points_valid(points[:, 1:]), axis=-1)
+        # which lies on the workspace boundary), so points k = 1..n of each arc are tested.
+        n = np.maximum(1, np.ceil(length / self.step).astype(np.int64))
+        owner = np.repeat(np.arange(length.size), n)
+        first = np.cumsum(n) - n
+        k = np.arange(owner.size) - first[owner] + 1
+        s = length[owner] * (k / n[owner])
+        local = arc_local_position(s, curvature[owner])
+        turned = start[:, :3, :3] @ rot_z(phi)
+        points = start[owner, :3, 3] + np.einsum('tij,tj->ti', turned[owner], local)
+        return np.logical_and.reduceat(self.points_valid(points), first)
