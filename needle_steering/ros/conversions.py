@@ -1,0 +1,460 @@
+"""
+Conversions between ROS messages and the core's numpy types: the only place that does them.
+
+Pure functions, no node. The `*_from_msg` direction reads fields by name only, so it accepts
+rclpy messages and the message objects `rosbags` decodes from a bag alike.
+Frames are `world`, lengths metres, angles radians (REP 103, contracts/topics.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from fractions import Fraction
+import importlib
+import json
+import math
+from typing import Any
+
+from builtin_interfaces.msg import Duration, Time
+from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped
+from nav_msgs.msg import Path
+import numpy as np
+from rosgraph_msgs.msg import Clock
+from scipy.spatial.transform import Rotation
+from std_msgs.msg import ColorRGBA, String
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from visualization_msgs.msg import Marker, MarkerArray
+
+from ..core.kinematics import make_pose, Phase
+from ..core.scene import Obstacle
+
+WORLD_FRAME = 'world'
+COMMAND_JOINTS = ('insertion', 'rotation')  # insertion depth [m], shaft rotation [rad]
+OBSTACLES_NS = 'obstacles'
+PLAN_NS = 'plan'
+# Drawn x thickness of a 2D (x-unbounded) box, and the width of polygon and plan lines [m].
+PLANAR_THICKNESS = 1e-3
+LINE_WIDTH = 5e-4
+# A spin turns the shaft full turns (2 pi k); a bevel reorientation at most half a turn (phi
+# is wrapped to [-pi, pi]), so a turn above 1.5 pi in one phase tells the two apart.
+SPIN_MIN_TURN = 1.5 * math.pi
+_OBSTACLE_COLOR = ColorRGBA(r=0.85, g=0.2, b=0.2, a=0.5)
+_PLAN_COLOR = ColorRGBA(r=0.1, g=0.6, b=0.9, a=1.0)
+_NS_PER_S = 10**9
+
+
+# --- Interface types ---------------------------------------------------------------------------
+
+def message_type(type_name: str) -> type:
+    """
+    Return the rclpy message class of an interface type name.
+
+    :param type_name: 'geometry_msgs/msg/PoseStamped' (bag form) or 'geometry_msgs/PoseStamped'
+    """
+    parts = type_name.split('/')
+    if len(parts) == 2:
+        parts = [parts[0], 'msg', parts[1]]
+    if len(parts) != 3 or not all(parts):
+        raise ValueError(f'not an interface type name: {type_name!r}')
+    module = importlib.import_module(f'{parts[0]}.{parts[1]}')
+    return getattr(module, parts[2])
+
+
+def type_name(msg_type: type) -> str:
+    """Return the bag form 'pkg/msg/Name' of an rclpy message class."""
+    package, kind = msg_type.__module__.split('.')[:2]
+    return f'{package}/{kind}/{msg_type.__name__}'
+
+
+# --- Time ---------------------------------------------------------------------------------------
+
+def stamp_to_nanoseconds(stamp: Any) -> int:
+    """Return a builtin_interfaces Time (or rclpy Time, or a bag's Time) in integer [ns]."""
+    if hasattr(stamp, 'nanoseconds'):
+        return int(stamp.nanoseconds)
+    return int(stamp.sec) * _NS_PER_S + int(stamp.nanosec)
+
+
+def nanoseconds_to_stamp(nanoseconds: int) -> Time:
+    """Return builtin_interfaces Time for integer [ns] (negative times keep nanosec >= 0)."""
+    sec, nanosec = divmod(int(nanoseconds), _NS_PER_S)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def seconds_to_nanoseconds(t_seconds: float) -> int:
+    """Return the integer [ns] nearest to `t_seconds` [s], exactly (no float product)."""
+    return round(Fraction(float(t_seconds)) * _NS_PER_S)
+
+
+def stamp_to_seconds(stamp: Any) -> float:
+    """Return a stamp in [s] as the float nearest to its exact value."""
+    return stamp_to_nanoseconds(stamp) / _NS_PER_S
+
+
+def seconds_to_stamp(t_seconds: float) -> Time:
+    """Return the builtin_interfaces Time nearest to `t_seconds` [s] (to 1 ns, no drift)."""
+    return nanoseconds_to_stamp(seconds_to_nanoseconds(t_seconds))
+
+
+def _time_msg(stamp: Any) -> Time:
+    """Accept rclpy Time or any Time message; return a fresh builtin_interfaces Time."""
+    return nanoseconds_to_stamp(stamp_to_nanoseconds(stamp))
+
+
+def clock_msg(t_seconds: float) -> Clock:
+    """Return the /clock message for simulated time `t_seconds` [s]."""
+    return Clock(clock=seconds_to_stamp(t_seconds))
+
+
+# --- Poses --------------------------------------------------------------------------------------
+
+def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
+    """
+    Return unit quaternions (x, y, z, w) with w >= 0 for rotation matrices.
+
+    :param rotations: shape (..., 3, 3); nearly orthonormal input is tolerated
+    :returns: shape (..., 4)
+    """
+    rotations = np.asarray(rotations, dtype=float)
+    flat = rotations.reshape(-1, 3, 3)
+    quats = Rotation.from_matrix(flat).as_quat(canonical=True)
+    return quats.reshape(rotations.shape[:-2] + (4,))
+
+
+def rotations_from_quaternions(quaternions: np.ndarray) -> np.ndarray:
+    """
+    Return rotation matrices for quaternions (x, y, z, w), normalized first.
+
+    :param quaternions: shape (..., 4); a zero quaternion raises ValueError
+    :returns: shape (..., 3, 3)
+    """
+    quaternions = np.asarray(quaternions, dtype=float)
+    flat = quaternions.reshape(-1, 4)
+    norms = np.linalg.norm(flat, axis=1)
+    if not np.all(np.isfinite(norms)) or np.any(norms < 1e-12):
+        raise ValueError('quaternion with zero or non-finite norm')
+    matrices = Rotation.from_quat(flat / norms[:, None]).as_matrix()
+    return matrices.reshape(quaternions.shape[:-1] + (3, 3))
+
+
+def _pose_msgs(poses: np.ndarray) -> list[Pose]:
+    poses = np.asarray(poses, dtype=float).reshape(-1, 4, 4)
+    quats = quaternions_from_rotations(poses[:, :3, :3])
+    out = []
+    for (x, y, z), (qx, qy, qz, qw) in zip(poses[:, :3, 3].tolist(), quats.tolist()):
+        pose = Pose()
+        pose.position.x, pose.position.y, pose.position.z = x, y, z
+        pose.orientation.x, pose.orientation.y = qx, qy
+        pose.orientation.z, pose.orientation.w = qz, qw
+        out.append(pose)
+    return out
+
+
+def _poses_from_msgs(msgs: Sequence[Any]) -> np.ndarray:
+    positions = np.array([[p.position.x, p.position.y, p.position.z] for p in msgs],
+                         dtype=float).reshape(-1, 3)
+    quats = np.array([[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
+                      for p in msgs], dtype=float).reshape(-1, 4)
+    return make_pose(rotations_from_quaternions(quats), positions)
+
+
+def pose_to_msg(pose: np.ndarray, stamp: Any, frame_id: str = WORLD_FRAME) -> PoseStamped:
+    """
+    Return a PoseStamped for a 4x4 tip pose.
+
+    :param pose: homogeneous matrix (4, 4), position in [m]
+    :param stamp: builtin_interfaces Time or rclpy Time
+    """
+    msg = PoseStamped()
+    msg.header.stamp = _time_msg(stamp)
+    msg.header.frame_id = frame_id
+    msg.pose = _pose_msgs(pose)[0]
+    return msg
+
+
+def pose_from_msg(msg: Any) -> np.ndarray:
+    """Return the 4x4 pose of a PoseStamped (or a Pose); the quaternion is normalized."""
+    pose = msg.pose if hasattr(msg, 'pose') else msg
+    return _poses_from_msgs([pose])[0]
+
+
+def positions_to_pose_array(positions: np.ndarray, stamp: Any,
+                            frame_id: str = WORLD_FRAME) -> PoseArray:
+    """
+    Return a PoseArray of points (identity orientations), e.g. the targets in scene order.
+
+    :param positions: shape (n, 3) [m]
+    """
+    positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    poses = make_pose(np.broadcast_to(np.eye(3), (len(positions), 3, 3)), positions)
+    msg = PoseArray()
+    msg.header.stamp = _time_msg(stamp)
+    msg.header.frame_id = frame_id
+    msg.poses = _pose_msgs(poses)
+    return msg
+
+
+def positions_from_pose_array(msg: Any) -> np.ndarray:
+    """Return the positions of a PoseArray, shape (n, 3) [m]."""
+    return np.array([[p.position.x, p.position.y, p.position.z] for p in msg.poses],
+                    dtype=float).reshape(-1, 3)
+
+
+def poses_to_path(poses: np.ndarray, stamp: Any, frame_id: str = WORLD_FRAME) -> Path:
+    """
+    Return a nav_msgs Path through tip poses; every PoseStamped carries the path's stamp.
+
+    :param poses: shape (n, 4, 4)
+    """
+    stamp_msg = _time_msg(stamp)
+    msg = Path()
+    msg.header.stamp = stamp_msg
+    msg.header.frame_id = frame_id
+    for pose in _pose_msgs(poses):
+        stamped = PoseStamped(pose=pose)
+        stamped.header.stamp = stamp_msg
+        stamped.header.frame_id = frame_id
+        msg.poses.append(stamped)
+    return msg
+
+
+def poses_from_path(msg: Any) -> np.ndarray:
+    """Return the poses of a Path, shape (n, 4, 4)."""
+    return _poses_from_msgs([stamped.pose for stamped in msg.poses])
+
+
+# --- Events -------------------------------------------------------------------------------------
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f'not JSON serializable: {type(value).__name__}')
+
+
+def event_to_msg(event: Mapping[str, Any]) -> String:
+    """
+    Return the /needle/events message of one event, compact JSON (contracts/topics.md).
+
+    :param event: at least 'event' (str) and 'stamp' (node clock time [s]); e.g.
+        {'event': 'target_reached', 'target': 'T3', 'stamp': 41.0}
+    """
+    if not isinstance(event.get('event'), str):
+        raise ValueError(f'an event needs an "event" name: {event!r}')
+    if 'stamp' not in event:
+        raise ValueError(f'an event needs a "stamp": {event!r}')
+    text = json.dumps(dict(event), separators=(',', ':'), allow_nan=False,
+                      default=_json_default)
+    return String(data=text)
+
+
+def event_from_msg(msg: Any) -> dict:
+    """Return the event object of a /needle/events message; ValueError if it is not one."""
+    event = json.loads(msg.data)
+    if not isinstance(event, dict) or not isinstance(event.get('event'), str):
+        raise ValueError(f'not an event object: {msg.data!r}')
+    return event
+
+
+# --- Markers ------------------------------------------------------------------------------------
+
+def _point(xyz: Sequence[float]) -> Point:
+    return Point(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2]))
+
+
+def _marker(stamp: Time, frame_id: str, ns: str, marker_id: int, kind: int,
+            color: ColorRGBA) -> Marker:
+    marker = Marker()
+    marker.header.stamp = stamp
+    marker.header.frame_id = frame_id
+    marker.ns = ns
+    marker.id = marker_id
+    marker.type = kind
+    marker.action = Marker.ADD
+    marker.color = ColorRGBA(r=color.r, g=color.g, b=color.b, a=color.a)
+    return marker
+
+
+def obstacles_to_markers(obstacles: Sequence[Obstacle], stamp: Any,
+                         frame_id: str = WORLD_FRAME) -> MarkerArray:
+    """
+    Return obstacles as markers: sphere -> SPHERE, box -> CUBE, 2D polygon -> LINE_STRIP.
+
+    Marker `ns` is 'obstacles', `id` the obstacle's index, `text` its name. A SPHERE's scale
+    is the diameter, a CUBE's the box size about its centre; an axis without bounds (x of a 2D
+    box) is drawn PLANAR_THICKNESS thick at 0. A polygon's points are its [y, z] vertices at
+    x = 0, closed (the first point repeated). Motion is not carried: these are snapshots.
+    """
+    stamp_msg = _time_msg(stamp)
+    msg = MarkerArray()
+    for index, obstacle in enumerate(obstacles):
+        if obstacle.kind == 'sphere':
+            marker = _marker(stamp_msg, frame_id, OBSTACLES_NS, index, Marker.SPHERE,
+                             _OBSTACLE_COLOR)
+            marker.pose.position = _point(obstacle.center)
+            diameter = 2.0 * float(obstacle.radius)
+            marker.scale.x = marker.scale.y = marker.scale.z = diameter
+        elif obstacle.kind == 'box':
+            marker = _marker(stamp_msg, frame_id, OBSTACLES_NS, index, Marker.CUBE,
+                             _OBSTACLE_COLOR)
+            low = np.asarray(obstacle.box_min, dtype=float)
+            high = np.asarray(obstacle.box_max, dtype=float)
+            bounded = np.isfinite(low) & np.isfinite(high)
+            low, high = np.where(bounded, low, 0.0), np.where(bounded, high, 0.0)
+            center = 0.5 * (low + high)
+            size = np.where(bounded, high - low, PLANAR_THICKNESS)
+            marker.pose.position = _point(center)
+            marker.scale.x, marker.scale.y, marker.scale.z = size.tolist()
+        elif obstacle.kind == 'polygon':
+            marker = _marker(stamp_msg, frame_id, OBSTACLES_NS, index, Marker.LINE_STRIP,
+                             _OBSTACLE_COLOR)
+            vertices = np.asarray(obstacle.vertices, dtype=float)
+            closed = np.vstack([vertices, vertices[:1]])
+            marker.points = [_point((0.0, y, z)) for y, z in closed.tolist()]
+            marker.scale.x = LINE_WIDTH
+        else:
+            raise ValueError(f'obstacle {obstacle.name!r}: unknown kind {obstacle.kind!r}')
+        marker.text = obstacle.name
+        msg.markers.append(marker)
+    return msg
+
+
+def markers_to_obstacles(msg: Any, planar: bool = False) -> list[Obstacle]:
+    """
+    Return the obstacles of a MarkerArray made by `obstacles_to_markers`, in id order.
+
+    :param planar: the scene is 2D: box x bounds become -inf/+inf again
+    """
+    markers = sorted((m for m in msg.markers
+                      if m.ns == OBSTACLES_NS and m.action == Marker.ADD), key=lambda m: m.id)
+    obstacles = []
+    for marker in markers:
+        position = marker.pose.position
+        center = np.array([position.x, position.y, position.z], dtype=float)
+        if marker.type == Marker.SPHERE:
+            obstacles.append(Obstacle(marker.text, 'sphere', center=center,
+                                      radius=0.5 * float(marker.scale.x)))
+        elif marker.type == Marker.CUBE:
+            half = 0.5 * np.array([marker.scale.x, marker.scale.y, marker.scale.z], dtype=float)
+            low, high = center - half, center + half
+            if planar:
+                low[0], high[0] = -np.inf, np.inf
+            obstacles.append(Obstacle(marker.text, 'box', box_min=low, box_max=high))
+        elif marker.type == Marker.LINE_STRIP:
+            points = np.array([[p.y, p.z] for p in marker.points], dtype=float).reshape(-1, 2)
+            if len(points) > 1 and np.array_equal(points[0], points[-1]):
+                points = points[:-1]
+            obstacles.append(Obstacle(marker.text, 'polygon', vertices=points))
+        else:
+            raise ValueError(f'marker {marker.id} ({marker.text!r}): type {marker.type} is '
+                             'not an obstacle shape')
+    return obstacles
+
+
+def plan_tree_to_markers(segments: Sequence[np.ndarray], stamp: Any,
+                         frame_id: str = WORLD_FRAME) -> MarkerArray:
+    """
+    Return a plan tree as LINE_LIST markers, one per segment (ns 'plan', id = index).
+
+    A DELETEALL marker comes first, so a viewer drops the segments of an older, larger tree.
+
+    :param segments: arc points of each segment, shape (n_i >= 2, 3) [m]
+    """
+    stamp_msg = _time_msg(stamp)
+    clear = _marker(stamp_msg, frame_id, PLAN_NS, 0, Marker.LINE_LIST, _PLAN_COLOR)
+    clear.action = Marker.DELETEALL
+    msg = MarkerArray(markers=[clear])
+    for index, points in enumerate(segments):
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        if len(points) < 2:
+            raise ValueError(f'segment {index}: a line needs at least 2 points')
+        marker = _marker(stamp_msg, frame_id, PLAN_NS, index, Marker.LINE_LIST, _PLAN_COLOR)
+        # LINE_LIST draws pairs: (p0, p1), (p1, p2), ...
+        pairs = np.stack([points[:-1], points[1:]], axis=1).reshape(-1, 3)
+        marker.points = [_point(p) for p in pairs.tolist()]
+        marker.scale.x = LINE_WIDTH
+        msg.markers.append(marker)
+    return msg
+
+
+def markers_to_plan_tree(msg: Any) -> list[np.ndarray]:
+    """Return the segments' points of a MarkerArray made by `plan_tree_to_markers`."""
+    markers = sorted((m for m in msg.markers
+                      if m.ns == PLAN_NS and m.action == Marker.ADD), key=lambda m: m.id)
+    segments = []
+    for marker in markers:
+        pairs = np.array([[p.x, p.y, p.z] for p in marker.points], dtype=float).reshape(-1, 2, 3)
+        segments.append(np.vstack([pairs[:, 0], pairs[-1:, 1]]))
+    return segments
+
+
+# --- Interval commands --------------------------------------------------------------------------
+
+def _is_spin(duration: float, omega: float) -> bool:
+    return duration > 0.0 and abs(omega) * duration > SPIN_MIN_TURN
+
+
+def command_to_msg(phases: Sequence[Phase], stamp: Any, start_depth: float = 0.0,
+                   start_rotation: float = 0.0) -> JointTrajectory:
+    """
+    Return an interval's v/omega profile as a JointTrajectory over ('insertion', 'rotation').
+
+    One point per phase boundary: positions (insertion depth [m], shaft rotation [rad]) there,
+    velocities (v [m/s], omega [rad/s]) of the phase that starts there (zero at the last
+    point), time_from_start the sum of the earlier phases' durations, each rounded to 1 ns.
+    A zero-duration bevel rotation (kinematics.Phase convention: omega holds the angle [rad])
+    is two points with the same time_from_start. `spinning` is not sent: it is exactly the
+    phases that turn the shaft more than SPIN_MIN_TURN (full duty-cycle turns), which is
+    checked here so that `command_from_msg` gives the phases back.
+
+    :param phases: from kinematics.interval_profile
+    :param stamp: when the trajectory starts (header stamp), Time or rclpy Time
+    :param start_depth: insertion depth at the start [m]
+    :param start_rotation: shaft rotation at the start [rad]
+    """
+    msg = JointTrajectory()
+    msg.header.stamp = _time_msg(stamp)
+    msg.joint_names = list(COMMAND_JOINTS)
+    depth, rotation, elapsed_ns = float(start_depth), float(start_rotation), 0
+    for index, phase in enumerate(phases):
+        duration = float(phase.duration)
+        duration_ns = seconds_to_nanoseconds(duration)
+        if duration < 0.0 or (duration > 0.0 and duration_ns == 0):
+            raise ValueError(f'phase {index}: duration {duration!r} s is negative or below 1 ns')
+        if bool(phase.spinning) != _is_spin(duration, float(phase.omega)):
+            raise ValueError(f'phase {index}: spinning={phase.spinning} but it turns the shaft '
+                             f'{abs(phase.omega) * duration:.3f} rad')
+        msg.points.append(_trajectory_point(depth, rotation, phase.v, phase.omega, elapsed_ns))
+        depth += float(phase.v) * duration
+        rotation += float(phase.omega) * duration if duration > 0.0 else float(phase.omega)
+        elapsed_ns += duration_ns
+    msg.points.append(_trajectory_point(depth, rotation, 0.0, 0.0, elapsed_ns))
+    return msg
+
+
+def _trajectory_point(depth: float, rotation: float, v: float, omega: float,
+                      elapsed_ns: int) -> JointTrajectoryPoint:
+    sec, nanosec = divmod(elapsed_ns, _NS_PER_S)
+    return JointTrajectoryPoint(positions=[depth, rotation], velocities=[float(v), float(omega)],
+                                time_from_start=Duration(sec=sec, nanosec=nanosec))
+
+
+def command_from_msg(msg: Any) -> list[Phase]:
+    """
+    Return the phases of a JointTrajectory made by `command_to_msg`.
+
+    v and omega come back exactly, durations to 1 ns (exactly when they are whole ns).
+    """
+    names = list(msg.joint_names)
+    if names != list(COMMAND_JOINTS):
+        raise ValueError(f'expected joints {list(COMMAND_JOINTS)}, got {names}')
+    times = [stamp_to_nanoseconds(p.time_from_start) for p in msg.points]
+    phases = []
+    for point, start, end in zip(msg.points[:-1], times[:-1], times[1:]):
+        if end < start:
+            raise ValueError('time_from_start decreases')
+        duration = (end - start) / _NS_PER_S
+        v, omega = (float(x) for x in point.velocities)
+        phases.append(Phase(duration, v, omega, _is_spin(duration, omega)))
+    return phases

@@ -1,0 +1,96 @@
+"""
+In-process bag recorder: raw subscriptions written to a rosbag2 MCAP bag as they arrive.
+
+There is no rosbag2_py from PyPI; this node is `ros2 bag record` for the project's topics.
+Messages stay serialized end to end (raw subscriptions), so recording costs no decoding.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from functools import partial
+from pathlib import Path
+
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+
+from .conversions import message_type
+from .qos import ANY_QOS, qos_to_rosbag2, recording_qos, TOPIC_QOS, TOPIC_TYPES
+from ..bagio import BagWriter, DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S
+
+
+class BagRecorderNode(Node):
+    """
+    Record topics to a bag, stamping each message with its receive time on the node clock.
+
+    With `use_sim_time` (a parameter override) and a /clock publisher, log times are
+    simulated time, as rosbag2 records them with `--use-sim-time`.
+    """
+
+    def __init__(self, bag_path: Path | str,
+                 topics: Mapping[str, str] | Iterable[tuple[str, str]] | None = None, *,
+                 qos: Mapping[str, QoSProfile] | None = None,
+                 flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
+                 chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 node_name: str = 'bag_recorder', **kwargs) -> None:
+        """
+        Open the bag and subscribe.
+
+        :param bag_path: bag directory to create (must not exist)
+        :param topics: (topic, type name such as 'std_msgs/msg/String') pairs; every topic of
+            qos.TOPIC_TYPES when None
+        :param qos: per-topic publisher profiles for topics outside qos.TOPIC_QOS; a topic in
+            neither is subscribed best effort and volatile, which matches any publisher
+        :param flush_period_s: longest time a received message waits in memory [s] (wall
+            time, so the bound holds when simulated time stalls)
+        :param chunk_size: MCAP chunk size [bytes]
+        :param kwargs: passed to Node (context=, parameter_overrides=, cli_args=, ...)
+        """
+        super().__init__(node_name, **kwargs)
+        topics = TOPIC_TYPES if topics is None else topics
+        pairs = list(topics.items()) if isinstance(topics, Mapping) else list(topics)
+        overrides = dict(qos or {})
+        resolved: dict[str, str] = {}
+        profiles: dict[str, QoSProfile] = {}
+        for topic, msgtype in pairs:
+            name = self.resolve_topic_name(topic)
+            resolved[name] = msgtype
+            profiles[name] = overrides.get(topic, TOPIC_QOS.get(name, ANY_QOS))
+        self._writer = BagWriter(
+            bag_path, resolved, chunk_size=chunk_size, flush_period_s=flush_period_s,
+            offered_qos={name: [qos_to_rosbag2(profile)] for name, profile in profiles.items()},
+            trim=False)  # wire bytes are exact CDR payloads
+        self._subscriptions_by_topic = {
+            name: self.create_subscription(
+                message_type(msgtype), name, partial(self._on_message, name),
+                recording_qos(profiles[name]), raw=True)
+            for name, msgtype in resolved.items()
+        }
+        self._flush_timer = self.create_timer(
+            flush_period_s, self._writer.flush_if_due,
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    @property
+    def bag_path(self) -> Path:
+        """The bag directory."""
+        return self._writer.path
+
+    @property
+    def message_counts(self) -> dict[str, int]:
+        """Messages recorded per (resolved) topic so far."""
+        return self._writer.message_counts
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        if not self._writer.closed:
+            self._writer.write(topic, self.get_clock().now().nanoseconds, data)
+
+    def close(self) -> None:
+        """Finish the bag (summary, footer, metadata.yaml); later messages are dropped."""
+        self.destroy_timer(self._flush_timer)
+        self._writer.close()
+
+    def destroy_node(self) -> None:
+        """Stop subscribing, then finish the bag."""
+        super().destroy_node()
+        self._writer.close()
