@@ -92,9 +92,8 @@ def test_failed_save_keeps_the_old_file_and_removes_the_temp_file(planned, tmp_p
 
 
 def test_side_by_side_compares_multi_and_sequential(planned, tmp_path):
-    scene, multi = planned['unreachable-behind-obstacle']
-    sequential = plan_scene(scene, 'sequential', replace(default_config(scene),
-                                                         unreachable_test=False), seed=1)
+    scene, multi = planned['prostate-10']
+    sequential = plan_scene(scene, 'sequential', seed=1)
     path = tmp_path / 'compare.png'
     plotting.plot_plans_side_by_side([multi, sequential], scene, path)
     width, height = png_size(path)
