@@ -218,6 +218,9 @@ def write_json_atomic(path: str | os.PathLike, doc: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix='.' + path.name, suffix='.tmp')
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a plan is an ordinary file
         with os.fdopen(fd, 'w') as f:
             json.dump(doc, f, indent=1)
             f.write('\n')
