@@ -1,0 +1,133 @@
+"""
+Simulated ultrasound needle-tip tracker (thesis 5.1.1, [99]).
+
+The thesis fabricates the tracked tip pose from the model's nominal pose and random values,
+at the tracker's 25 Hz. Here a measurement is the true pose with Gaussian position noise per
+axis and a small random rotation (axis-angle, Gaussian per axis) applied in the tip frame;
+targets and obstacle centres get Gaussian noise of their own. The random generator is
+passed in, so runs are reproducible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """
+    Tracker rate and noise.
+
+    :ivar rate_hz: sample rate [Hz]
+    :ivar position_noise: tip position noise, standard deviation per axis [m]
+    :ivar orientation_noise: tip orientation noise, standard deviation per rotation-vector
+        axis [rad]
+    :ivar target_noise: target / obstacle position noise per axis [m]; None uses
+        `position_noise`
+    """
+
+    rate_hz: float = 25.0
+    position_noise: float = 0.0
+    orientation_noise: float = 0.0
+    target_noise: float | None = None
+
+    def __post_init__(self) -> None:
+        """Refuse a non-positive rate or negative noise."""
+        if not (self.rate_hz > 0.0 and math.isfinite(self.rate_hz)):
+            raise ValueError(f'rate_hz must be positive, got {self.rate_hz}')
+        noises = [self.position_noise, self.orientation_noise]
+        if self.target_noise is not None:
+            noises.append(self.target_noise)
+        if not all(n >= 0.0 and math.isfinite(n) for n in noises):
+            raise ValueError('noise standard deviations must be finite and >= 0')
+
+
+def _nearest_rotation(matrix: np.ndarray) -> np.ndarray:
+    """Return the rotation closest to `matrix` in the Frobenius norm (polar decomposition)."""
+    u, _, vt = np.linalg.svd(matrix)
+    if np.linalg.det(u @ vt) < 0.0:
+        u[:, -1] = -u[:, -1]
+    return u @ vt
+
+
+class UltrasoundTracker:
+    """Turn true poses and positions into noisy tracker measurements."""
+
+    def __init__(self, config: TrackerConfig, rng: np.random.Generator) -> None:
+        """
+        Create a tracker.
+
+        :param config: rate and noise
+        :param rng: the source of all noise
+        """
+        self._config = config
+        self._rng = rng
+        self._target_noise = (config.position_noise if config.target_noise is None
+                              else config.target_noise)
+
+    @property
+    def config(self) -> TrackerConfig:
+        """The tracker's configuration."""
+        return self._config
+
+    def measure_tip(self, true_pose: np.ndarray) -> np.ndarray:
+        """
+        Return one noisy measurement of the tip pose.
+
+        :param true_pose: (4, 4) tip frame in `world`
+        :returns: (4, 4) pose; its rotation is orthonormal with determinant 1, and with zero
+            noise it equals `true_pose`
+        """
+        pose = np.array(true_pose, dtype=float)
+        if pose.shape != (4, 4):
+            raise ValueError(f'expected a (4, 4) pose, got shape {pose.shape}')
+        if self._config.position_noise > 0.0:
+            pose[:3, 3] += self._rng.normal(0.0, self._config.position_noise, 3)
+        if self._config.orientation_noise > 0.0:
+            rotvec = self._rng.normal(0.0, self._config.orientation_noise, 3)
+            # Perturb in the tip frame, then project back onto SO(3) against round-off.
+            perturbation = Rotation.from_rotvec(rotvec).as_matrix()
+            pose[:3, :3] = _nearest_rotation(pose[:3, :3] @ perturbation)
+        return pose
+
+    def measure_points(self, true_positions: np.ndarray) -> np.ndarray:
+        """
+        Return noisy measurements of targets or obstacle centres.
+
+        :param true_positions: (n, 3) positions [m] (any (..., 3) shape)
+        :returns: same shape, plus N(0, target_noise) per axis
+        """
+        positions = np.array(true_positions, dtype=float)
+        if positions.shape[-1:] != (3,):
+            raise ValueError(f'expected (..., 3) positions, got shape {positions.shape}')
+        if self._target_noise > 0.0:
+            positions += self._rng.normal(0.0, self._target_noise, positions.shape)
+        return positions
+
+    def sample_times(self, t0: float, t1: float) -> np.ndarray:
+        """
+        Return the tracker's sample stamps in [t0, t1).
+
+        Stamps are k / rate_hz for integers k, computed from k so they never drift.
+
+        :param t0: start [s]
+        :param t1: end [s], excluded
+        :returns: (m,) stamps [s], increasing
+        """
+        rate = self._config.rate_hz
+        first = math.ceil(t0 * rate)
+        # Correct the float products at the edges: the test is on k / rate itself.
+        while (first - 1) / rate >= t0:
+            first -= 1
+        while first / rate < t0:
+            first += 1
+        last = math.ceil(t1 * rate)
+        while (last - 1) / rate >= t1:
+            last -= 1
+        while last / rate < t1:
+            last += 1
+        return np.arange(first, max(last, first)) / rate
