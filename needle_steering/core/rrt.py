@@ -294,12 +294,11 @@ def st_rrt(problem: Problem, config: RRTConfig, rng: np.random.Generator) -> RRT
     sol_cost = np.full(B, np.inf)
     sol_node = np.full(B, -1, dtype=np.int64)
     sol_arc = np.zeros((B, 3))
-    sol_rot = np.zeros((B, 3, 3))
     iterations = np.zeros(B, dtype=np.int64)
     done = np.zeros(B, dtype=bool)
     slots = np.arange(K + 1)
     needed = max(1, int(np.ceil(config.quorum * B)))
-    for _ in range(K):
+    for it in range(K):
         active = np.flatnonzero(~done)
         if active.size == 0 or B - active.size >= needed:
             break
@@ -310,6 +309,12 @@ def st_rrt(problem: Problem, config: RRTConfig, rng: np.random.Generator) -> RRT
         p_rand = sampler.points(n_act)
         if free and config.theta0 == 'per_iteration':
             forest.rot[active, 0] = sampler.orientations(n_act)
+        # Connect-to-goal candidates: every new node (bias2), and the root whenever its
+        # orientation is new (a direct single arc from the entry is the best path there is).
+        cand_trees, cand_nodes = [], []
+        if connect and (it == 0 or (free and config.theta0 == 'per_iteration')):
+            cand_trees.append(active)
+            cand_nodes.append(np.zeros(n_act, dtype=np.int64))
         m = int(forest.count[active].max())
         arcs = arc_to_point_rp(forest.rot[active, :m], forest.pos[active, :m],
                                p_rand[:, None, :], planar)
@@ -319,46 +324,55 @@ def st_rrt(problem: Problem, config: RRTConfig, rng: np.random.Generator) -> RRT
         near = np.argmin(dist, axis=1)
         rows = np.arange(n_act)
         has = np.isfinite(dist[rows, near])
-        if not has.any():
+        if has.any():
+            trees, near, rows = active[has], near[has], rows[has]
+            arc = np.stack([arcs.length[rows, near], arcs.curvature[rows, near],
+                            arcs.phi[rows, near]], axis=1)
+            start = make_pose(forest.rot[trees, near], forest.pos[trees, near])
+            valid = checker.arcs_valid(start, arc[:, 0], arc[:, 1], arc[:, 2])
+            if valid.any():
+                trees, near, arc, start = trees[valid], near[valid], arc[valid], start[valid]
+                ends = start @ arc_transform(arc[:, 0], arc[:, 1], arc[:, 2])
+                new = forest.add(trees, near, start[:, :3, :3], arc, ends)
+                # P_new in P_target: the new node itself reached the goal region.
+                in_goal = np.linalg.norm(ends[:, :3, 3] - goal, axis=1) <= problem.goal_radius
+                if in_goal.any():
+                    t = trees[in_goal]
+                    sol_cost[t] = forest.cost[t, new[in_goal]]
+                    sol_node[t] = new[in_goal]
+                    sol_arc[t] = 0.0
+                    done[t] = True
+                if connect:
+                    cand_trees.append(trees[~in_goal])
+                    cand_nodes.append(new[~in_goal])
+        if not cand_trees:
             continue
-        trees, near, rows = active[has], near[has], rows[has]
-        arc = np.stack([arcs.length[rows, near], arcs.curvature[rows, near],
-                        arcs.phi[rows, near]], axis=1)
-        start = make_pose(forest.rot[trees, near], forest.pos[trees, near])
-        valid = checker.arcs_valid(start, arc[:, 0], arc[:, 1], arc[:, 2])
-        if not valid.any():
+        t, nodes = np.concatenate(cand_trees), np.concatenate(cand_nodes)
+        keep = ~done[t]
+        t, nodes = t[keep], nodes[keep]
+        if t.size == 0:
             continue
-        trees, near, arc, start = trees[valid], near[valid], arc[valid], start[valid]
-        ends = start @ arc_transform(arc[:, 0], arc[:, 1], arc[:, 2])
-        new = forest.add(trees, near, start[:, :3, :3], arc, ends)
-        # P_new in P_target: the new node itself reached the goal region.
-        in_goal = np.linalg.norm(ends[:, :3, 3] - goal, axis=1) <= problem.goal_radius
-        if in_goal.any():
-            t = trees[in_goal]
-            sol_cost[t] = forest.cost[t, new[in_goal]]
-            sol_node[t] = new[in_goal]
-            sol_arc[t] = 0.0
-            done[t] = True
-        if not connect:
-            continue
-        # bias2: try to connect each new node to a random point of the target region.
-        rest = ~in_goal
-        if not rest.any():
-            continue
-        t, nodes, poses = trees[rest], new[rest], ends[rest]
+        # bias2: try to connect the candidates to random points of the target region.
         aims = sampler.goal_points(t.size)
-        garc = arc_to_point(poses, aims, planar)
+        garc = arc_to_point_rp(forest.rot[t, nodes], forest.pos[t, nodes], aims, planar)
         reach = reachable(garc, problem.kappa0, problem.max_turn, problem.kappa_min)
         if not reach.any():
             continue
-        t, nodes, poses = t[reach], nodes[reach], poses[reach]
+        t, nodes = t[reach], nodes[reach]
         g = np.stack([garc.length[reach], garc.curvature[reach], garc.phi[reach]], axis=1)
+        poses = make_pose(forest.rot[t, nodes], forest.pos[t, nodes])
         good = checker.arcs_valid(poses, g[:, 0], g[:, 1], g[:, 2])
-        t, nodes, g, poses = t[good], nodes[good], g[good], poses[good]
-        sol_cost[t] = forest.cost[t, nodes] + g[:, 0]
+        t, nodes, g = t[good], nodes[good], g[good]
+        # A tree may have two candidates (root and new node): keep its shorter solution.
+        cost = forest.cost[t, nodes] + g[:, 0]
+        order = np.lexsort((cost, t))
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = t[order][1:] != t[order][:-1]
+        pick = order[first]
+        t, nodes, g = t[pick], nodes[pick], g[pick]
+        sol_cost[t] = cost[pick]
         sol_node[t] = nodes
         sol_arc[t] = g
-        sol_rot[t] = poses[:, :3, :3]
         done[t] = True
     return _result(problem, forest, sol_cost, sol_node, sol_arc, iterations,
                    time.perf_counter() - t0)
