@@ -188,6 +188,16 @@ class _Planner:
         :returns: the branches and their insertion length [m]
         """
         arcs, ok = table
+        pre = None
+        if self.config.second_level != 'branch':
+            # 2D: the second level leaves from the branch's target only, so the arcs from the
+            # end of every feasible branch are one vectorized call.
+            ri, ci = np.nonzero(ok)
+            if ri.size:
+                ends = states[ri] @ arc_transform(arcs.length[ri, ci], arcs.curvature[ri, ci],
+                                                  arcs.phi[ri, ci])
+                pre = (self.reach_table(ends, order),
+                       {(int(r), int(c)): f for f, (r, c) in enumerate(zip(ri, ci))})
         branches, cost = [], 0.0
         for r in range(len(states)):
             q_reach = [c for c in np.flatnonzero(ok[r]) if order[c] in remaining]
@@ -198,28 +208,41 @@ class _Planner:
                 branch = _Branch(r, order[c], (float(arcs.length[r, c]),
                                                float(arcs.curvature[r, c]),
                                                float(arcs.phi[r, c])))
-                cost += branch.arc[0] + self._second_level(states[r], branch, remaining)
+                if pre is None:
+                    cost += branch.arc[0] + self._second_level(states[r], branch, remaining)
+                else:
+                    (arcs2, ok2), rows = pre
+                    f = rows[r, c]
+                    cost += branch.arc[0] + self._take_second(
+                        branch, remaining, order, arcs2.length[f:f + 1],
+                        arcs2.curvature[f:f + 1], arcs2.phi[f:f + 1], ok2[f:f + 1])
                 branches.append(branch)
                 q_reach = [c for c in q_reach if order[c] in remaining]
         return branches, cost
 
     def _second_level(self, start: np.ndarray, branch: _Branch, remaining: set[int]) -> float:
-        """Reach targets from the branch's target (2D, Fig. 4.6) or along it (3D, S_r2)."""
+        """Reach targets from the retraction states along a branch (3D, S_r2 of MT-RRT_3D)."""
         if not remaining:
             return 0.0
         order = sorted(remaining)
-        states = self.branch_states(start, branch.arc)
-        arcs, ok = self.reach_table(states, order)
+        arcs, ok = self.reach_table(self.branch_states(start, branch.arc), order)
+        return self._take_second(branch, remaining, order, arcs.length, arcs.curvature,
+                                 arcs.phi, ok)
+
+    @staticmethod
+    def _take_second(branch: _Branch, remaining: set[int], order: list[int],
+                     length: np.ndarray, curvature: np.ndarray, phi: np.ndarray,
+                     ok: np.ndarray) -> float:
+        """Take every reachable remaining target from each second-level state, closest first."""
         cost = 0.0
-        for k in range(len(states)):
-            for c in sorted(np.flatnonzero(ok[k]), key=lambda c: arcs.length[k, c]):
+        for k in range(ok.shape[0]):
+            for c in sorted(np.flatnonzero(ok[k]), key=lambda c: length[k, c]):
                 if order[c] not in remaining:
                     continue
                 remaining.discard(order[c])
-                branch.second.append((k, order[c], (float(arcs.length[k, c]),
-                                                    float(arcs.curvature[k, c]),
-                                                    float(arcs.phi[k, c]))))
-                cost += float(arcs.length[k, c])
+                branch.second.append((k, order[c], (float(length[k, c]),
+                                                    float(curvature[k, c]), float(phi[k, c]))))
+                cost += float(length[k, c])
         return cost
 
     def commit_trunk(self, builder: PlanBuilder, target: int, arcs: tuple[PathArc, ...],
