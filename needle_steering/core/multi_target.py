@@ -97,11 +97,18 @@ def retraction_states(arcs: tuple[PathArc, ...], spacing: float) -> np.ndarray:
     """
     Return the retraction states of a path, from the target back to the entry, (R, 4, 4).
 
-    They are the ends of the pieces each arc is split into (equally spaced per arc, 4.3.1),
-    then the entry pose itself.
+    They are the ends of the pieces each arc is split into (equally spaced per arc, 4.3.1,
+    exactly as PlanBuilder.add_path splits it), then the entry pose itself.
     """
-    poses = [p for arc in arcs for p in _split(arc, spacing)]
-    return np.array(poses[::-1] + [arcs[0].start])
+    length = np.array([a.length for a in arcs])
+    pieces = np.maximum(1, np.ceil(length / spacing - 1e-9)).astype(np.int64)
+    owner = np.repeat(np.arange(len(arcs)), pieces)
+    k = np.arange(owner.size) - np.repeat(np.cumsum(pieces) - pieces, pieces) + 1
+    turned = np.array([a.start for a in arcs]) @ arc_transform(0.0, 0.0, [a.phi for a in arcs])
+    curvature = np.array([a.curvature for a in arcs])
+    ends = turned[owner] @ arc_transform(length[owner] * k / pieces[owner], curvature[owner],
+                                         0.0)
+    return np.concatenate([ends[::-1], arcs[0].start[None]])
 
 
 class _Planner:
