@@ -23,6 +23,7 @@ import multiprocessing
 import os
 from pathlib import Path
 import platform
+import subprocess
 import sys
 import time
 import zlib
@@ -542,6 +543,20 @@ def machine_info() -> dict:
             'matplotlib': matplotlib.__version__}
 
 
+def code_version() -> dict | None:
+    """Return the git commit of the source tree and whether the package differs from it."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(['git', '-C', str(root), 'rev-parse', 'HEAD'],
+                                capture_output=True, text=True, timeout=10, check=True)
+        status = subprocess.run(['git', '-C', str(root), 'status', '--porcelain', '--',
+                                 'needle_steering'], capture_output=True, text=True,
+                                timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return None  # an installed package, or no git
+    return {'commit': commit.stdout.strip(), 'modified': bool(status.stdout.strip())}
+
+
 def run_bench(config: BenchConfig, progress=None) -> dict:
     """
     Run the sections of `config` and return the results (the content of results.json).
@@ -554,7 +569,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
     if unknown:
         raise ValueError(f'unknown sections: {", ".join(sorted(unknown))}')
     t0 = time.perf_counter()
-    results = {'format': FORMAT, 'machine': machine_info(),
+    results = {'format': FORMAT, 'machine': machine_info(), 'code': code_version(),
                'config': dict(asdict(config), sections=list(config.sections),
                               table41_iterations=config.k41),
                'started': time.strftime('%Y-%m-%dT%H:%M:%S%z'), 'sections': {}}
@@ -611,6 +626,12 @@ def _vs(ours, thesis, digits: int = 2, scale: float = 1.0) -> str:
     """Return 'ours (thesis)'."""
     text = _f(ours, digits, scale)
     return text if thesis is None else f'{text} ({thesis:g})'
+
+
+def _code(code) -> str:
+    if code is None:
+        return 'unknown (no git checkout)'
+    return code['commit'][:12] + (' with uncommitted changes' if code['modified'] else '')
 
 
 def _load(load) -> str:
@@ -808,6 +829,7 @@ def render_markdown(results: dict) -> str:
              f'- started {results["started"]}, wall time {results.get("wall_s", 0.0):.1f} s; '
              f'load average (1, 5, 15 min) {_load(m["load_average"])} at the start, '
              f'{_load(results.get("load_average_end"))} at the end',
+             f'- code: {_code(results.get("code"))}',
              '- thesis: Matlab R2018a on a 3.6 GHz Core i7; its times are for comparison of '
              'trends only']
     for name, section in results['sections'].items():

@@ -35,7 +35,8 @@ def test_table4_3_cells(results):
         assert c['n'] == 3 and 0 <= c['failures'] <= 3
         assert len(c['runs']['time_s']) == 3
         assert all(_positive(t) for t in c['runs']['time_s'])
-        assert _positive(c['time_s']['mean']) and _positive(c['nodes']['mean'])
+        # A tree may reach the target straight from its root: no node added.
+        assert _positive(c['time_s']['mean']) and c['nodes']['mean'] >= 0.0
         if c['failures'] < 3:
             # The straight line to the target region bounds any path's length from below.
             assert chord - scene.target_radius <= c['cost_m']['mean'] < 2 * chord
