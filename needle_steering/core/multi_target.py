@@ -183,8 +183,26 @@ class _Planner:
             return end[None]
         return np.array(_split(PathArc(start, *arc, end), self.config.retraction_spacing)[::-1])
 
+    def second_table(self, states: np.ndarray, table: tuple[object, np.ndarray],
+                     order: list[int]) -> tuple | None:
+        """
+        Return the second-level arcs from the end of every feasible branch (2D mode).
+
+        The 2D second level leaves from the branch's target only (Fig. 4.6), so the arcs of
+        all of them are one vectorized call; None in 3D mode (computed per branch).
+        """
+        arcs, ok = table
+        ri, ci = np.nonzero(ok)
+        if self.config.second_level == 'branch' or not ri.size:
+            return None
+        ends = states[ri] @ arc_transform(arcs.length[ri, ci], arcs.curvature[ri, ci],
+                                          arcs.phi[ri, ci])
+        return (self.reach_table(ends, order),
+                {(int(r), int(c)): f for f, (r, c) in enumerate(zip(ri, ci))})
+
     def branch_out(self, states: np.ndarray, remaining: set[int], order: list[int],
-                   table: tuple[object, np.ndarray]) -> tuple[list[_Branch], float]:
+                   table: tuple[object, np.ndarray], pre: tuple | None = None,
+                   offset: int = 0) -> tuple[list[_Branch], float]:
         """
         Reach what can be reached from the retraction states, greedily (MT-RRT lines 8-27).
 
@@ -192,19 +210,12 @@ class _Planner:
         :param remaining: targets not yet reached; updated in place
         :param order: target index of each table column
         :param table: `reach_table(states, order)`
+        :param pre: `second_table` of these states (2D), keyed by (offset + r, column)
         :returns: the branches and their insertion length [m]
         """
         arcs, ok = table
-        pre = None
-        if self.config.second_level != 'branch':
-            # 2D: the second level leaves from the branch's target only, so the arcs from the
-            # end of every feasible branch are one vectorized call.
-            ri, ci = np.nonzero(ok)
-            if ri.size:
-                ends = states[ri] @ arc_transform(arcs.length[ri, ci], arcs.curvature[ri, ci],
-                                                  arcs.phi[ri, ci])
-                pre = (self.reach_table(ends, order),
-                       {(int(r), int(c)): f for f, (r, c) in enumerate(zip(ri, ci))})
+        if pre is None and offset == 0:
+            pre = self.second_table(states, table, order)
         branches, cost = [], 0.0
         for r in range(len(states)):
             q_reach = [c for c in np.flatnonzero(ok[r]) if order[c] in remaining]
@@ -219,7 +230,7 @@ class _Planner:
                     cost += branch.arc[0] + self._second_level(states[r], branch, remaining)
                 else:
                     (arcs2, ok2), rows = pre
-                    f = rows[r, c]
+                    f = rows[offset + r, c]
                     cost += branch.arc[0] + self._take_second(
                         branch, remaining, order, arcs2.length[f:f + 1],
                         arcs2.curvature[f:f + 1], arcs2.phi[f:f + 1], ok2[f:f + 1])
@@ -304,7 +315,9 @@ def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) ->
         order = sorted(remaining)
         if order:
             # One vectorized reachability test for the retraction states of every candidate.
-            arcs_all, ok_all = planner.reach_table(np.concatenate(all_states), order)
+            stacked = np.concatenate(all_states)
+            arcs_all, ok_all = planner.reach_table(stacked, order)
+            pre = planner.second_table(stacked, (arcs_all, ok_all), order)
         best, offset = None, 0
         for arcs, states in zip(paths, all_states):
             left = set(remaining)
@@ -312,7 +325,7 @@ def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) ->
             if order:
                 rows = slice(offset, offset + len(states))
                 table = (_rows(arcs_all, rows), ok_all[rows])
-                branches, cost = planner.branch_out(states, left, order, table)
+                branches, cost = planner.branch_out(states, left, order, table, pre, offset)
             offset += len(states)
             trunk = sum(a.length for a in arcs)
             # Rank by the length still needed: a trunk that leaves targets unreached will cost
