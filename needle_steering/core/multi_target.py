@@ -46,6 +46,8 @@ class PlannerConfig:
         (MT-RRT_3D, S_r2)
     :param candidates: how many of the forest's paths to the first target are tried as the
         trunk; the one with the smallest whole-plan insertion length is kept
+    :param diversity: entry directions closer than this [rad] count as one route when the
+        candidates are picked
     :param kappa_min: lower bound on path curvature (section 4.4); 0 = duty cycling
     :param retry_factor: budget multiplier of the second ST-RRT attempt before a target is
         set aside as unreachable
@@ -56,6 +58,7 @@ class PlannerConfig:
     branch_max_length: float = np.inf
     second_level: str = 'target'
     candidates: int = 8
+    diversity: float = np.radians(2.0)
     kappa_min: float = 0.0
     collision_step: float = 5e-4
     retry_factor: int = 3
@@ -289,6 +292,25 @@ class _Planner:
                 builder.reach(self.names[j])
 
 
+def _diverse(paths, n: int, angle: float) -> list:
+    """
+    Pick up to n trunks, shortest first, preferring ones that leave the entry differently.
+
+    Trunks of one forest that start within `angle` of each other take the same route, so
+    their branching is much the same; spreading the candidates over routes (e.g. either side
+    of an obstacle) finds better whole plans for the same evaluation cost.
+    """
+    paths = sorted(paths, key=lambda p: sum(a.length for a in p))
+    picked, rest = [], []
+    for p in paths:
+        z = p[0].start[:3, 2]
+        if all(np.dot(z, q[0].start[:3, 2]) < np.cos(angle) for q in picked):
+            picked.append(p)
+        else:
+            rest.append(p)
+    return (picked + rest)[:n]
+
+
 def _rows(arcs, rows: slice):
     """Return the rows of an ArcToPoint table."""
     return type(arcs)(arcs.length[rows], arcs.curvature[rows], arcs.phi[rows], arcs.theta[rows])
@@ -309,8 +331,7 @@ def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) ->
             planner.unreached.append(planner.names[far])
             continue
         # Try the shortest few trunks of the forest; keep the cheapest whole plan.
-        paths = sorted(result.tree_paths, key=lambda p: sum(a.length for a in p))
-        paths = paths[:max(1, config.candidates)]
+        paths = _diverse(result.tree_paths, max(1, config.candidates), config.diversity)
         all_states = [retraction_states(arcs, config.retraction_spacing) for arcs in paths]
         order = sorted(remaining)
         if order:
