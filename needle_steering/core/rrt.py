@@ -383,15 +383,18 @@ def _result(problem: Problem, forest: _Forest, sol_cost: np.ndarray, sol_node: n
     goal = np.asarray(problem.goal, dtype=float)
     nodes = forest.count - 1
     solved = np.flatnonzero(np.isfinite(sol_cost))
+    # The final connect-to-goal arcs of every solved tree, in one transform.
+    final_start = make_pose(forest.rot[solved, sol_node[solved]],
+                            forest.pos[solved, sol_node[solved]])
+    final_end = final_start @ arc_transform(sol_arc[solved, 0], sol_arc[solved, 1],
+                                            sol_arc[solved, 2])
     paths = []
-    for b in solved:
+    for i, b in enumerate(solved):
         path = forest.path(b, int(sol_node[b]))
         if sol_arc[b, 0] > 0.0:
-            node = int(sol_node[b])
-            start = make_pose(forest.rot[b, node], forest.pos[b, node])
             length, curvature, phi = sol_arc[b]
-            end = start @ arc_transform(length, curvature, phi)
-            path.append(PathArc(start, float(length), float(curvature), float(phi), end))
+            path.append(PathArc(final_start[i], float(length), float(curvature), float(phi),
+                                final_end[i]))
         paths.append(tuple(path))
     if solved.size:
         best = int(np.argmin(sol_cost[solved]))
