@@ -114,15 +114,32 @@ class PlanBuilder:
         :param arcs: objects with start, length, curvature, phi (e.g. rrt.PathArc)
         :returns: the new segment ids, root side first
         """
+        arcs = list(arcs)
+        if not arcs:
+            return []
+        length = np.array([a.length for a in arcs], dtype=float)
+        pieces = np.ones(len(arcs), dtype=np.int64) if spacing is None else \
+            np.maximum(1, np.ceil(length / spacing - 1e-9)).astype(np.int64)
+        owner = np.repeat(np.arange(len(arcs)), pieces)
+        k = np.arange(owner.size) - np.repeat(np.cumsum(pieces) - pieces, pieces) + 1
+        turned = np.array([a.start for a in arcs]) @ arc_transform(0.0, 0.0,
+                                                                   [a.phi for a in arcs])
+        curvature = np.array([a.curvature for a in arcs], dtype=float)
+        # Piece ends along each arc's own circle, all in one transform.
+        ends = turned[owner] @ arc_transform(length[owner] * k / pieces[owner],
+                                             curvature[owner], 0.0)
         ids = []
-        for arc in arcs:
-            pieces = 1 if spacing is None else max(1, int(math.ceil(arc.length / spacing - 1e-9)))
-            start = arc.start
-            for k in range(pieces):
-                sid = self.add_segment(parent, start, arc.length / pieces, arc.curvature,
-                                       arc.phi if k == 0 else 0.0)
-                ids.append(sid)
-                parent, start = sid, self.segments[sid].end
+        for i, a in enumerate(owner):
+            first = k[i] == 1
+            start = arcs[a].start if first else ends[i - 1]
+            curv = 0.0 if abs(curvature[a]) < 1e-12 else float(curvature[a])
+            sid = len(self.segments)
+            self.segments.append(Segment(sid, parent, np.array(start, dtype=float),
+                                         float(length[a] / pieces[a]), curv,
+                                         float(arcs[a].phi) if first else 0.0, ends[i]))
+            self._parents[sid] = parent
+            ids.append(sid)
+            parent = sid
         return ids
 
     def lineage(self, sid: int | None) -> list[int]:
