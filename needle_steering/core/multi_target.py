@@ -200,8 +200,9 @@ class _Planner:
             return None
         ends = states[ri] @ arc_transform(arcs.length[ri, ci], arcs.curvature[ri, ci],
                                           arcs.phi[ri, ci])
-        return (self.reach_table(ends, order),
-                {(int(r), int(c)): f for f, (r, c) in enumerate(zip(ri, ci))})
+        rows = np.full(ok.shape, -1, dtype=np.int64)
+        rows[ri, ci] = np.arange(ri.size)
+        return self.reach_table(ends, order), rows
 
     def branch_out(self, states: np.ndarray, remaining: set[int], order: list[int],
                    table: tuple[object, np.ndarray], pre: tuple | None = None,
@@ -213,7 +214,7 @@ class _Planner:
         :param remaining: targets not yet reached; updated in place
         :param order: target index of each table column
         :param table: `reach_table(states, order)`
-        :param pre: `second_table` of these states (2D), keyed by (offset + r, column)
+        :param pre: `second_table` of these states (2D), indexed by (offset + r, column)
         :returns: the branches and their insertion length [m]
         """
         arcs, ok = table
