@@ -51,6 +51,7 @@ class PlannerConfig:
     :param kappa_min: lower bound on path curvature (section 4.4); 0 = duty cycling
     :param retry_factor: budget multiplier of the second ST-RRT attempt before a target is
         set aside as unreachable
+    :param first_attempt_iterations: iterations of the first attempt at a full insertion
     """
 
     rrt: RRTConfig = RRTConfig(trees=32, max_iterations=200, quorum=0.5)
@@ -62,6 +63,7 @@ class PlannerConfig:
     kappa_min: float = 0.0
     collision_step: float = 5e-4
     retry_factor: int = 3
+    first_attempt_iterations: int = 60
     unreachable_test: bool = True
 
 
@@ -160,14 +162,18 @@ class _Planner:
     def full_insertion(self, j: int) -> RRTResult | None:
         """ST-RRT from the entry to target j; None when it is set aside (4.3.2, Fig. 4.9)."""
         problem = self.problem(self.targets[j])
-        result = st_rrt(problem, self.config.rrt, self.rng)
+        rrt = self.config.rrt
+        # A short first attempt: a forest that finds nothing in it is either facing an
+        # unreachable target (the prover settles that quickly) or a hard one (full retry).
+        first = replace(rrt, max_iterations=min(rrt.max_iterations,
+                                                self.config.first_attempt_iterations))
+        result = st_rrt(problem, first, self.rng)
         if result.ok:
             return result
         if result.status in (PlanStatus.INVALID_GOAL, PlanStatus.INVALID_START):
             return None
         if self.proven_unreachable(j):
             return None
-        rrt = self.config.rrt
         retry = replace(rrt, max_iterations=rrt.max_iterations * self.config.retry_factor)
         result = st_rrt(problem, retry, self.rng)
         return result if result.ok else None
