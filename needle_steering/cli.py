@@ -86,14 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('-o', '--output', metavar='PLAN.json', help='write the plan as JSON')
     p.add_argument('--plot', metavar='FILE.png', help='draw the plan')
     p.set_defaults(func=cmd_plan)
-    try:
-        from . import bench
-    except ImportError:  # pragma: no cover - the bench module lands separately
-        bench = None
-    if bench is not None:
-        b = sub.add_parser('bench', help='the benchmark suite (thesis tables and figures)')
-        bench.add_arguments(b)
-        b.set_defaults(func=bench.run)
+    from . import bench
+    b = sub.add_parser('bench', help='the benchmark suite (thesis tables and figures)')
+    bench.add_arguments(b)
+    b.set_defaults(func=bench.run)
     return parser
 
 
