@@ -8,6 +8,7 @@ Exit codes: 0 success, 2 bad input (one line naming what is wrong, nothing writt
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import os
 from pathlib import Path
 import sys
@@ -48,13 +49,19 @@ def _check_output(path: str | None, what: str) -> None:
 
 def cmd_plan(args: argparse.Namespace) -> int:
     """Plan a scene preoperatively and write the plan (and its figure)."""
-    from .core.multi_target import plan_scene
+    from .core.multi_target import default_config, plan_scene
     from .core.plan import write_plan
     _check_output(args.output, '-o')
     _check_output(args.plot, '--plot')
     scene = _load_scene(args.scene)
     strategy = 'multi' if args.strategy == 'multi' else 'sequential'
-    plan = plan_scene(scene, strategy, seed=args.seed)
+    config = default_config(scene)
+    if args.kappa_min:
+        if not 0.0 <= args.kappa_min <= scene.kappa0:
+            raise BadInput(f'--kappa-min {args.kappa_min}: expected 0 <= kappa_min <= kappa0 '
+                           f'({scene.kappa0} 1/m)')
+        config = replace(config, kappa_min=args.kappa_min)
+    plan = plan_scene(scene, strategy, config, seed=args.seed)
     reached = plan.reached
     print(f'scene {scene.name} ({scene.dimension}D), strategy {plan.strategy}, seed {args.seed}')
     print(f'reached {len(reached)}/{len(scene.targets)} targets in order: {" ".join(reached)}')
@@ -85,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--seed', type=int, default=0, help='random seed (same seed, same plan)')
     p.add_argument('-o', '--output', metavar='PLAN.json', help='write the plan as JSON')
     p.add_argument('--plot', metavar='FILE.png', help='draw the plan')
+    p.add_argument('--kappa-min', type=float, default=0.0, metavar='K',
+                   help='lower bound on path curvature [1/m] (thesis 4.4); 0 = duty cycling')
     p.set_defaults(func=cmd_plan)
     from . import bench
     b = sub.add_parser('bench', help='the benchmark suite (thesis tables and figures)')

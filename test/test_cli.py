@@ -74,3 +74,18 @@ def test_console_script_prints_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.count('\n') == 1 and 'Traceback' not in proc.stderr
     assert not out.exists()
+
+
+def test_kappa_min_option(tmp_path, capsys):
+    """Section 4.4: a curvature floor makes plans no shorter; out-of-range values exit 2."""
+    scene = SCENES / 'workspace-small.yaml'
+    free, floor = tmp_path / 'free.json', tmp_path / 'floor.json'
+    assert main(['plan', str(scene), '-o', str(free)]) == 0
+    assert main(['plan', str(scene), '--kappa-min', '15', '-o', str(floor)]) == 0
+    plan = read_plan(floor)
+    assert validate_plan(plan, load_scene(scene)) == []
+    assert all(s.curvature >= 15 - 1e-6 for s in plan.segments)
+    assert plan.insertion_length > read_plan(free).insertion_length
+    capsys.readouterr()
+    assert main(['plan', str(scene), '--kappa-min', '30']) == 2
+    assert 'kappa-min' in capsys.readouterr().err
