@@ -1,6 +1,7 @@
 """Run reports (contracts/topics.md): nearest-sample errors, cut length, clearance, latencies."""
 
 import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -11,7 +12,7 @@ from needle_steering.core.datatypes import Event
 from needle_steering.core.report import (
     compute_report, cut_length, format_report, latency_summary, min_obstacle_clearance,
     nearest_indices, report_from_record)
-from needle_steering.core.scene import Motion, Obstacle
+from needle_steering.core.scene import load_scene, Motion, Obstacle
 
 REPORT_KEYS = ['scene', 'strategy', 'seed', 'targets', 'insertion_length_m',
                'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s']
@@ -165,3 +166,183 @@ def test_report_from_record_and_summary():
     assert 'min obstacle clearance 4.20 mm' in text
     assert 'p95 29.0 ms' in text
     json.dumps(report, allow_nan=False)
+
+
+# --- `needle-steering report BAG_DIR` (bags written with bagio and rclpy) ----------------------
+
+BAG_TOPICS = {
+    '/sim/tip_pose': 'geometry_msgs/msg/PoseStamped',
+    '/sim/targets': 'geometry_msgs/msg/PoseArray',
+    '/needle/events': 'std_msgs/msg/String',
+    '/sim/scene': 'std_msgs/msg/String',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+}
+SCENE_FILE = Path(__file__).resolve().parents[1] / 'config' / 'scenes' / 'biopsy-3d-7-moving.yaml'
+BRANCH = np.array([0.0, 0.5, np.sqrt(0.75)])  # 30 deg off the z axis
+
+
+def bag_tip(t):
+    """Insert 40 mm along z in 8 s, retract 10 mm in 2 s, insert 15 mm along BRANCH in 3 s."""
+    z = np.array([0.0, 0.0, 1.0])
+    if t <= 8.0:
+        return 0.005 * t * z
+    if t <= 10.0:
+        return (0.040 - 0.005 * (t - 8.0)) * z
+    return 0.030 * z + 0.005 * (t - 10.0) * BRANCH
+
+
+def record_bag(path, scene_topic=True, diagnostics=True, chunk_size=64 * 1024):
+    """Write a 13 s run at 25 Hz; return (stamps, tip positions, target positions)."""
+    pytest.importorskip('rclpy')
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    from needle_steering import bagio
+    from needle_steering.ros import conversions as conv
+
+    scene = load_scene(SCENE_FILE)
+    stamps = np.arange(326) * 0.04
+    tips = np.array([bag_tip(t) for t in stamps])
+    targets = np.stack([scene.target_positions(t) for t in stamps])
+    messages = []
+    if scene_topic:
+        messages.append(('/sim/scene', 0, String(data=SCENE_FILE.read_text())))
+    events = [{'event': 'procedure_started', 'stamp': 0.0, 'strategy': 'sequential',
+               'seed': 3},
+              {'event': 'target_reached', 'target': 'T3', 'stamp': 6.013},
+              {'event': 'target_unreachable', 'target': 'T5', 'stamp': 9.0},
+              {'event': 'procedure_done', 'stamp': 13.0}]
+    for event in events:
+        messages.append(('/needle/events', int(event['stamp'] * 1e9) + 3,
+                         conv.event_to_msg(event)))
+    for k, t in enumerate(stamps):
+        t_ns = int(round(t * 1e9))
+        stamp = conv.nanoseconds_to_stamp(t_ns)
+        pose = np.eye(4)
+        pose[:3, 3] = tips[k]
+        messages.append(('/sim/tip_pose', t_ns + 1, conv.pose_to_msg(pose, stamp)))
+        messages.append(('/sim/targets', t_ns + 2,
+                         conv.positions_to_pose_array(targets[k], stamp)))
+        if diagnostics and k % 25 == 0:
+            status = [DiagnosticStatus(name=name, values=[KeyValue(
+                key='replan_latency_s', value=repr(0.01 * (k // 25 + 1)))])
+                for name in ('replanner', 'ultrasound_tracker')]
+            messages.append(('/diagnostics', t_ns + 4, DiagnosticArray(status=status)))
+    messages.sort(key=lambda m: m[1])
+    with bagio.BagWriter(path, BAG_TOPICS, chunk_size=chunk_size) as writer:
+        for topic, t_ns, msg in messages:
+            writer.write(topic, t_ns, serialize_message(msg))
+    return stamps, tips, targets
+
+
+def parse_report(argv):
+    import argparse
+
+    from needle_steering import report_cli
+    parser = argparse.ArgumentParser(prog='needle-steering report')
+    report_cli.add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def run_report(argv):
+    from needle_steering import report_cli
+    return report_cli.run(parse_report(argv))
+
+
+@pytest.mark.ros
+def test_report_of_a_bag(tmp_path, capsys):
+    bag = tmp_path / 'run'
+    stamps, tips, targets = record_bag(bag)
+    out, png = tmp_path / 'report.json', tmp_path / 'run.png'
+    assert run_report([str(bag), '--json', str(out), '--plot', str(png)]) == 0
+    text = capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert list(report) == REPORT_KEYS
+    assert (report['scene'], report['strategy'], report['seed']) == (
+        'biopsy-3d-7-moving', 'sequential', 3)
+    by_name = {t['name']: t for t in report['targets']}
+    assert list(by_name) == [f'T{k}' for k in range(1, 8)]
+    # The 6.013 s event takes the 6.00 s samples of both topics.
+    assert by_name['T3']['reach_time_s'] == 6.013
+    assert by_name['T3']['error_m'] == pytest.approx(np.linalg.norm(tips[150] - targets[150, 2]),
+                                                     abs=1e-12)
+    assert [t['name'] for t in report['targets'] if t['reached']] == ['T3']
+    assert report['insertion_length_m'] == pytest.approx(0.055, abs=1e-9)
+    scene = load_scene(SCENE_FILE)
+    clearance = min(scene.obstacles_at(t).distance(p) for t, p in zip(stamps, tips))
+    assert report['min_obstacle_clearance_m'] == pytest.approx(clearance, abs=1e-12)
+    assert clearance == pytest.approx(-0.005)  # straight through O1
+    latencies = 0.01 * np.arange(1, 15)  # one per second, 0 s to 13 s
+    assert report['replan_latency_s'] == {'p50': pytest.approx(0.075), 'p95': pytest.approx(
+        np.percentile(latencies, 95)), 'max': pytest.approx(0.14)}
+    assert report['duration_s'] == 13.0
+    assert 'recovered' not in text and 'note:' not in text
+    assert 'T3  reached at    6.01 s' in text and 'targets reached 1/7' in text
+    assert png.read_bytes()[:4] == b'\x89PNG'
+
+
+@pytest.mark.ros
+def test_report_of_a_bag_without_scene_or_diagnostics(tmp_path, capsys):
+    bag = tmp_path / 'bare'
+    record_bag(bag, scene_topic=False, diagnostics=False)
+    out = tmp_path / 'report.json'
+    assert run_report([str(bag), '--json', str(out)]) == 0
+    text = capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert report['scene'] is None
+    assert [t['name'] for t in report['targets']] == [str(k) for k in range(7)]
+    assert not any(t['reached'] for t in report['targets'])  # events name T3, not 2
+    assert report['min_obstacle_clearance_m'] is None
+    assert report['replan_latency_s'] == {'p50': None, 'p95': None, 'max': None}
+    assert 'note: no /sim/scene and no --scene' in text
+    assert 'note: no replanner replan_latency_s' in text
+    # The scene file fills in what the bag lacks.
+    assert run_report([str(bag), '--json', str(out), '--scene', str(SCENE_FILE)]) == 0
+    report = json.loads(out.read_text())
+    assert report['scene'] == 'biopsy-3d-7-moving'
+    assert [t['name'] for t in report['targets'] if t['reached']] == ['T3']
+    assert report['min_obstacle_clearance_m'] == pytest.approx(-0.005)
+
+
+@pytest.mark.ros
+def test_report_of_a_truncated_bag(tmp_path, capsys):
+    from needle_steering import bagio
+
+    bag = tmp_path / 'complete'
+    stamps, tips, _ = record_bag(bag, chunk_size=4096)
+    data = (bag / 'complete_0.mcap').read_bytes()
+    crashed = tmp_path / 'crashed'
+    crashed.mkdir()
+    (crashed / 'crashed_0.mcap').write_bytes(data[:int(0.6 * len(data))])
+    recovered = bagio.read_bag(crashed)
+    kept = len(recovered.topic('/sim/tip_pose'))
+    assert 0 < kept < len(stamps)
+    out = tmp_path / 'report.json'
+    assert run_report([str(crashed), '--json', str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f'bag {crashed} was not closed by its recorder: recovered '
+                           f'{len(recovered.messages)} messages in '
+                           f'{recovered.loss.chunks_recovered} chunks; ')
+    report = json.loads(out.read_text())
+    # procedure_done was lost: the run lasts to the last recovered tip sample.
+    assert report['duration_s'] == pytest.approx(stamps[kept - 1])
+    assert report['targets'][2]['reached'] == (stamps[kept - 1] >= 6.013)
+
+
+def test_report_refuses_a_missing_or_empty_bag(tmp_path):
+    pytest.importorskip('rosbags')
+    from needle_steering.cli import BadInput
+
+    with pytest.raises(BadInput, match='no such bag'):
+        run_report([str(tmp_path / 'nope')])
+    (tmp_path / 'empty').mkdir()
+    with pytest.raises(BadInput, match='cannot read the bag'):
+        run_report([str(tmp_path / 'empty')])
+    junk = tmp_path / 'junk'
+    junk.mkdir()
+    (junk / 'junk_0.mcap').write_bytes(b'not an mcap file at all')
+    with pytest.raises(BadInput, match='no /sim/tip_pose messages'):
+        run_report([str(junk)])
+    with pytest.raises(BadInput, match='is a directory'):
+        run_report([str(junk), '--json', str(tmp_path)])

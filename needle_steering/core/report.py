@@ -144,7 +144,7 @@ def latency_summary(latencies: np.ndarray | Sequence[float] | None) -> dict:
     return {'p50': float(p50), 'p95': float(p95), 'max': float(values.max())}
 
 
-def compute_report(scene_name: str, strategy: str | None, seed: int | None,
+def compute_report(scene_name: str | None, strategy: str | None, seed: int | None,
                    tip_stamps: np.ndarray, tip_positions: np.ndarray,
                    target_stamps: np.ndarray, target_positions: np.ndarray,
                    target_names: Sequence[str], events: Sequence[Mapping],
@@ -154,7 +154,7 @@ def compute_report(scene_name: str, strategy: str | None, seed: int | None,
     """
     Return the report of one run, as contracts/topics.md lays it out.
 
-    :param scene_name: the scene's name
+    :param scene_name: the scene's name (None when unknown)
     :param strategy: 'multi' or 'sequential' (None when unknown)
     :param seed: the run's seed (None when unknown)
     :param tip_stamps: true tip sample times, shape (T >= 1,) [s]
@@ -205,7 +205,7 @@ def compute_report(scene_name: str, strategy: str | None, seed: int | None,
     if obstacle_clearance is not None and math.isfinite(obstacle_clearance):
         clearance = float(obstacle_clearance)
     return {
-        'scene': str(scene_name),
+        'scene': None if scene_name is None else str(scene_name),
         'strategy': None if strategy is None else str(strategy),
         'seed': None if seed is None else int(seed),
         'targets': targets,
@@ -246,7 +246,8 @@ def format_report(report: Mapping) -> str:
     seed = report.get('seed')
     targets = report['targets']
     reached = [t for t in targets if t['reached']]
-    lines = [f'scene {report["scene"]}, strategy {strategy}, '
+    scene = report.get('scene') or 'unknown scene'
+    lines = [f'scene {scene}, strategy {strategy}, '
              f'seed {"unknown" if seed is None else seed}, '
              f'duration {report["duration_s"]:.1f} s',
              f'targets reached {len(reached)}/{len(targets)}']
