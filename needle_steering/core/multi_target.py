@@ -143,10 +143,7 @@ class _Planner:
         if not self.config.unreachable_test or not self.planar:
             return False
         if self._proven is None:
-            try:
-                from .unreachability import prove_unreachable_2d
-            except ImportError:  # TODO(lead): remove once the prover lands
-                return False
+            from .unreachability import prove_unreachable_2d
             heading = None
             if self.scene.entry_direction is not None:
                 d = self.scene.entry_direction
