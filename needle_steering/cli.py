@@ -99,6 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser('bench', help='the benchmark suite (thesis tables and figures)')
     bench.add_arguments(b)
     b.set_defaults(func=bench.run)
+    from . import orchestrator, replay
+    r = sub.add_parser('run', help='the closed loop as ROS 2 node processes, recorded to a bag')
+    orchestrator.add_arguments(r)
+    r.set_defaults(func=orchestrator.run)
+    r = sub.add_parser('replay', help='publish a recorded bag again, on its own clock')
+    replay.add_arguments(r)
+    r.set_defaults(func=replay.run)
     return parser
 
 

@@ -1,0 +1,903 @@
+"""
+`needle-steering run`: the closed loop (thesis Fig. 5.1) as four ROS 2 node processes.
+
+No launch files: this module starts the insertion device, the ultrasound tracker, the
+curvature estimator and the replanner as separate processes of the venv's python, each in its
+own process group, on loopback discovery and a private domain id. The orchestrator process
+itself holds one node, `orchestrator` (ros/clock_driver.py): it publishes /clock, records every
+topic of qos.TOPIC_TYPES to a rosbag2 MCAP bag and watches the run.
+
+Time: every node runs on simulated time (`use_sim_time`). The clock advances in steps that
+divide every timer period, so no timer callback is skipped, and it waits at each step until
+every timer-driven node has published that step's message (its newest header stamp reached
+the step): the nodes never fall behind, whatever the speed, and the run is exact (no lost
+tracker sample). `--speed` caps the pace in simulated seconds per wall second; without it the
+clock goes as fast as the nodes keep up. A node that stays silent (a tracker gap, a fault)
+does not hold the clock: after `GATE_TIMEOUT_S` its gate opens until it publishes again.
+`--free-run` drops the gates (the clock then runs at `--speed` regardless, and a slow
+replanner misses its deadlines, which it reports in /diagnostics and this command repeats).
+
+Waiting for the graph is by counts (nodes, endpoints, matched publishers and subscriptions),
+never by sleeping. A node that exits during the run stops the others; the bag is closed (so it
+reads up to the fault) and the command exits 1 naming the node and its exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Mapping, Sequence
+import contextlib
+import dataclasses
+from dataclasses import dataclass, field
+import json
+import math
+import os
+from pathlib import Path
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from typing import IO
+
+import yaml
+
+from .cli import _check_output, BadInput
+
+NODE_NAMES = ('insertion_device', 'ultrasound_tracker', 'curvature_estimator', 'replanner')
+DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
+DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 100 s
+STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
+GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
+STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
+DOMAIN_ID_MAX = 232            # largest domain id Fast DDS accepts
+PROGRESS_PERIOD_S = 0.2        # wall [s] between progress line updates
+NS_PER_S = 10**9
+
+EVENTS_TOPIC = '/needle/events'
+DIAGNOSTICS_TOPIC = '/diagnostics'
+
+
+# --- The node graph -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Gate:
+    """
+    A topic a node publishes at every tick of its timer, stamped with the tick.
+
+    :ivar topic: the topic
+    :ivar period: where the timer period comes from: 'tracking' (1 / the scene's tracking
+        rate), 'delta' (the replanning interval) or the name of one of the node's parameters
+    :ivar default_s: that parameter's default [s], when the parameters file does not set it
+    """
+
+    topic: str
+    period: str
+    default_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """
+    One node process of the closed loop and the endpoints the run waits for.
+
+    :ivar name: ROS node name, also the console script (`ros2 run needle_steering NAME`)
+    :ivar module: what `python -m` runs (or a script path ending in .py)
+    :ivar publishes: topics it must publish before the clock starts
+    :ivar subscribes: topics it must subscribe to (besides /clock)
+    :ivar gate: its timer's topic, which the clock waits for at every tick; None for a node
+        that only reacts to messages
+    """
+
+    name: str
+    module: str
+    publishes: tuple[str, ...]
+    subscribes: tuple[str, ...]
+    gate: Gate | None = None
+
+
+NODE_SPECS = (
+    NodeSpec('insertion_device', 'needle_steering.ros.insertion_device_node',
+             publishes=('/sim/tip_pose', '/sim/targets', '/sim/scene', '/needle/joint_states',
+                        DIAGNOSTICS_TOPIC),
+             subscribes=('/needle/command',),
+             gate=Gate('/sim/tip_pose', 'publish_period', 0.02)),
+    NodeSpec('ultrasound_tracker', 'needle_steering.ros.ultrasound_tracker_node',
+             publishes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
+                        DIAGNOSTICS_TOPIC),
+             subscribes=('/sim/tip_pose',),
+             gate=Gate('/needle/tip_pose', 'tracking')),
+    NodeSpec('curvature_estimator', 'needle_steering.ros.curvature_estimator_node',
+             publishes=('/needle/kappa_max', DIAGNOSTICS_TOPIC),
+             subscribes=('/needle/tip_pose', '/needle/command'),
+             gate=Gate('/needle/kappa_max', 'delta')),
+    NodeSpec('replanner', 'needle_steering.ros.replanner_node',
+             publishes=('/needle/command', '/needle/plan', '/needle/plan_markers', EVENTS_TOPIC,
+                        DIAGNOSTICS_TOPIC),
+             subscribes=('/needle/tip_pose', '/needle/targets', '/needle/kappa_max'),
+             gate=Gate('/needle/command', 'delta')),
+)
+
+
+def node_specs(overrides: Mapping[str, str] | None = None) -> list[NodeSpec]:
+    """
+    Return the node processes of a run, with some replaced by another module or script.
+
+    :param overrides: node name -> python module ('pkg.mod') or script path ('x.py'); the
+        replacement is started under the node's name and must offer its endpoints
+    """
+    overrides = dict(overrides or {})
+    unknown = sorted(set(overrides) - set(NODE_NAMES))
+    if unknown:
+        raise BadInput(f'--node {unknown[0]}: not a node of the run ({", ".join(NODE_NAMES)})')
+    specs = []
+    for spec in NODE_SPECS:
+        module = overrides.get(spec.name, spec.module)
+        specs.append(dataclasses.replace(spec, module=module))
+    return specs
+
+
+# --- Parameters and time steps --------------------------------------------------------------
+
+def default_params_file() -> Path:
+    """Return config/needle_steering.yaml of the source tree, else of the installed share."""
+    source = Path(__file__).resolve().parents[1] / 'config' / 'needle_steering.yaml'
+    if source.exists():
+        return source
+    with contextlib.suppress(Exception):  # no ament index: the source path names the problem
+        from ament_index_python.packages import get_package_share_directory
+        return Path(get_package_share_directory('needle_steering')) / 'config' / source.name
+    return source
+
+
+def load_params_file(path: Path | str) -> dict:
+    """
+    Return a ROS 2 parameters file as a mapping (node pattern -> {'ros__parameters': ...}).
+
+    :raises BadInput: a missing or unreadable file, or one that is not such a mapping
+    """
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text(encoding='utf8'))
+    except OSError as exc:
+        raise BadInput(f'--params {path}: {exc.strerror or exc}') from None
+    except yaml.YAMLError as exc:
+        raise BadInput(f'--params {path}: not YAML ({type(exc).__name__})') from None
+    if not isinstance(doc, dict) or not all(
+            isinstance(block, dict) and isinstance(block.get('ros__parameters', {}), dict)
+            for block in doc.values()):
+        raise BadInput(f'--params {path}: expected node blocks with ros__parameters')
+    return doc
+
+
+def node_parameters(params: Mapping, node_name: str) -> dict:
+    """
+    Return the parameters a parameters file gives one node (wildcard blocks first).
+
+    Matches `/**`, `/**/NAME`, `NAME` and `/NAME`, the forms a node without namespace takes.
+    """
+    merged: dict = {}
+    for pattern in ('/**', f'/**/{node_name}', node_name, f'/{node_name}'):
+        merged.update((params.get(pattern) or {}).get('ros__parameters', {}) or {})
+    return merged
+
+
+def seconds_to_ns(seconds: float) -> int:
+    """Return [s] as whole [ns] (periods such as 0.04 s are exact in ns)."""
+    return round(float(seconds) * NS_PER_S)
+
+
+def clock_step_ns(periods_s: Sequence[float]) -> int:
+    """
+    Return the largest clock step [ns] that divides every timer period.
+
+    A step above a period, or one not dividing it, silently lowers that timer's rate
+    (ros-from-pypi.md), so the step is the greatest common divisor of the periods in ns.
+    """
+    step = 0
+    for period in periods_s:
+        ns = seconds_to_ns(period)
+        if ns <= 0:
+            raise ValueError(f'timer period {period!r} s is not positive')
+        step = math.gcd(step, ns)
+    if step == 0:
+        raise ValueError('no timer periods')
+    return step
+
+
+@dataclass(frozen=True)
+class TimerPlan:
+    """The clock step, the replanning interval and the period of every gate topic."""
+
+    step_ns: int
+    gate_periods_ns: dict[str, int]
+    delta_s: float
+
+
+def timer_plan(scene, params: Mapping, delta_s: float | None,
+               specs: Sequence[NodeSpec]) -> TimerPlan:
+    """
+    Return the clock step and the gate periods of a run.
+
+    :param scene: the run's scene (its tracking rate)
+    :param params: the parameters file (load_params_file)
+    :param delta_s: the replanning interval [s]; None: the replanner's `delta` in `params`
+        (default 1 s)
+    """
+    if delta_s is None:
+        delta_s = float(node_parameters(params, 'replanner').get('delta', 1.0))
+    periods = {}
+    for spec in specs:
+        gate = spec.gate
+        if gate is None:
+            continue
+        if gate.period == 'tracking':
+            periods[gate.topic] = 1.0 / float(scene.tracking.rate_hz)
+        elif gate.period == 'delta':
+            periods[gate.topic] = float(delta_s)
+        else:
+            periods[gate.topic] = float(
+                node_parameters(params, spec.name).get(gate.period, gate.default_s))
+    step = clock_step_ns(list(periods.values()) + [delta_s])
+    return TimerPlan(step, {topic: seconds_to_ns(p) for topic, p in periods.items()},
+                     float(delta_s))
+
+
+# --- Environment and processes ----------------------------------------------------------------
+
+def choose_domain_id(pid: int | None = None, caller: str | None = None) -> int:
+    """
+    Return a private ROS domain id for a run: from the process id, never the caller's own.
+
+    1..99: apart from the tests' 100-199 (test/conftest.py) and below the ids that can clash
+    with ephemeral ports on Linux.
+    """
+    pid = os.getpid() if pid is None else pid
+    caller_id = os.environ.get('ROS_DOMAIN_ID', '0') if caller is None else caller
+    domain = 1 + pid % 99
+    if str(domain) == str(caller_id).strip():
+        domain = 1 + domain % 99
+    return domain
+
+
+def child_environment(domain_id: int, discovery_range: str = 'LOCALHOST',
+                      base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """
+    Return the environment of a node process.
+
+    Loopback discovery (unless told otherwise), the run's domain id, AMENT_PREFIX_PATH (the
+    venv prefix when unset: the PyPI wheels do not set it), unbuffered output for the logs.
+    """
+    env = dict(os.environ if base is None else base)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = discovery_range
+    env['ROS_DOMAIN_ID'] = str(int(domain_id))
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def node_command(spec: NodeSpec, parameters: Mapping[str, object],
+                 params_file: Path | str) -> list[str]:
+    """
+    Return the argv of one node process.
+
+    The parameters file comes first so that the run's own values (-p) win over it; the node
+    name is remapped to the spec's, so a stand-in module knows which node it is.
+    """
+    argv = [sys.executable]
+    argv += [spec.module] if spec.module.endswith('.py') else ['-m', spec.module]
+    argv += ['--ros-args', '-r', f'__node:={spec.name}', '--params-file', str(params_file)]
+    for name, value in parameters.items():
+        argv += ['-p', f'{name}:={_param_text(value)}']
+    return argv
+
+
+def _param_text(value: object) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, float):
+        return repr(value)  # always with a '.', so the node sees a double
+    return str(value)
+
+
+def describe_exit(code: int) -> str:
+    """Return 'exit code 3' or 'killed by SIGKILL' for a Popen return code."""
+    if code < 0:
+        with contextlib.suppress(ValueError):
+            return f'killed by {signal.Signals(-code).name}'
+        return f'killed by signal {-code}'
+    return f'exit code {code}'
+
+
+class NodeProcess:
+    """A node process in its own process group, its output captured to a log file."""
+
+    def __init__(self, spec: NodeSpec, argv: Sequence[str], env: Mapping[str, str],
+                 log_path: Path) -> None:
+        """Start the process."""
+        self.spec = spec
+        self.argv = list(argv)
+        self.log_path = log_path
+        with log_path.open('wb') as log:
+            self._popen = subprocess.Popen(
+                self.argv, env=dict(env), stdin=subprocess.DEVNULL, stdout=log,
+                stderr=subprocess.STDOUT, start_new_session=True)
+
+    @property
+    def name(self) -> str:
+        """The node name."""
+        return self.spec.name
+
+    @property
+    def pid(self) -> int:
+        """The process id (also its process group id)."""
+        return self._popen.pid
+
+    def poll(self) -> int | None:
+        """Return the exit code, or None while it runs."""
+        return self._popen.poll()
+
+    def signal(self, sig: int) -> None:
+        """Send a signal to the process group (nothing if it is gone)."""
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self._popen.pid, sig)
+
+    def wait(self, timeout_s: float) -> int | None:
+        """Wait for the exit; return the exit code, or None after `timeout_s` [s]."""
+        try:
+            return self._popen.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def log_tail(self, lines: int = 5) -> str:
+        """Return the last lines of the node's output."""
+        with contextlib.suppress(OSError):
+            text = self.log_path.read_text(encoding='utf8', errors='replace')
+            return '\n'.join(text.strip().splitlines()[-lines:])
+        return ''
+
+
+def stop_processes(processes: Sequence[NodeProcess], grace_s: float = STOP_GRACE_S) -> dict:
+    """
+    Stop node processes: SIGINT (a clean rclpy shutdown), then SIGTERM, then SIGKILL.
+
+    :returns: node name -> exit code
+    """
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        running = [p for p in processes if p.poll() is None]
+        if not running:
+            break
+        for process in running:
+            process.signal(sig)
+        deadline = time.monotonic() + grace_s
+        for process in running:
+            process.wait(max(0.0, deadline - time.monotonic()))
+    return {p.name: p.poll() for p in processes}
+
+
+# --- The run ------------------------------------------------------------------------------------
+
+@dataclass
+class RunOutcome:
+    """How a ROS run ended."""
+
+    status: str                     # 'done' | 'timeout' | 'node_died' | 'not_connected'
+    #                                 | 'interrupted'
+    message: str
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    events: list[dict] = field(default_factory=list)
+    dead_node: str | None = None
+    exit_code: int | None = None
+    deadline_misses: dict[str, int] = field(default_factory=dict)
+    gate_stalls: dict[str, int] = field(default_factory=dict)
+    message_counts: dict[str, int] = field(default_factory=dict)
+    exit_codes: dict[str, int | None] = field(default_factory=dict)
+
+    @property
+    def speed(self) -> float:
+        """Achieved speed: simulated seconds per wall second of clock driving."""
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0.0 else 0.0
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one ROS run needs."""
+
+    scene_file: Path
+    bag_path: Path
+    log_dir: Path
+    strategy: str = 'multi'
+    seed: int = 0
+    speed: float | None = None      # simulated s per wall s; None: as fast as the nodes go
+    delta_s: float | None = None    # None: the parameters file's (or the nodes') default
+    timeout_s: float = DEFAULT_TIMEOUT_S
+    params_file: Path = field(default_factory=default_params_file)
+    domain_id: int = 0
+    discovery_range: str = 'LOCALHOST'
+    specs: tuple[NodeSpec, ...] = NODE_SPECS
+    gated: bool = True
+    startup_timeout_s: float = STARTUP_TIMEOUT_S
+
+
+class NodeDied(Exception):
+    """A node process exited while the run needed it."""
+
+    def __init__(self, process: NodeProcess, code: int) -> None:
+        """Name the node and how it ended."""
+        super().__init__(f'node {process.name} died ({describe_exit(code)})')
+        self.process = process
+        self.code = code
+
+
+class Progress:
+    """The one-line progress display on stderr (rewritten in place on a terminal)."""
+
+    def __init__(self, stream: IO[str] | None, target_names: Sequence[str]) -> None:
+        """:param stream: where to write; None for silence."""
+        self._stream = stream
+        self._tty = bool(stream is not None and stream.isatty())
+        self._names = list(target_names)
+        self._last_wall = -math.inf
+        self._last_line_sim = -math.inf
+        self._shown = ''
+
+    def line(self, t_s: float, events: Sequence[Mapping], speed: float) -> str:
+        """Return the progress text at simulated time `t_s` [s]."""
+        reached = [e.get('target') for e in events if e.get('event') == 'target_reached']
+        unreachable = [e.get('target') for e in events
+                       if e.get('event') == 'target_unreachable']
+        text = (f't = {t_s:7.2f} s  targets reached {len(set(reached))}/{len(self._names)}'
+                + (f' ({" ".join(str(r) for r in reached)})' if reached else ''))
+        if unreachable:
+            text += f', unreachable {" ".join(str(u) for u in unreachable)}'
+        return text + f'  {speed:5.1f}x'
+
+    def update(self, t_s: float, events: Sequence[Mapping], speed: float,
+               force: bool = False) -> None:
+        """Show progress, at most every PROGRESS_PERIOD_S (a new line per 10 s off a tty)."""
+        if self._stream is None:
+            return
+        now = time.monotonic()
+        if not force and now - self._last_wall < PROGRESS_PERIOD_S:
+            return
+        self._last_wall = now
+        text = self.line(t_s, events, speed)
+        if self._tty:
+            self._stream.write('\r' + text + '\x1b[K')
+            self._shown = text
+        elif force or t_s - self._last_line_sim >= 10.0:
+            self._stream.write(text + '\n')
+            self._last_line_sim = t_s
+        self._stream.flush()
+
+    def finish(self) -> None:
+        """End the in-place line."""
+        if self._stream is not None and self._tty and self._shown:
+            self._stream.write('\n')
+            self._stream.flush()
+
+
+@contextlib.contextmanager
+def _environment(values: Mapping[str, str]):
+    """Set environment variables for the block (rmw reads them at init), then restore them."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+class ClosedLoopRun:
+    """
+    One run: the node processes, the in-process clock driver and recorder, the stepping loop.
+
+    Use `execute()`; it always stops the processes and closes the bag, however the run ends.
+    """
+
+    def __init__(self, config: RunConfig, progress: IO[str] | None = None) -> None:
+        """Load the scene and parameters (errors here are bad input: nothing started yet)."""
+        from .core.scene import load_scene
+        self.config = config
+        self.scene = load_scene(config.scene_file)
+        self.params = load_params_file(config.params_file)
+        self.plan = timer_plan(self.scene, self.params, config.delta_s, config.specs)
+        self.processes: list[NodeProcess] = []
+        self._progress = Progress(progress, self.scene.target_names())
+        self._graph: dict[str, dict] = {}
+        self._sim_time_s = 0.0
+
+    # --- Graph ------------------------------------------------------------------------------
+
+    def node_parameters(self) -> dict[str, object]:
+        """Return the -p overrides every node gets."""
+        values: dict[str, object] = {
+            'use_sim_time': True,
+            'scene_file': str(Path(self.config.scene_file).resolve()),
+            'seed': int(self.config.seed),
+            'strategy': self.config.strategy,
+            'delta': self.plan.delta_s,  # one interval for all, whatever the file says
+        }
+        return values
+
+    def missing(self, driver) -> list[str]:
+        """
+        Return what the graph still lacks, from the orchestrator's view; [] when connected.
+
+        Every node present with the endpoints of its spec, every topic a node subscribes to
+        published by someone, /clock matched by every node, and every recorded topic matched
+        by as many publishers as the specs promise.
+        """
+        from .ros.qos import TOPIC_TYPES
+        missing = []
+        present = {name for name, _ in driver.get_node_names_and_namespaces()}
+        publishers_of: dict[str, int] = {}
+        for spec in self.config.specs:
+            for topic in spec.publishes:
+                publishers_of[topic] = publishers_of.get(topic, 0) + 1
+            if spec.name not in present:
+                missing.append(f'node {spec.name} is not in the graph')
+                continue
+            subs, pubs = self._endpoints(driver, spec.name)
+            missing += [f'{spec.name} does not subscribe to {t}'
+                        for t in ('/clock',) + spec.subscribes if t not in subs]
+            missing += [f'{spec.name} does not publish {t}' for t in spec.publishes
+                        if t not in pubs]
+            missing += [f'nobody publishes {t} ({spec.name} subscribes to it)'
+                        for t in sorted(subs) if t in TOPIC_TYPES and t != '/clock'
+                        and driver.count_publishers(t) == 0]
+        if driver.clock_subscribers < len(self.config.specs):
+            missing.append(f'/clock matched {driver.clock_subscribers} of '
+                           f'{len(self.config.specs)} subscriptions')
+        for topic, matched in driver.matched_publishers().items():
+            expected = publishers_of.get(topic, 0)
+            if matched < expected:
+                missing.append(f'recording {topic}: matched {matched} of {expected} publishers')
+        return missing
+
+    @staticmethod
+    def _endpoints(driver, name: str) -> tuple[set[str], set[str]]:
+        try:
+            subs = driver.get_subscriber_names_and_types_by_node(name, '/')
+            pubs = driver.get_publisher_names_and_types_by_node(name, '/')
+        except Exception:  # noqa: BLE001 - the node left the graph between the two queries
+            return set(), set()
+        return {t for t, _ in subs}, {t for t, _ in pubs}
+
+    def snapshot_graph(self, driver, when: str) -> None:
+        """Add the live endpoints of every node to graph.json in the log directory."""
+        graph = {}
+        for spec in self.config.specs:
+            with contextlib.suppress(Exception):
+                graph[spec.name] = {
+                    'subscribes': {t: list(types) for t, types in
+                                   driver.get_subscriber_names_and_types_by_node(spec.name, '/')},
+                    'publishes': {t: list(types) for t, types in
+                                  driver.get_publisher_names_and_types_by_node(spec.name, '/')},
+                }
+        self._graph[when] = graph
+        _write_json(self.config.log_dir / 'graph.json', self._graph)
+
+    # --- Processes ----------------------------------------------------------------------------
+
+    def start_processes(self, env: Mapping[str, str]) -> None:
+        """Start every node process and write processes.json (name, pid, argv)."""
+        parameters = self.node_parameters()
+        for spec in self.config.specs:
+            argv = node_command(spec, parameters, self.config.params_file)
+            self.processes.append(
+                NodeProcess(spec, argv, env, self.config.log_dir / f'{spec.name}.log'))
+        _write_json(self.config.log_dir / 'processes.json',
+                    [{'name': p.name, 'pid': p.pid, 'argv': p.argv} for p in self.processes])
+
+    def check_processes(self) -> None:
+        """Raise NodeDied for the first node process that has exited."""
+        for process in self.processes:
+            code = process.poll()
+            if code is not None:
+                raise NodeDied(process, code)
+
+    def _wait(self, driver, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        """Wait for a predicate in short slices, watching the processes in between."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if driver.wait(predicate, min(0.05, max(remaining, 0.0))):
+                return True
+            self.check_processes()
+            if remaining <= 0.0:
+                return False
+
+    # --- Execution ----------------------------------------------------------------------------
+
+    def execute(self) -> RunOutcome:
+        """Start, connect, drive the clock to the end, stop; the bag is closed on return."""
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        from .ros.clock_driver import ClockDriverNode
+        from .ros.qos import TOPIC_TYPES
+
+        config = self.config
+        env = child_environment(config.domain_id, config.discovery_range)
+        context = Context()
+        wall0 = time.monotonic()
+        outcome = RunOutcome('interrupted', 'interrupted')
+        gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
+        with _environment({'ROS_AUTOMATIC_DISCOVERY_RANGE': config.discovery_range}):
+            rclpy.init(context=context, domain_id=config.domain_id)
+            executor = SingleThreadedExecutor(context=context)
+            driver = None
+            spinner = threading.Thread(target=_spin, args=(executor,), daemon=True)
+            try:
+                driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context)
+                config.log_dir.mkdir(parents=True, exist_ok=True)
+                executor.add_node(driver)
+                spinner.start()
+                self.start_processes(env)
+                outcome = self._drive(driver, gates)
+            except NodeDied as exc:
+                outcome = RunOutcome('node_died', str(exc), dead_node=exc.process.name,
+                                     exit_code=exc.code, sim_time_s=self._sim_time_s)
+            except KeyboardInterrupt:
+                outcome = RunOutcome('interrupted', 'interrupted', sim_time_s=self._sim_time_s)
+            finally:
+                outcome.exit_codes = stop_processes(self.processes)
+                executor.shutdown()
+                spinner.join(timeout=STOP_GRACE_S)
+                if driver is not None:
+                    outcome.events = driver.events
+                    outcome.deadline_misses = driver.deadline_misses
+                    outcome.message_counts = driver.message_counts
+                    driver.destroy_node()  # closes the bag: metadata.yaml, readable
+                rclpy.try_shutdown(context=context)
+        if outcome.wall_time_s == 0.0:
+            outcome.wall_time_s = time.monotonic() - wall0
+        return outcome
+
+    def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
+        config, plan = self.config, self.plan
+        if not self._wait(driver, lambda: not self.missing(driver), config.startup_timeout_s):
+            missing = self.missing(driver)
+            return RunOutcome('not_connected', 'the graph did not connect within '
+                              f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))
+        self.snapshot_graph(driver, 'connected')
+        step, timeout_ns = plan.step_ns, seconds_to_ns(config.timeout_s)
+        periods = plan.gate_periods_ns if config.gated else {}
+        stalls = dict.fromkeys(gates, 0)
+        open_gate: dict[str, int] = {}  # topic -> arrivals when its gate opened
+        t = 0
+        driver.publish_clock(t)
+        start = time.monotonic()
+        status = ''
+        while not status:
+            if any(e.get('event') == 'procedure_done' for e in driver.events):
+                status = 'done'
+                break
+            if t >= timeout_ns:
+                status = 'timeout'
+                break
+            t += step
+            if config.speed is not None:
+                pause = start + t / NS_PER_S / config.speed - time.monotonic()
+                if pause > 0.0:
+                    self._wait(driver, lambda: False, pause)
+            driver.publish_clock(t)
+            self._sim_time_s = t / NS_PER_S
+            for topic in gates:
+                period = periods.get(topic)
+                if period is None or t % period:
+                    continue
+                if topic in open_gate:
+                    if driver.arrivals(topic) == open_gate[topic]:
+                        continue  # still silent: the gate stays open
+                    del open_gate[topic]
+                if not self._wait(driver, lambda topic=topic: driver.progress_ns(topic) >= t,
+                                  GATE_TIMEOUT_S):
+                    stalls[topic] += 1
+                    open_gate[topic] = driver.arrivals(topic)
+            self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start))
+        wall = time.monotonic() - start
+        self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start), force=True)
+        self._progress.finish()
+        self.snapshot_graph(driver, 'end')
+        message = ('procedure done' if status == 'done'
+                   else f'timed out at {config.timeout_s:g} s simulated before procedure_done')
+        return RunOutcome(status, message, sim_time_s=t / NS_PER_S, wall_time_s=wall,
+                          gate_stalls={k: v for k, v in stalls.items() if v})
+
+    @staticmethod
+    def _speed(t_ns: int, start: float) -> float:
+        wall = time.monotonic() - start
+        return t_ns / NS_PER_S / wall if wall > 0.0 else 0.0
+
+
+def _spin(executor) -> None:
+    from rclpy.executors import ExternalShutdownException
+    with contextlib.suppress(ExternalShutdownException):
+        executor.spin()
+
+
+def _write_json(path: Path, data: object) -> None:
+    tmp = path.with_suffix(path.suffix + '.tmp')
+    tmp.write_text(json.dumps(data, indent=1) + '\n', encoding='utf8')
+    tmp.replace(path)
+
+
+# --- Command line -------------------------------------------------------------------------------
+
+def _speed_arg(text: str) -> float | None:
+    if text == 'max':
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'not a number: {text!r}') from None
+    if not (value > 0.0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f'must be positive, got {text}')
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = _speed_arg(text)
+    if value is None:
+        raise argparse.ArgumentTypeError(f'not a number: {text!r}')
+    return value
+
+
+def _domain_arg(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
+    if not 0 <= value <= DOMAIN_ID_MAX:
+        raise argparse.ArgumentTypeError(f'must be in 0..{DOMAIN_ID_MAX}, got {value}')
+    return value
+
+
+def _node_arg(text: str) -> tuple[str, str]:
+    name, sep, target = text.partition('=')
+    if not sep or not name or not target:
+        raise argparse.ArgumentTypeError(f'expected NAME=MODULE_OR_SCRIPT, got {text!r}')
+    return name, target
+
+
+def add_network_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add --domain-id and --discovery-range (shared by `run` and `replay`)."""
+    parser.add_argument('--domain-id', type=_domain_arg, metavar='N',
+                        help='ROS_DOMAIN_ID of the graph (default: a private one from the '
+                        "process id, never the caller's)")
+    parser.add_argument('--discovery-range', choices=DISCOVERY_RANGES, default='LOCALHOST',
+                        help='ROS_AUTOMATIC_DISCOVERY_RANGE (default: LOCALHOST, nothing '
+                        'leaves the machine; SUBNET to reach other machines)')
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of `needle-steering run` to `parser`."""
+    parser.add_argument('scene', help='scene YAML file (contracts/scene.md)')
+    parser.add_argument('--strategy', choices=['multi', 'sequential'], default='multi',
+                        help='multi-target tree (MT-RRT) or one insertion per target')
+    parser.add_argument('--seed', type=int, default=0,
+                        help='random seed of every node (same seed, same run)')
+    parser.add_argument('--record', metavar='BAG_DIR',
+                        help='keep the rosbag2 MCAP bag (and node logs) in BAG_DIR, which must '
+                        'not exist or be empty (default: a temporary bag for the report)')
+    parser.add_argument('--speed', type=_speed_arg, default=None, metavar='X',
+                        help='at most X simulated seconds per wall second (1: real time; '
+                        'default "max": as fast as every node keeps up, exact)')
+    parser.add_argument('--delta', type=_positive_float, metavar='S',
+                        help='replanning interval Delta [s] (default: the parameters file)')
+    parser.add_argument('--timeout', type=_positive_float, default=DEFAULT_TIMEOUT_S,
+                        metavar='S', help='stop after S simulated seconds without '
+                        f'procedure_done (default: {DEFAULT_TIMEOUT_S:g})')
+    parser.add_argument('--params', metavar='FILE',
+                        help='ROS 2 parameters file of the nodes (default: '
+                        'config/needle_steering.yaml)')
+    parser.add_argument('--free-run', action='store_true',
+                        help='advance the clock at --speed without waiting for the nodes '
+                        '(then a slow replanner misses deadlines; the run says so)')
+    parser.add_argument('--node', type=_node_arg, action='append', default=[],
+                        metavar='NAME=MODULE', help='run node NAME from another python module '
+                        'or script (e.g. a modified node under test); repeatable')
+    add_network_arguments(parser)
+
+
+def _check_bag_dir(path: str | None, what: str = '--record') -> None:
+    """Refuse a bag directory that exists and is not empty, or cannot be created."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise BadInput(f'{what} {path}: exists and is not a directory')
+    if p.is_dir() and any(p.iterdir()):
+        raise BadInput(f'{what} {path}: exists and is not empty')
+    _check_output(str(p / 'metadata.yaml'), what)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run `needle-steering run`: the closed loop as ROS 2 nodes; print the report."""
+    from .core.scene import load_scene
+    load_scene(args.scene)  # SceneError: exit 2 before anything is written
+    _check_bag_dir(args.record)
+    if args.free_run and args.speed is None:
+        raise BadInput('--free-run needs a --speed')
+    params_file = Path(args.params) if args.params else default_params_file()
+    load_params_file(params_file)
+    specs = node_specs(dict(args.node))
+    domain = args.domain_id if args.domain_id is not None else choose_domain_id()
+
+    keep = args.record is not None
+    work = Path(tempfile.mkdtemp(prefix='needle-steering-run-')) if not keep else None
+    bag = Path(args.record) if keep else work / 'bag'
+    if keep and bag.is_dir():
+        bag.rmdir()  # empty (checked): the recorder creates it
+    config = RunConfig(
+        scene_file=Path(args.scene), bag_path=bag, log_dir=bag / 'logs',
+        strategy=args.strategy, seed=args.seed, speed=args.speed, delta_s=args.delta,
+        timeout_s=args.timeout, params_file=params_file, domain_id=domain,
+        discovery_range=args.discovery_range, specs=tuple(specs), gated=not args.free_run)
+    closed_loop = ClosedLoopRun(config, progress=sys.stderr)
+    print(f'scene {closed_loop.scene.name}: {len(specs)} nodes on ROS_DOMAIN_ID={domain} '
+          f'({args.discovery_range}), clock step {closed_loop.plan.step_ns / 1e6:g} ms, '
+          f'speed {"max" if args.speed is None else f"{args.speed:g}x"}'
+          f'{"" if config.gated else " (free run)"}', file=sys.stderr, flush=True)
+    outcome = closed_loop.execute()
+    code = _print_outcome(outcome, closed_loop, config)
+    if work is not None:
+        if code == 0:
+            shutil.rmtree(work, ignore_errors=True)
+        else:
+            print(f'needle-steering run: bag and node logs kept in {work}', file=sys.stderr)
+    return code
+
+
+def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunConfig) -> int:
+    err = sys.stderr
+    tracker = outcome.message_counts.get('/needle/tip_pose', 0)
+    expected = outcome.sim_time_s * closed_loop.scene.tracking.rate_hz
+    print(f'{outcome.message}: {outcome.sim_time_s:.2f} s simulated in '
+          f'{outcome.wall_time_s:.2f} s wall ({outcome.speed:.1f}x); tracker messages '
+          f'{tracker} (expected {expected:.0f})', file=err)
+    for topic, count in outcome.gate_stalls.items():
+        print(f'warning: {topic} fell silent {count} time(s) for {GATE_TIMEOUT_S:g} s; '
+              'the clock went on without it', file=err)
+    misses = sum(outcome.deadline_misses.values())
+    if misses:
+        print(f'warning: the replanner missed {misses} replanning deadline(s) at this speed '
+              '(/diagnostics); the run is not exact, try a lower --speed', file=err)
+    if outcome.status in ('node_died', 'not_connected', 'interrupted', 'timeout'):
+        print(f'needle-steering run: {outcome.message}', file=err)
+        if outcome.dead_node:
+            process = next(p for p in closed_loop.processes if p.name == outcome.dead_node)
+            tail = process.log_tail()
+            if tail:
+                print(f'last output of {process.name} ({process.log_path}):\n{tail}', file=err)
+    if config.bag_path.joinpath('metadata.yaml').exists():
+        _print_report(config.bag_path, config.scene_file, misses)
+    if outcome.status == 'done':
+        return 0
+    return 1
+
+
+def _print_report(bag: Path, scene_file: Path, deadline_misses: int) -> None:
+    """Print the report of the recorded bag (report_cli), or why there is none."""
+    from .bagio import read_bag
+    from .core.report import format_report
+    from .core.scene import load_scene
+    from .report_cli import extract_run, report_from_bag
+    try:
+        report = report_from_bag(extract_run(read_bag(bag), load_scene(scene_file)))
+    except (BadInput, OSError, ValueError) as exc:
+        print(f'no report: {exc}')
+        return
+    print(format_report(report))
+    if deadline_misses:
+        print(f'replanning deadlines missed: {deadline_misses}')
