@@ -45,9 +45,17 @@ ANY_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=100,
     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 
+# Curvature estimates: each one counts (E7: reliable, keep-last 10).
+ESTIMATE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10,
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
 # Topics the project adds to the contract of topics.md.
 COMMAND_TOPIC = '/needle/command'
 PLAN_MARKERS_TOPIC = '/needle/plan_markers'
+KAPPA_TOPIC = '/needle/kappa_max'
+JOINT_STATES_TOPIC = '/needle/joint_states'
+SCENE_TOPIC = '/sim/scene'
 
 # Every topic of topics.md (plus the project's own) and its interface type.
 TOPIC_TYPES = {
@@ -62,6 +70,9 @@ TOPIC_TYPES = {
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
     COMMAND_TOPIC: 'trajectory_msgs/msg/JointTrajectory',
     PLAN_MARKERS_TOPIC: 'visualization_msgs/msg/MarkerArray',
+    KAPPA_TOPIC: 'geometry_msgs/msg/Vector3Stamped',
+    JOINT_STATES_TOPIC: 'sensor_msgs/msg/JointState',
+    SCENE_TOPIC: 'std_msgs/msg/String',
 }
 
 TOPIC_QOS = {
@@ -76,6 +87,9 @@ TOPIC_QOS = {
     '/diagnostics': DIAGNOSTICS_QOS,
     COMMAND_TOPIC: COMMAND_QOS,
     PLAN_MARKERS_TOPIC: LATCHED_QOS,
+    KAPPA_TOPIC: ESTIMATE_QOS,
+    JOINT_STATES_TOPIC: SENSOR_QOS,
+    SCENE_TOPIC: LATCHED_QOS,
 }
 
 RECORDING_DEPTH = 100
