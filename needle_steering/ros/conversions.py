@@ -16,16 +16,20 @@ import math
 from typing import Any
 
 from builtin_interfaces.msg import Duration, Time
-from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped, Vector3Stamped
 from nav_msgs.msg import Path
 import numpy as np
 from rosgraph_msgs.msg import Clock
 from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ..core.kinematics import make_pose, Phase
+from ..core.curvature_estimator import CurvatureEstimate
+from ..core.datatypes import IntervalCommand
+from ..core.kinematics import interval_profile, make_pose, Phase
 from ..core.scene import Obstacle
 
 WORLD_FRAME = 'world'
@@ -458,3 +462,163 @@ def command_from_msg(msg: Any) -> list[Phase]:
         v, omega = (float(x) for x in point.velocities)
         phases.append(Phase(duration, v, omega, _is_spin(duration, omega)))
     return phases
+
+
+# --- Interval commands as IntervalCommand records ---------------------------------------------
+
+def _interval_phases(cmd: IntervalCommand, periods: int, spin_turns: int) -> list[Phase]:
+    duration = float(cmd.duration)
+    if cmd.kind == 'insert':
+        return interval_profile(float(cmd.length), float(cmd.alpha), float(cmd.phi), duration,
+                                periods=periods, spin_turns=spin_turns)
+    if cmd.kind == 'retract':
+        return [Phase(duration, -float(cmd.length) / duration, 0.0, False)]
+    if cmd.kind == 'hold':
+        return [Phase(duration, 0.0, 0.0, False)]
+    raise ValueError(f'unknown command kind {cmd.kind!r}')
+
+
+def interval_command_to_msg(cmd: IntervalCommand, start_depth: float = 0.0,
+                            start_rotation: float = 0.0, periods: int = 4,
+                            spin_turns: int = 1) -> JointTrajectory:
+    """
+    Return an interval command as the JointTrajectory of its duty-cycled v/omega profile.
+
+    The profile is kinematics.interval_profile (insert), one constant negative v (retract)
+    or zero velocities (hold), sent as `command_to_msg` does. A command is identified by the
+    interval it is for: the header stamp is that interval's start `cmd.stamp` = k Delta on
+    the node clock, and `interval_command_from_msg` gives seq = k back (ROS 2 headers carry
+    no sequence number; the stamp is the identity). `cmd.seq` itself is not sent.
+
+    :param cmd: the command; its length [m], phi [rad] and alpha in [0, 1]
+    :param start_depth: commanded insertion depth at the start [m]
+    :param start_rotation: commanded shaft rotation at the start [rad]
+    :param periods: duty-cycle periods per interval
+    :param spin_turns: full shaft turns per spin
+    """
+    return command_to_msg(_interval_phases(cmd, periods, spin_turns),
+                          seconds_to_stamp(cmd.stamp), start_depth, start_rotation)
+
+
+def interval_command_from_msg(msg: Any) -> IntervalCommand:
+    """
+    Return the IntervalCommand of a JointTrajectory made by `interval_command_to_msg`.
+
+    The kind follows the insertion velocity: `retract` if v < 0, `hold` if every v and omega
+    is zero, else `insert`. length = |v| (duration - rotation time) [m] (v is constant over
+    an interval); phi [rad] is the turn of the phases that rotate the shaft without spinning
+    it (the zero-duration bevel rotation); alpha = spin time / (duration - rotation time);
+    seq = the interval index round(stamp / duration). phi and the stamp come back exactly,
+    length, alpha and the duration to the rounding of the phase durations to 1 ns.
+
+    :raises ValueError: on other joints, decreasing times, no points or mixed signs of v
+    """
+    phases = command_from_msg(msg)
+    if not phases:
+        raise ValueError('a command needs at least two points')
+    stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
+    duration_ns = stamp_to_nanoseconds(msg.points[-1].time_from_start)
+    if duration_ns <= 0:
+        raise ValueError('a command must last longer than 0 s')
+    stamp, duration = stamp_ns / _NS_PER_S, duration_ns / _NS_PER_S
+    seq = round(Fraction(stamp_ns, duration_ns))
+    speeds = {p.v for p in phases if p.v != 0.0}
+    if len(speeds) > 1:
+        raise ValueError(f'an interval has one insertion speed, got {sorted(speeds)}')
+    turns = [p for p in phases if not p.spinning and p.v == 0.0 and p.omega != 0.0]
+    rotate_time = math.fsum(p.duration for p in turns)
+    insert_time = duration - rotate_time
+    v = speeds.pop() if speeds else 0.0
+    if v < 0.0:
+        return IntervalCommand(stamp, duration, 'retract', -v * insert_time, seq=seq)
+    if v == 0.0 and not any(p.omega != 0.0 for p in phases):
+        return IntervalCommand(stamp, duration, 'hold', seq=seq)
+    phi = math.fsum(p.omega if p.duration == 0.0 else p.omega * p.duration for p in turns)
+    spin_time = math.fsum(p.duration for p in phases if p.spinning)
+    alpha = min(spin_time / insert_time, 1.0) if insert_time > 0.0 else 0.0
+    return IntervalCommand(stamp, duration, 'insert', v * insert_time, phi, alpha, seq)
+
+
+# --- Curvature estimates, joint states, diagnostics ------------------------------------------
+
+def kappa_to_msg(estimate: CurvatureEstimate, stamp: Any) -> Vector3Stamped:
+    """
+    Return a curvature estimate as the /needle/kappa_max message.
+
+    geometry_msgs/Vector3Stamped: x = kappa_max [1/m], y = its standard deviation [1/m],
+    z = 1.0 if this interval's measurement updated the filter else 0.0. The stamp is the end
+    of the interval the estimate includes; frame_id is empty (a scalar, not a vector in
+    `world`).
+    """
+    msg = Vector3Stamped()
+    msg.header.stamp = _time_msg(stamp)
+    msg.vector.x = float(estimate.kappa)
+    msg.vector.y = math.sqrt(max(float(estimate.variance), 0.0))
+    msg.vector.z = 1.0 if estimate.accepted else 0.0
+    return msg
+
+
+def kappa_from_msg(msg: Any) -> CurvatureEstimate:
+    """Return the estimate of a /needle/kappa_max message (variance = std^2, no measurement)."""
+    return CurvatureEstimate(float(msg.vector.x), float(msg.vector.y) ** 2,
+                             stamp_to_seconds(msg.header.stamp), msg.vector.z > 0.5, None)
+
+
+def joint_state_to_msg(depth: float, rotation: float, stamp: Any) -> JointState:
+    """
+    Return the insertion device's joint state over ('insertion', 'rotation').
+
+    :param depth: inserted depth along the needle path [m]
+    :param rotation: shaft rotation [rad]
+    """
+    msg = JointState()
+    msg.header.stamp = _time_msg(stamp)
+    msg.name = list(COMMAND_JOINTS)
+    msg.position = [float(depth), float(rotation)]
+    return msg
+
+
+DIAGNOSTIC_LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
+                     'ERROR': DiagnosticStatus.ERROR, 'STALE': DiagnosticStatus.STALE}
+
+
+def _diagnostic_value(value: Any) -> str:
+    if isinstance(value, (bool, np.bool_)):
+        return 'true' if value else 'false'
+    if isinstance(value, (float, np.floating)):
+        return repr(float(value))
+    return str(value)
+
+
+def diagnostics_to_msg(stamp: Any, name: str, level: str, message: str,
+                       values: Mapping[str, Any], hardware_id: str = '') -> DiagnosticArray:
+    """
+    Return a /diagnostics message with one status.
+
+    :param name: the node name
+    :param level: 'OK', 'WARN', 'ERROR' or 'STALE'
+    :param values: key values; floats as repr (exact), bools as true/false
+    """
+    status = DiagnosticStatus(level=DIAGNOSTIC_LEVELS[level], name=name, message=message,
+                              hardware_id=hardware_id)
+    status.values = [KeyValue(key=str(key), value=_diagnostic_value(value))
+                     for key, value in values.items()]
+    msg = DiagnosticArray(status=[status])
+    msg.header.stamp = _time_msg(stamp)
+    return msg
+
+
+def diagnostic_status(msg: Any, name: str) -> tuple[str, str, dict[str, str]] | None:
+    """
+    Return (level name, message, key values) of the status `name` in a DiagnosticArray.
+
+    :returns: None if the array has no such status
+    """
+    levels = {bytes(code): level for level, code in DIAGNOSTIC_LEVELS.items()}
+    for status in msg.status:
+        if status.name == name:
+            raw = status.level
+            code = bytes([raw]) if isinstance(raw, int) else bytes(raw)
+            return levels.get(code, 'UNKNOWN'), status.message, {
+                kv.key: kv.value for kv in status.values}
+    return None
