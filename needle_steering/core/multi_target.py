@@ -63,7 +63,7 @@ class PlannerConfig:
     kappa_min: float = 0.0
     collision_step: float = 5e-4
     retry_factor: int = 3
-    first_attempt_iterations: int = 60
+    first_attempt_iterations: int = 30
     unreachable_test: bool = True
 
 
