@@ -420,6 +420,7 @@ class RunConfig:
     specs: tuple[NodeSpec, ...] = NODE_SPECS
     gated: bool = True
     startup_timeout_s: float = STARTUP_TIMEOUT_S
+    stall_timeout_s: float = GATE_TIMEOUT_S
 
 
 class NodeDied(Exception):
@@ -701,7 +702,7 @@ class ClosedLoopRun:
                         continue  # still silent: the gate stays open
                     del open_gate[topic]
                 if not self._wait(driver, lambda topic=topic: driver.progress_ns(topic) >= t,
-                                  GATE_TIMEOUT_S):
+                                  config.stall_timeout_s):
                     stalls[topic] += 1
                     open_gate[topic] = driver.arrivals(topic)
             self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start))
@@ -753,6 +754,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _seed_arg(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f'must not be negative, got {value}')
+    return value
+
+
 def _domain_arg(text: str) -> int:
     try:
         value = int(text)
@@ -782,10 +793,10 @@ def add_network_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering run` to `parser`."""
-    parser.add_argument('scene', help='scene YAML file (contracts/scene.md)')
+    parser.add_argument('scene', help='scene YAML file (contracts/scene.md) or packaged name')
     parser.add_argument('--strategy', choices=['multi', 'sequential'], default='multi',
                         help='multi-target tree (MT-RRT) or one insertion per target')
-    parser.add_argument('--seed', type=int, default=0,
+    parser.add_argument('--seed', type=_seed_arg, default=0,
                         help='random seed of every node (same seed, same run)')
     parser.add_argument('--record', metavar='BAG_DIR',
                         help='keep the rosbag2 MCAP bag (and node logs) in BAG_DIR, which must '
@@ -804,6 +815,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--free-run', action='store_true',
                         help='advance the clock at --speed without waiting for the nodes '
                         '(then a slow replanner misses deadlines; the run says so)')
+    parser.add_argument('--startup-timeout', type=_positive_float, default=STARTUP_TIMEOUT_S,
+                        metavar='S', help='wall seconds for the node graph to connect '
+                        f'(default: {STARTUP_TIMEOUT_S:g})')
+    parser.add_argument('--stall-timeout', type=_positive_float, default=GATE_TIMEOUT_S,
+                        metavar='S', help='wall seconds a silent node may hold the clock before '
+                        f'it goes on without it (default: {GATE_TIMEOUT_S:g})')
     parser.add_argument('--node', type=_node_arg, action='append', default=[],
                         metavar='NAME=MODULE', help='run node NAME from another python module '
                         'or script (e.g. a modified node under test); repeatable')
@@ -825,13 +842,15 @@ def _check_bag_dir(path: str | None, what: str = '--record') -> None:
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering run`: the closed loop as ROS 2 nodes; print the report."""
     from .core.scene import load_scene
-    load_scene(args.scene)  # SceneError: exit 2 before anything is written
+    from .simulate import resolve_scene
+    scene_file = resolve_scene(args.scene)
+    load_scene(scene_file)  # SceneError: exit 2 before anything is written
     _check_bag_dir(args.record)
     if args.free_run and args.speed is None:
         raise BadInput('--free-run needs a --speed')
+    specs = node_specs(dict(args.node))
     params_file = Path(args.params) if args.params else default_params_file()
     load_params_file(params_file)
-    specs = node_specs(dict(args.node))
     domain = args.domain_id if args.domain_id is not None else choose_domain_id()
 
     keep = args.record is not None
@@ -840,10 +859,11 @@ def run(args: argparse.Namespace) -> int:
     if keep and bag.is_dir():
         bag.rmdir()  # empty (checked): the recorder creates it
     config = RunConfig(
-        scene_file=Path(args.scene), bag_path=bag, log_dir=bag / 'logs',
+        scene_file=Path(scene_file), bag_path=bag, log_dir=bag / 'logs',
         strategy=args.strategy, seed=args.seed, speed=args.speed, delta_s=args.delta,
         timeout_s=args.timeout, params_file=params_file, domain_id=domain,
-        discovery_range=args.discovery_range, specs=tuple(specs), gated=not args.free_run)
+        discovery_range=args.discovery_range, specs=tuple(specs), gated=not args.free_run,
+        startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     print(f'scene {closed_loop.scene.name}: {len(specs)} nodes on ROS_DOMAIN_ID={domain} '
           f'({args.discovery_range}), clock step {closed_loop.plan.step_ns / 1e6:g} ms, '
@@ -867,7 +887,7 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
           f'{outcome.wall_time_s:.2f} s wall ({outcome.speed:.1f}x); tracker messages '
           f'{tracker} (expected {expected:.0f})', file=err)
     for topic, count in outcome.gate_stalls.items():
-        print(f'warning: {topic} fell silent {count} time(s) for {GATE_TIMEOUT_S:g} s; '
+        print(f'warning: {topic} fell silent {count} time(s) for {config.stall_timeout_s:g} s; '
               'the clock went on without it', file=err)
     misses = sum(outcome.deadline_misses.values())
     if misses:

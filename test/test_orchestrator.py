@@ -1,0 +1,297 @@
+"""
+`needle-steering run` machinery: bad input, child environment, graph wait, lockstep clock.
+
+Node processes here are stand-ins (test/standin_node.py) that offer the real nodes' endpoints
+and publish on their timers, so these tests check the orchestrator alone, quickly; the real
+nodes run in test_integration.py.
+"""
+
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from needle_steering import orchestrator as orch
+from needle_steering.cli import main
+from needle_steering.core.scene import load_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / 'config' / 'scenes' / 'short-3d-2.yaml'
+STANDIN = Path(__file__).resolve().parent / 'standin_node.py'
+BAD_SCENE = Path(__file__).resolve().parent / 'scenes_bad' / 'empty-targets.yaml'
+RUN_TIMEOUT_S = 120  # wall, for one stand-in run (startup of 5 processes on 2 cores, load)
+
+
+# --- Pure parts ------------------------------------------------------------------------------
+
+def test_clock_step_divides_every_period():
+    assert orch.clock_step_ns([0.04, 0.02, 1.0]) == 20_000_000
+    assert orch.clock_step_ns([0.04, 1.0]) == 40_000_000
+    assert orch.clock_step_ns([0.03, 0.05]) == 10_000_000
+    with pytest.raises(ValueError):
+        orch.clock_step_ns([0.04, 0.0])
+    with pytest.raises(ValueError):
+        orch.clock_step_ns([])
+
+
+def test_timer_plan_from_scene_and_parameters():
+    scene = load_scene(SCENE)  # 25 Hz tracker
+    params = {'/**': {'ros__parameters': {'delta': 2.0}},
+              '/**/insertion_device': {'ros__parameters': {'publish_period': 0.04}}}
+    plan = orch.timer_plan(scene, params, None, orch.NODE_SPECS)
+    assert plan.delta_s == 2.0
+    assert plan.step_ns == 40_000_000
+    assert plan.gate_periods_ns == {'/sim/tip_pose': 40_000_000, '/needle/tip_pose': 40_000_000,
+                                    '/needle/kappa_max': 2 * 10**9,
+                                    '/needle/command': 2 * 10**9}
+    # The command line's --delta wins; the device's default period applies without a value.
+    plan = orch.timer_plan(scene, {}, 0.5, orch.NODE_SPECS)
+    assert (plan.delta_s, plan.step_ns) == (0.5, 20_000_000)
+
+
+def test_node_parameters_wildcards_then_node_blocks():
+    params = {'/**': {'ros__parameters': {'a': 1, 'b': 1}},
+              '/**/replanner': {'ros__parameters': {'b': 2}},
+              'replanner': {'ros__parameters': {'c': 3}},
+              '/**/tracker': {'ros__parameters': {'a': 9}}}
+    assert orch.node_parameters(params, 'replanner') == {'a': 1, 'b': 2, 'c': 3}
+    assert orch.node_parameters(params, 'insertion_device') == {'a': 1, 'b': 1}
+
+
+def test_domain_id_is_private_and_never_the_callers():
+    for pid in range(1000, 1400):
+        domain = orch.choose_domain_id(pid, caller='0')
+        assert 1 <= domain <= 99
+        assert orch.choose_domain_id(pid, caller=str(domain)) != domain
+
+
+def test_child_environment():
+    env = orch.child_environment(42, base={'PATH': '/bin'})
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert env['ROS_DOMAIN_ID'] == '42'
+    assert env['AMENT_PREFIX_PATH'] == sys.prefix
+    assert env['PATH'] == '/bin'
+    env = orch.child_environment(7, 'SUBNET', base={'AMENT_PREFIX_PATH': '/opt/ros/jazzy'})
+    assert env['AMENT_PREFIX_PATH'] == '/opt/ros/jazzy'
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SUBNET'
+
+
+def test_node_command_params_file_first_then_run_values():
+    spec = orch.NODE_SPECS[3]
+    argv = orch.node_command(spec, {'use_sim_time': True, 'seed': 3, 'delta': 1.0,
+                                    'scene_file': '/s.yaml'}, '/p.yaml')
+    assert argv[:3] == [sys.executable, '-m', 'needle_steering.ros.replanner_node']
+    ros = argv[argv.index('--ros-args'):]
+    assert ros[:5] == ['--ros-args', '-r', '__node:=replanner', '--params-file', '/p.yaml']
+    assert ros[5:] == ['-p', 'use_sim_time:=true', '-p', 'seed:=3', '-p', 'delta:=1.0',
+                       '-p', 'scene_file:=/s.yaml']
+    script = orch.node_specs({'replanner': str(STANDIN)})[3]
+    assert orch.node_command(script, {}, '/p.yaml')[:2] == [sys.executable, str(STANDIN)]
+
+
+def test_describe_exit():
+    assert orch.describe_exit(3) == 'exit code 3'
+    assert orch.describe_exit(-9) == 'killed by SIGKILL'
+
+
+# --- Bad input: exit 2, one line, nothing written ---------------------------------------------
+
+def exit_code(argv: list[str]) -> int:
+    """Return the exit code of the command line (argparse exits by SystemExit)."""
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return exc.code
+
+
+@pytest.mark.parametrize('extra, expected', [
+    (['--speed', '0'], '--speed'),
+    (['--speed', 'fast'], '--speed'),
+    (['--timeout', '-1'], '--timeout'),
+    (['--delta', 'nan'], '--delta'),
+    (['--seed', '-2'], '--seed'),
+    (['--domain-id', '300'], '--domain-id'),
+    (['--node', 'planner=x.py'], 'planner'),
+    (['--node', 'replanner'], '--node'),
+    (['--free-run'], '--free-run'),
+    (['--params', 'missing.yaml'], 'missing.yaml'),
+    (['--strategy', 'greedy'], '--strategy'),
+])
+def test_bad_options_exit_2(extra, expected, tmp_path, tmp_path_factory, capsys, monkeypatch):
+    params = tmp_path_factory.mktemp('params') / 'params.yaml'
+    params.write_text('/**:\n  ros__parameters: {delta: 1.0}\n')
+    monkeypatch.chdir(tmp_path)
+    bag = tmp_path / 'bag'
+    argv = ['run', str(SCENE), '--record', str(bag), '--params', str(params)] + extra
+    assert exit_code(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'Traceback' not in err and expected in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_scene_and_bag_dir_exit_2(tmp_path, capsys):
+    bag = tmp_path / 'bag'
+    cases = [[str(BAD_SCENE)], [str(tmp_path / 'nope.yaml')]]
+    for scene in cases:
+        assert main(['run'] + scene + ['--record', str(bag)]) == 2
+        err = capsys.readouterr().err
+        assert err.count('\n') == 1 and 'Traceback' not in err
+    assert not bag.exists()
+    bag.mkdir()
+    (bag / 'keep.txt').write_text('x')
+    assert main(['run', str(SCENE), '--record', str(bag)]) == 2
+    assert 'not empty' in capsys.readouterr().err
+    assert [p.name for p in bag.iterdir()] == ['keep.txt']
+    (tmp_path / 'file').write_text('x')
+    assert main(['run', str(SCENE), '--record', str(tmp_path / 'file')]) == 2
+    assert 'not a directory' in capsys.readouterr().err
+    params = tmp_path / 'params.yaml'
+    params.write_text('- a list\n')
+    assert main(['run', str(SCENE), '--params', str(params)]) == 2
+    assert 'ros__parameters' in capsys.readouterr().err
+
+
+# --- Runs with stand-in nodes ----------------------------------------------------------------
+
+def standin_args(params: dict | None, tmp_path: Path) -> list[str]:
+    """Return the options that replace every node by the stand-in, with its parameters."""
+    blocks = {'/**': {'ros__parameters': {'delta': 1.0}}}
+    for node, values in (params or {}).items():
+        blocks[f'/**/{node}'] = {'ros__parameters': values}
+    path = tmp_path / 'standin.yaml'
+    path.write_text(yaml.safe_dump(blocks))
+    args = ['--params', str(path)]
+    for name in orch.NODE_NAMES:
+        args += ['--node', f'{name}={STANDIN}']
+    return args
+
+
+def run_cli(args: list[str]) -> subprocess.CompletedProcess:
+    """Run `needle-steering run` in a process of its own (as users do)."""
+    return subprocess.run([sys.executable, '-m', 'needle_steering.cli', 'run'] + args,
+                          capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)
+
+
+def node_env(log_dir: Path) -> dict[str, dict[str, str]]:
+    """Return the environment each stand-in printed on its first line."""
+    out = {}
+    for name in orch.NODE_NAMES:
+        line = (log_dir / f'{name}.log').read_text().splitlines()[0]
+        assert line.startswith('env ')
+        out[name] = dict(item.split('=', 1) for item in line[4:].split())
+    return out
+
+
+def assert_all_exited(log_dir: Path):
+    for entry in json.loads((log_dir / 'processes.json').read_text()):
+        with pytest.raises(ProcessLookupError):
+            os.kill(entry['pid'], 0)
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+def test_lockstep_run_with_standins(tmp_path):
+    from needle_steering.bagio import read_bag
+
+    bag = tmp_path / 'bag'
+    result = run_cli([str(SCENE), '--record', str(bag)] + standin_args(None, tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert 'procedure done' in result.stderr
+    assert 'targets reached 2/2' in result.stdout  # the report of the recorded bag
+    contents = read_bag(bag)
+    assert not contents.recovered
+    events = [json.loads(m.message.data) for m in contents.topic('/needle/events')]
+    assert [e['event'] for e in events] == ['procedure_started', 'target_reached',
+                                            'target_reached', 'procedure_done']
+    done = events[-1]['stamp']
+    assert done == pytest.approx(4.0)  # the stand-in's fourth interval, exactly on time
+    # Lockstep: every tick of every gated timer came, on time, and was recorded.
+    stamps = [m.message.header.stamp.sec + m.message.header.stamp.nanosec * 1e-9
+              for m in contents.topic('/needle/tip_pose')]
+    assert len(stamps) == round(25 * done)
+    assert stamps == pytest.approx([0.04 * (k + 1) for k in range(len(stamps))], abs=1e-9)
+    assert len(contents.topic('/sim/tip_pose')) == round(50 * done)
+    clock = contents.topic('/clock')
+    assert clock[-1].message.clock.sec == 4 and len(clock) == round(50 * done) + 1
+    # Log times are the simulated time each message arrived at.
+    assert [m.log_time_ns for m in contents.topic('/needle/command')] == [
+        k * 10**9 for k in range(1, 5)]
+    env = node_env(bag / 'logs')
+    domains = {e['ROS_DOMAIN_ID'] for e in env.values()}
+    assert len(domains) == 1 and domains != {os.environ['ROS_DOMAIN_ID']}
+    assert f'ROS_DOMAIN_ID={domains.pop()} (LOCALHOST)' in result.stderr
+    assert {e['ROS_AUTOMATIC_DISCOVERY_RANGE'] for e in env.values()} == {'LOCALHOST'}
+    assert all(e['AMENT_PREFIX_PATH'] for e in env.values())
+    graph = json.loads((bag / 'logs' / 'graph.json').read_text())
+    assert '/needle/command' in graph['connected']['insertion_device']['subscribes']
+    assert_all_exited(bag / 'logs')
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+def test_explicit_domain_and_no_record(tmp_path):
+    domain = 1 + (os.getpid() + 50) % 99
+    result = run_cli([str(SCENE), '--domain-id', str(domain), '--speed', '20']
+                     + standin_args(None, tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert f'ROS_DOMAIN_ID={domain} (LOCALHOST)' in result.stderr
+    assert 'speed 20x' in result.stderr
+    assert 'targets reached 2/2' in result.stdout
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+def test_graph_wait_names_what_is_missing(tmp_path):
+    bag = tmp_path / 'bag'
+    params = {'curvature_estimator': {'skip_endpoint': '/needle/kappa_max'}}
+    result = run_cli([str(SCENE), '--record', str(bag), '--startup-timeout', '5']
+                     + standin_args(params, tmp_path))
+    assert result.returncode == 1
+    assert 'the graph did not connect within 5 s' in result.stderr
+    assert 'curvature_estimator does not publish /needle/kappa_max' in result.stderr
+    assert 'nobody publishes /needle/kappa_max (replanner subscribes to it)' in result.stderr
+    assert (bag / 'metadata.yaml').exists()  # the (empty) bag is closed
+    assert_all_exited(bag / 'logs')
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+def test_node_death_stops_the_run_and_keeps_the_bag(tmp_path):
+    from needle_steering.bagio import read_bag
+
+    bag = tmp_path / 'bag'
+    params = {'replanner': {'die_at': 2.5}}  # SIGKILL itself (kill -9) mid-run
+    result = run_cli([str(SCENE), '--record', str(bag)] + standin_args(params, tmp_path))
+    assert result.returncode == 1
+    assert 'node replanner died (killed by SIGKILL)' in result.stderr
+    assert 'Traceback' not in result.stderr
+    contents = read_bag(bag)
+    assert not contents.recovered  # closed properly: metadata.yaml and summary
+    tips = contents.topic('/sim/tip_pose')
+    assert 2.4 <= tips[-1].message.header.stamp.sec + tips[-1].message.header.stamp.nanosec * 1e-9
+    events = [json.loads(m.message.data)['event'] for m in contents.topic('/needle/events')]
+    assert events == ['procedure_started', 'target_reached']  # at 1 s and 2 s
+    assert_all_exited(bag / 'logs')
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+def test_deadline_misses_and_silent_node_are_reported(tmp_path):
+    from needle_steering.bagio import read_bag
+
+    bag = tmp_path / 'bag'
+    params = {'replanner': {'deadline_misses': 3},
+              'ultrasound_tracker': {'silent_from': 1.0, 'silent_to': 2.0}}
+    result = run_cli([str(SCENE), '--record', str(bag), '--stall-timeout', '0.5']
+                     + standin_args(params, tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert 'the replanner missed 3 replanning deadline(s)' in result.stderr
+    assert 'replanning deadlines missed: 3' in result.stdout
+    assert 'warning: /needle/tip_pose fell silent 1 time(s)' in result.stderr
+    stamps = [m.message.header.stamp.sec + m.message.header.stamp.nanosec * 1e-9
+              for m in read_bag(bag).topic('/needle/tip_pose')]
+    assert len(stamps) == 100 - 25  # 25 Hz for 4 s, less the silent second
