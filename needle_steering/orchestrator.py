@@ -71,11 +71,15 @@ class Gate:
     :ivar period: where the timer period comes from: 'tracking' (1 / the scene's tracking
         rate), 'delta' (the replanning interval) or the name of one of the node's parameters
     :ivar default_s: that parameter's default [s], when the parameters file does not set it
+    :ivar catches_up: the node publishes every tick up to the clock's time, also when the
+        clock stepped over some (the insertion device does), so its period need not divide
+        the clock step
     """
 
     topic: str
     period: str
     default_s: float = 0.0
+    catches_up: bool = False
 
 
 @dataclass(frozen=True)
@@ -101,13 +105,13 @@ class NodeSpec:
 NODE_SPECS = (
     NodeSpec('insertion_device', 'needle_steering.ros.insertion_device_node',
              publishes=('/sim/tip_pose', '/sim/targets', '/sim/scene', '/needle/joint_states',
-                        DIAGNOSTICS_TOPIC),
-             subscribes=('/needle/command',),
-             gate=Gate('/sim/tip_pose', 'publish_period', 0.02)),
+                        EVENTS_TOPIC, DIAGNOSTICS_TOPIC),
+             subscribes=('/needle/command', EVENTS_TOPIC),
+             gate=Gate('/sim/tip_pose', 'publish_period', 0.02, catches_up=True)),
     NodeSpec('ultrasound_tracker', 'needle_steering.ros.ultrasound_tracker_node',
              publishes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
                         DIAGNOSTICS_TOPIC),
-             subscribes=('/sim/tip_pose',),
+             subscribes=('/sim/tip_pose', '/sim/targets'),
              gate=Gate('/needle/tip_pose', 'tracking')),
     NodeSpec('curvature_estimator', 'needle_steering.ros.curvature_estimator_node',
              publishes=('/needle/kappa_max', DIAGNOSTICS_TOPIC),
@@ -221,6 +225,9 @@ def timer_plan(scene, params: Mapping, delta_s: float | None,
     """
     Return the clock step and the gate periods of a run.
 
+    The step divides the replanning interval and the period of every gate that does not catch
+    up; a gate that catches up is checked at every step (for its newest tick by then).
+
     :param scene: the run's scene (its tracking rate)
     :param params: the parameters file (load_params_file)
     :param delta_s: the replanning interval [s]; None: the replanner's `delta` in `params`
@@ -228,19 +235,21 @@ def timer_plan(scene, params: Mapping, delta_s: float | None,
     """
     if delta_s is None:
         delta_s = float(node_parameters(params, 'replanner').get('delta', 1.0))
-    periods = {}
+    periods, strict = {}, [float(delta_s)]
     for spec in specs:
         gate = spec.gate
         if gate is None:
             continue
         if gate.period == 'tracking':
-            periods[gate.topic] = 1.0 / float(scene.tracking.rate_hz)
+            period = 1.0 / float(scene.tracking.rate_hz)
         elif gate.period == 'delta':
-            periods[gate.topic] = float(delta_s)
+            period = float(delta_s)
         else:
-            periods[gate.topic] = float(
-                node_parameters(params, spec.name).get(gate.period, gate.default_s))
-    step = clock_step_ns(list(periods.values()) + [delta_s])
+            period = float(node_parameters(params, spec.name).get(gate.period, gate.default_s))
+        periods[gate.topic] = period
+        if not gate.catches_up:
+            strict.append(period)
+    step = clock_step_ns(strict)
     return TimerPlan(step, {topic: seconds_to_ns(p) for topic, p in periods.items()},
                      float(delta_s))
 
@@ -672,7 +681,8 @@ class ClosedLoopRun:
                               f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))
         self.snapshot_graph(driver, 'connected')
         step, timeout_ns = plan.step_ns, seconds_to_ns(config.timeout_s)
-        periods = plan.gate_periods_ns if config.gated else {}
+        gates = [topic for topic in gates if config.gated and topic in plan.gate_periods_ns]
+        waited = dict.fromkeys(gates, 0)     # the newest tick each gate was waited for [ns]
         stalls = dict.fromkeys(gates, 0)
         open_gate: dict[str, int] = {}  # topic -> arrivals when its gate opened
         t = 0
@@ -694,14 +704,16 @@ class ClosedLoopRun:
             driver.publish_clock(t)
             self._sim_time_s = t / NS_PER_S
             for topic in gates:
-                period = periods.get(topic)
-                if period is None or t % period:
+                period = plan.gate_periods_ns[topic]
+                tick = t // period * period  # the node's newest tick by now
+                if tick <= waited[topic]:
                     continue
+                waited[topic] = tick
                 if topic in open_gate:
                     if driver.arrivals(topic) == open_gate[topic]:
                         continue  # still silent: the gate stays open
                     del open_gate[topic]
-                if not self._wait(driver, lambda topic=topic: driver.progress_ns(topic) >= t,
+                if not self._wait(driver, lambda topic=topic: driver.progress_ns(topic) >= tick,
                                   config.stall_timeout_s):
                     stalls[topic] += 1
                     open_gate[topic] = driver.arrivals(topic)

@@ -59,8 +59,9 @@ class StandInNode(Node):
         plan = timer_plan(self.scene, params, self._delta, NODE_SPECS)
         self._latched_sent = False
         self._ticks = 0
-        period = plan.gate_periods_ns[self.spec.gate.topic] / 1e9
-        self.create_timer(period, self._on_gate_tick)
+        self._period_ns = plan.gate_periods_ns[self.spec.gate.topic]
+        self._next_tick_ns = self._period_ns
+        self.create_timer(self._period_ns / 1e9, self._on_gate_tick)
         self.create_timer(1.0, self._on_diagnostics)
 
     def _now(self) -> float:
@@ -84,19 +85,29 @@ class StandInNode(Node):
 
     def _on_gate_tick(self) -> None:
         self._check_death()
-        now = self.get_clock().now()
-        t = now.nanoseconds / 1e9
+        now_ns = self.get_clock().now().nanoseconds
+        if not self.spec.gate.catches_up:
+            self._tick(now_ns)
+            return
+        while self._next_tick_ns <= now_ns:  # every tick up to now, as the real device
+            self._tick(self._next_tick_ns)
+            self._next_tick_ns += self._period_ns
+
+    def _tick(self, tick_ns: int) -> None:
+        t = tick_ns / 1e9
         if self._silent[0] <= t < self._silent[1]:
             return
+        stamp = conv.nanoseconds_to_stamp(tick_ns)
         topic = self.spec.gate.topic
         msg = conv.message_type(TOPIC_TYPES[topic])()
         if isinstance(msg, PoseStamped):
             position = self.scene.entry_position + np.array([0.0, 0.0, 1e-3 * t])
-            msg = conv.pose_to_msg(make_pose(np.eye(3), position), now)
-        msg.header.stamp = now.to_msg()
+            msg = conv.pose_to_msg(make_pose(np.eye(3), position), stamp)
+        msg.header.stamp = stamp
         self.pubs[topic].publish(msg)
         if '/needle/joint_states' in self.pubs:
-            self.pubs['/needle/joint_states'].publish(conv.joint_state_to_msg(1e-3 * t, 0.0, now))
+            self.pubs['/needle/joint_states'].publish(
+                conv.joint_state_to_msg(1e-3 * t, 0.0, stamp))
         if self.spec.name == 'replanner':
             self._on_interval(t)
 

@@ -41,16 +41,18 @@ def test_clock_step_divides_every_period():
 def test_timer_plan_from_scene_and_parameters():
     scene = load_scene(SCENE)  # 25 Hz tracker
     params = {'/**': {'ros__parameters': {'delta': 2.0}},
-              '/**/insertion_device': {'ros__parameters': {'publish_period': 0.04}}}
+              '/**/insertion_device': {'ros__parameters': {'publish_period': 0.01}}}
     plan = orch.timer_plan(scene, params, None, orch.NODE_SPECS)
     assert plan.delta_s == 2.0
+    # The device catches up missed ticks: its 10 ms need not divide the 40 ms step.
     assert plan.step_ns == 40_000_000
-    assert plan.gate_periods_ns == {'/sim/tip_pose': 40_000_000, '/needle/tip_pose': 40_000_000,
+    assert plan.gate_periods_ns == {'/sim/tip_pose': 10_000_000, '/needle/tip_pose': 40_000_000,
                                     '/needle/kappa_max': 2 * 10**9,
                                     '/needle/command': 2 * 10**9}
-    # The command line's --delta wins; the device's default period applies without a value.
+    # The command line's --delta wins, and the step divides it.
     plan = orch.timer_plan(scene, {}, 0.5, orch.NODE_SPECS)
     assert (plan.delta_s, plan.step_ns) == (0.5, 20_000_000)
+    assert plan.gate_periods_ns['/sim/tip_pose'] == 20_000_000  # the device's default
 
 
 def test_node_parameters_wildcards_then_node_blocks():
@@ -212,11 +214,13 @@ def test_lockstep_run_with_standins(tmp_path):
     # Lockstep: every tick of every gated timer came, on time, and was recorded.
     stamps = [m.message.header.stamp.sec + m.message.header.stamp.nanosec * 1e-9
               for m in contents.topic('/needle/tip_pose')]
-    assert len(stamps) == round(25 * done)
-    assert stamps == pytest.approx([0.04 * (k + 1) for k in range(len(stamps))], abs=1e-9)
-    assert len(contents.topic('/sim/tip_pose')) == round(50 * done)
     clock = contents.topic('/clock')
-    assert clock[-1].message.clock.sec == 4 and len(clock) == round(50 * done) + 1
+    end = clock[-1].message.clock.sec + clock[-1].message.clock.nanosec * 1e-9
+    assert done <= end <= done + 0.04  # stopped within a step of procedure_done
+    assert len(clock) == round(25 * end) + 1  # 40 ms steps from 0
+    assert len(stamps) == round(25 * end)
+    assert stamps == pytest.approx([0.04 * (k + 1) for k in range(len(stamps))], abs=1e-9)
+    assert len(contents.topic('/sim/tip_pose')) == round(50 * end)  # it caught up every tick
     # Log times are the simulated time each message arrived at.
     assert [m.log_time_ns for m in contents.topic('/needle/command')] == [
         k * 10**9 for k in range(1, 5)]
@@ -294,4 +298,4 @@ def test_deadline_misses_and_silent_node_are_reported(tmp_path):
     assert 'warning: /needle/tip_pose fell silent 1 time(s)' in result.stderr
     stamps = [m.message.header.stamp.sec + m.message.header.stamp.nanosec * 1e-9
               for m in read_bag(bag).topic('/needle/tip_pose')]
-    assert len(stamps) == 100 - 25  # 25 Hz for 4 s, less the silent second
+    assert 100 - 25 <= len(stamps) <= 100 - 25 + 1  # 25 Hz for 4 s, less the silent second
