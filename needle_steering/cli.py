@@ -99,6 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser('bench', help='the benchmark suite (thesis tables and figures)')
     bench.add_arguments(b)
     b.set_defaults(func=bench.run)
+    from . import report_cli, simulate
+    r = sub.add_parser('simulate', help='closed-loop runs in one process (Monte Carlo)')
+    simulate.add_arguments(r)
+    r.set_defaults(func=simulate.run)
+    r = sub.add_parser('report', help='state what happened in a recorded bag (topics.md)')
+    report_cli.add_arguments(r)
+    r.set_defaults(func=report_cli.run)
     from . import orchestrator, replay
     r = sub.add_parser('run', help='the closed loop as ROS 2 node processes, recorded to a bag')
     orchestrator.add_arguments(r)
