@@ -65,21 +65,29 @@ DIAGNOSTICS_TOPIC = '/diagnostics'
 @dataclass(frozen=True)
 class Gate:
     """
-    A topic a node publishes at every tick of its timer, stamped with the tick.
+    A topic a node publishes at every tick of its timer, which the clock waits for.
+
+    The message of tick t is stamped t (or t + delta with `ahead`): once its stamp has been
+    seen, the node has handled time t, and the clock may go on.
 
     :ivar topic: the topic
-    :ivar period: where the timer period comes from: 'tracking' (1 / the scene's tracking
+    :ivar period: where the tick period comes from: 'tracking' (1 / the scene's tracking
         rate), 'delta' (the replanning interval) or the name of one of the node's parameters
     :ivar default_s: that parameter's default [s], when the parameters file does not set it
     :ivar catches_up: the node publishes every tick up to the clock's time, also when the
         clock stepped over some (the insertion device does), so its period need not divide
         the clock step
+    :ivar at_zero: the node has a tick at t = 0 (else its first is at one period)
+    :ivar ahead: the message of tick t is stamped t + delta (the replanner's command for the
+        interval after next)
     """
 
     topic: str
     period: str
     default_s: float = 0.0
     catches_up: bool = False
+    at_zero: bool = True
+    ahead: bool = False
 
 
 @dataclass(frozen=True)
@@ -116,12 +124,13 @@ NODE_SPECS = (
     NodeSpec('curvature_estimator', 'needle_steering.ros.curvature_estimator_node',
              publishes=('/needle/kappa_max', DIAGNOSTICS_TOPIC),
              subscribes=('/needle/tip_pose', '/needle/command'),
-             gate=Gate('/needle/kappa_max', 'delta')),
+             gate=Gate('/needle/kappa_max', 'delta', at_zero=False)),
     NodeSpec('replanner', 'needle_steering.ros.replanner_node',
              publishes=('/needle/command', '/needle/plan', '/needle/plan_markers', EVENTS_TOPIC,
                         DIAGNOSTICS_TOPIC),
-             subscribes=('/needle/tip_pose', '/needle/targets', '/needle/kappa_max'),
-             gate=Gate('/needle/command', 'delta')),
+             subscribes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
+                         '/needle/kappa_max'),
+             gate=Gate('/needle/command', 'delta', ahead=True)),
 )
 
 
@@ -213,11 +222,18 @@ def clock_step_ns(periods_s: Sequence[float]) -> int:
 
 @dataclass(frozen=True)
 class TimerPlan:
-    """The clock step, the replanning interval and the period of every gate topic."""
+    """The clock step, the replanning interval and each gate's period and stamp offset [ns]."""
 
     step_ns: int
     gate_periods_ns: dict[str, int]
     delta_s: float
+    gate_ahead_ns: dict[str, int] = field(default_factory=dict)
+
+    def gate_ticks(self, specs: Sequence[NodeSpec]) -> dict[str, int]:
+        """Return each gate's tick before its first one [ns] (-period without a tick at 0)."""
+        first = {s.gate.topic: s.gate.at_zero for s in specs if s.gate is not None}
+        return {topic: -1 if first.get(topic, True) else 0
+                for topic in self.gate_periods_ns}
 
 
 def timer_plan(scene, params: Mapping, delta_s: float | None,
@@ -250,8 +266,10 @@ def timer_plan(scene, params: Mapping, delta_s: float | None,
         if not gate.catches_up:
             strict.append(period)
     step = clock_step_ns(strict)
+    ahead = {s.gate.topic: seconds_to_ns(delta_s) for s in specs
+             if s.gate is not None and s.gate.ahead}
     return TimerPlan(step, {topic: seconds_to_ns(p) for topic, p in periods.items()},
-                     float(delta_s))
+                     float(delta_s), ahead)
 
 
 # --- Environment and processes ----------------------------------------------------------------
@@ -682,7 +700,7 @@ class ClosedLoopRun:
         self.snapshot_graph(driver, 'connected')
         step, timeout_ns = plan.step_ns, seconds_to_ns(config.timeout_s)
         gates = [topic for topic in gates if config.gated and topic in plan.gate_periods_ns]
-        waited = dict.fromkeys(gates, 0)     # the newest tick each gate was waited for [ns]
+        waited = plan.gate_ticks(config.specs)  # the newest tick waited for, per gate [ns]
         stalls = dict.fromkeys(gates, 0)
         open_gate: dict[str, int] = {}  # topic -> arrivals when its gate opened
         t = 0
@@ -713,7 +731,8 @@ class ClosedLoopRun:
                     if driver.arrivals(topic) == open_gate[topic]:
                         continue  # still silent: the gate stays open
                     del open_gate[topic]
-                if not self._wait(driver, lambda topic=topic: driver.progress_ns(topic) >= tick,
+                stamp = tick + plan.gate_ahead_ns.get(topic, 0)
+                if not self._wait(driver, lambda topic=topic: driver.progress_ns(topic) >= stamp,
                                   config.stall_timeout_s):
                     stalls[topic] += 1
                     open_gate[topic] = driver.arrivals(topic)

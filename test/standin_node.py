@@ -4,8 +4,9 @@ A stand-in for any node of the closed loop, for orchestrator tests.
 Started by the orchestrator as `--node NAME=test/standin_node.py`: it learns which node it is
 from the node name remap (`-r __node:=NAME`) and offers exactly the endpoints of that node's
 orchestrator.NodeSpec. Its timer publishes the node's gate topic every period stamped with the
-tick; latched topics go out once. The replanner stand-in publishes procedure_started at the
-first interval, then reaches the scene's targets one per interval, then procedure_done.
+tick (every tick up to the clock, from 0 when its gate has a tick there); latched topics go out
+once. The replanner stand-in publishes procedure_started at t = 0, then reaches the scene's
+targets one per interval, then procedure_done.
 Parameters: `die_at` [s] (SIGKILL itself at that simulated time), `deadline_misses` (what the
 replanner stand-in reports in /diagnostics), `silent_from`/`silent_to` [s] (no gate messages
 in between), `skip_endpoint` (a topic of the spec it does not offer). It prints its environment on its first line (the tests read the node log).
@@ -60,8 +61,9 @@ class StandInNode(Node):
         self._latched_sent = False
         self._ticks = 0
         self._period_ns = plan.gate_periods_ns[self.spec.gate.topic]
-        self._next_tick_ns = self._period_ns
-        self.create_timer(self._period_ns / 1e9, self._on_gate_tick)
+        self._next_tick_ns = 0 if self.spec.gate.at_zero else self._period_ns
+        self._ahead_ns = plan.gate_ahead_ns.get(self.spec.gate.topic, 0)
+        self.create_timer(plan.step_ns / 1e9, self._on_gate_tick)
         self.create_timer(1.0, self._on_diagnostics)
 
     def _now(self) -> float:
@@ -86,10 +88,7 @@ class StandInNode(Node):
     def _on_gate_tick(self) -> None:
         self._check_death()
         now_ns = self.get_clock().now().nanoseconds
-        if not self.spec.gate.catches_up:
-            self._tick(now_ns)
-            return
-        while self._next_tick_ns <= now_ns:  # every tick up to now, as the real device
+        while self._next_tick_ns <= now_ns:  # every tick up to now, as the real nodes
             self._tick(self._next_tick_ns)
             self._next_tick_ns += self._period_ns
 
@@ -97,7 +96,7 @@ class StandInNode(Node):
         t = tick_ns / 1e9
         if self._silent[0] <= t < self._silent[1]:
             return
-        stamp = conv.nanoseconds_to_stamp(tick_ns)
+        stamp = conv.nanoseconds_to_stamp(tick_ns + self._ahead_ns)
         topic = self.spec.gate.topic
         msg = conv.message_type(TOPIC_TYPES[topic])()
         if isinstance(msg, PoseStamped):
@@ -106,8 +105,7 @@ class StandInNode(Node):
         msg.header.stamp = stamp
         self.pubs[topic].publish(msg)
         if '/needle/joint_states' in self.pubs:
-            self.pubs['/needle/joint_states'].publish(
-                conv.joint_state_to_msg(1e-3 * t, 0.0, stamp))
+            self.pubs['/needle/joint_states'].publish(conv.joint_state_to_msg(1e-3 * t, 0.0, stamp))
         if self.spec.name == 'replanner':
             self._on_interval(t)
 

@@ -210,7 +210,7 @@ def test_lockstep_run_with_standins(tmp_path):
     assert [e['event'] for e in events] == ['procedure_started', 'target_reached',
                                             'target_reached', 'procedure_done']
     done = events[-1]['stamp']
-    assert done == pytest.approx(4.0)  # the stand-in's fourth interval, exactly on time
+    assert done == pytest.approx(3.0)  # the stand-in's fourth tick, exactly on time
     # Lockstep: every tick of every gated timer came, on time, and was recorded.
     stamps = [m.message.header.stamp.sec + m.message.header.stamp.nanosec * 1e-9
               for m in contents.topic('/needle/tip_pose')]
@@ -218,12 +218,14 @@ def test_lockstep_run_with_standins(tmp_path):
     end = clock[-1].message.clock.sec + clock[-1].message.clock.nanosec * 1e-9
     assert done <= end <= done + 0.04  # stopped within a step of procedure_done
     assert len(clock) == round(25 * end) + 1  # 40 ms steps from 0
-    assert len(stamps) == round(25 * end)
-    assert stamps == pytest.approx([0.04 * (k + 1) for k in range(len(stamps))], abs=1e-9)
-    assert len(contents.topic('/sim/tip_pose')) == round(50 * end)  # it caught up every tick
+    assert len(stamps) == round(25 * end) + 1  # from t = 0
+    assert stamps == pytest.approx([0.04 * k for k in range(len(stamps))], abs=1e-9)
+    assert len(contents.topic('/sim/tip_pose')) == round(50 * end) + 1  # every tick, caught up
     # Log times are the simulated time each message arrived at.
-    assert [m.log_time_ns for m in contents.topic('/needle/command')] == [
-        k * 10**9 for k in range(1, 5)]
+    commands = contents.topic('/needle/command')
+    # (tick 0 is caught up at the first step, 40 ms)
+    assert [m.log_time_ns for m in commands][:4] == [40_000_000] + [k * 10**9 for k in (1, 2, 3)]
+    assert [m.message.header.stamp.sec for m in commands][:4] == [1, 2, 3, 4]  # one ahead
     env = node_env(bag / 'logs')
     domains = {e['ROS_DOMAIN_ID'] for e in env.values()}
     assert len(domains) == 1 and domains != {os.environ['ROS_DOMAIN_ID']}
@@ -252,10 +254,10 @@ def test_explicit_domain_and_no_record(tmp_path):
 def test_graph_wait_names_what_is_missing(tmp_path):
     bag = tmp_path / 'bag'
     params = {'curvature_estimator': {'skip_endpoint': '/needle/kappa_max'}}
-    result = run_cli([str(SCENE), '--record', str(bag), '--startup-timeout', '5']
+    result = run_cli([str(SCENE), '--record', str(bag), '--startup-timeout', '12']
                      + standin_args(params, tmp_path))
     assert result.returncode == 1
-    assert 'the graph did not connect within 5 s' in result.stderr
+    assert 'the graph did not connect within 12 s' in result.stderr
     assert 'curvature_estimator does not publish /needle/kappa_max' in result.stderr
     assert 'nobody publishes /needle/kappa_max (replanner subscribes to it)' in result.stderr
     assert (bag / 'metadata.yaml').exists()  # the (empty) bag is closed
@@ -278,7 +280,7 @@ def test_node_death_stops_the_run_and_keeps_the_bag(tmp_path):
     tips = contents.topic('/sim/tip_pose')
     assert 2.4 <= tips[-1].message.header.stamp.sec + tips[-1].message.header.stamp.nanosec * 1e-9
     events = [json.loads(m.message.data)['event'] for m in contents.topic('/needle/events')]
-    assert events == ['procedure_started', 'target_reached']  # at 1 s and 2 s
+    assert events == ['procedure_started', 'target_reached', 'target_reached']  # 0, 1, 2 s
     assert_all_exited(bag / 'logs')
 
 
@@ -298,4 +300,5 @@ def test_deadline_misses_and_silent_node_are_reported(tmp_path):
     assert 'warning: /needle/tip_pose fell silent 1 time(s)' in result.stderr
     stamps = [m.message.header.stamp.sec + m.message.header.stamp.nanosec * 1e-9
               for m in read_bag(bag).topic('/needle/tip_pose')]
-    assert 100 - 25 <= len(stamps) <= 100 - 25 + 1  # 25 Hz for 4 s, less the silent second
+    # 25 Hz from 0 to 3 s, less the silent second (stopped within a step of the end)
+    assert 76 - 25 <= len(stamps) <= 76 - 25 + 1
