@@ -44,6 +44,10 @@ setup(
     entry_points={
         'console_scripts': [
             'needle-steering = needle_steering.cli:main',
+            'insertion_device = needle_steering.ros.insertion_device_node:main',
+            'ultrasound_tracker = needle_steering.ros.ultrasound_tracker_node:main',
+            'curvature_estimator = needle_steering.ros.curvature_estimator_node:main',
+            'replanner = needle_steering.ros.replanner_node:main',
         ],
     },
 )

@@ -222,6 +222,17 @@ def poses_to_path(poses: np.ndarray, stamp: Any, frame_id: str = WORLD_FRAME) ->
     return msg
 
 
+def positions_to_path(positions: np.ndarray, stamp: Any, frame_id: str = WORLD_FRAME) -> Path:
+    """
+    Return a nav_msgs Path through points (identity orientations), e.g. a planned tip path.
+
+    :param positions: shape (n, 3) [m]
+    """
+    positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    return poses_to_path(make_pose(np.broadcast_to(np.eye(3), (len(positions), 3, 3)),
+                                   positions), stamp, frame_id)
+
+
 def poses_from_path(msg: Any) -> np.ndarray:
     """Return the poses of a Path, shape (n, 4, 4)."""
     return _poses_from_msgs([stamped.pose for stamped in msg.poses])

@@ -1,0 +1,40 @@
+# Parameters of the four closed-loop nodes (`--ros-args --params-file config/needle_steering.yaml`).
+# `needle-steering run` passes scene_file, seed, strategy, delta and use_sim_time on top (-p);
+# a relative scene_file is resolved against the working directory.
+/**/insertion_device:
+  ros__parameters:
+    scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    seed: 0
+    delta: 1.0              # interval Delta [s]
+    publish_period: 0.02    # /sim/tip_pose and /sim/targets period [s] (twice 25 Hz)
+    max_depth: 0.0          # [m], 0: no limit beyond the workspace
+    max_speed: 0.02         # [m/s]
+    watchdog_intervals: 2
+
+/**/ultrasound_tracker:
+  ros__parameters:
+    scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    seed: 0
+
+/**/curvature_estimator:
+  ros__parameters:
+    scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    delta: 1.0
+    estimation_interval: 1.0  # [s], appendix B: about one second of tracked positions
+    window_intervals: 6
+    prior_rel_std: 0.25
+    process_rel_std: 0.05
+    gate_sigma: 3.0
+    tissue_rel_std: 0.05
+    position_noise: 0.0       # [m], 0: the scene's tracking.position_noise
+    fallback_s: 0.08          # [s]
+
+/**/replanner:
+  ros__parameters:
+    scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    seed: 0
+    delta: 1.0
+    strategy: multi
+    budget_fraction: 0.25   # ST-IRRT budget per update, fraction of delta
+    speed: 0.005            # insertion speed [m/s]
+    fallback_s: 0.08        # [s]

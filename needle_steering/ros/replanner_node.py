@@ -1,0 +1,372 @@
+"""
+Replanner node: the multi-target replanning procedure of thesis 5.3-5.4 (MT-RRT_3D).
+
+A thin shell over core.procedure.ReplanningProcedure. Controller side: it sees the needle and
+the anatomy only through the tracker (`/needle/tip_pose`, `/needle/targets`,
+`/needle/obstacles`) and the curvature estimator (`/needle/kappa_max`); it never subscribes to
+a `/sim/...` topic.
+
+Time. Intervals are [k delta, (k + 1) delta) on the node clock. At boundary t = k delta the
+procedure is updated with the newest measurements stamped at or before t and the command in
+flight, and returns the command for the interval after it, [t + delta, t + 2 delta): the
+device has a whole interval to receive it. The update runs as soon as the measurements of t
+are in (a tip pose and an anatomy sample stamped at or after t, and, after the first update,
+the kappa_max estimate of boundary t), so it sees exactly what the in-process loop
+(core.closed_loop) gives the procedure; if they do not come, a timer runs it `fallback_s`
+after t with what there is, and the procedure holds on stale data. Every tracked pose and
+anatomy sample is also passed to the procedure in stamp order (its smoother and its motion
+predictor use them all); poses with non-finite values are rejected and counted.
+
+Out: `/needle/command` (conversions.interval_command_to_msg), `/needle/plan` (nav_msgs/Path
+of the latest plan, latched), `/needle/plan_markers` (the estimated executed tree),
+`/needle/events` (`procedure_started` first, then the procedure's events) and, after every
+update, a `/diagnostics` status with `replan_latency_s` (wall time of that update) and
+`deadline_misses`: an update misses its deadline when its command goes out more than
+delta / 2 after the boundary, on the node clock or in wall time (WARN, counted, logged).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray, PoseStamped, Vector3Stamped
+from nav_msgs.msg import Path
+import numpy as np
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+import rclpy
+from rclpy.exceptions import InvalidParameterValueException, ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import MarkerArray
+
+from .conversions import (diagnostics_to_msg, event_to_msg, interval_command_to_msg,
+                          kappa_from_msg, markers_to_obstacles, nanoseconds_to_stamp,
+                          plan_tree_to_markers, pose_from_msg, positions_from_pose_array,
+                          positions_to_path, stamp_to_nanoseconds)
+from .qos import COMMAND_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC, recording_qos, TOPIC_QOS
+from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
+from ..core.procedure import ProcedureConfig, ReplanningProcedure
+from ..core.scene import load_scene, SceneError
+
+NODE_NAME = 'replanner'
+STRATEGIES = ('multi', 'sequential')
+DIAGNOSTICS_PERIOD_S = 1.0
+RNG_STREAM = 2  # np.random.default_rng([seed, 2]), as core.closed_loop
+EVENTS_TOPIC = '/needle/events'
+_NS_PER_S = 10**9
+# Fallback updates are one per timer tick; a clock further ahead than this many intervals
+# (another time base) skips to its own interval instead.
+MAX_CATCH_UP = 10
+
+
+def _float_range(low: float, high: float) -> list[FloatingPointRange]:
+    return [FloatingPointRange(from_value=low, to_value=high)]
+
+
+class ReplannerNode(Node):
+    """Replan once per interval from the tracked measurements and issue the next command."""
+
+    def __init__(self, **kwargs) -> None:
+        """
+        Declare the parameters, create the procedure and subscribe to the measurements.
+
+        :param kwargs: passed to Node (context=, parameter_overrides=, cli_args=, ...)
+        :raises SceneError: scene_file missing or malformed
+        :raises ParameterException: a parameter of the wrong type, out of range or unknown
+            strategy
+        """
+        super().__init__(NODE_NAME, **kwargs)
+        scene_file = self.declare_parameter(
+            'scene_file', '', ParameterDescriptor(
+                description='scene YAML (contracts/scene.md); the procedure reads its '
+                            'geometry, entry, needle, target names and tracking spec, never '
+                            'the motions')).value
+        self._seed = self.declare_parameter(
+            'seed', 0, ParameterDescriptor(
+                description='random seed; the planners draw from default_rng([seed, 2])',
+                integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)])).value
+        delta = self.declare_parameter(
+            'delta', 1.0, ParameterDescriptor(
+                description='interval Delta [s]; one update at every k Delta of the node '
+                            'clock', floating_point_range=_float_range(0.01, 60.0))).value
+        self._strategy = self.declare_parameter(
+            'strategy', 'multi', ParameterDescriptor(
+                description='multi: MT-RRT_3D multi-target tree; sequential: one insertion '
+                            'and retraction per target')).value
+        budget_fraction = self.declare_parameter(
+            'budget_fraction', 0.25, ParameterDescriptor(
+                description='ST-IRRT time budget of an insertion update, as a fraction of '
+                            'delta (wall time)', floating_point_range=_float_range(0.0, 1.0))
+        ).value
+        speed = self.declare_parameter(
+            'speed', 0.005, ParameterDescriptor(
+                description='insertion speed v [m/s]; an interval inserts v delta',
+                floating_point_range=_float_range(0.0001, 0.02))).value
+        fallback_s = self.declare_parameter(
+            'fallback_s', 0.08, ParameterDescriptor(
+                description='update this long after a boundary [s] when its measurements '
+                            'have not all come (the procedure then holds on stale data)',
+                floating_point_range=_float_range(0.0, 10.0))).value
+        if self._strategy not in STRATEGIES:
+            raise InvalidParameterValueException('strategy', self._strategy,
+                                                 f'expected one of {", ".join(STRATEGIES)}')
+        if not scene_file:
+            raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
+        self._scene = load_scene(scene_file)
+        config = ProcedureConfig(speed=speed,
+                                 position_noise=self._scene.tracking.position_noise)
+        self._procedure = ReplanningProcedure(
+            self._scene, self._strategy, np.random.default_rng([self._seed, RNG_STREAM]),
+            delta, budget_fraction * delta, config)
+        self._delta = delta
+        self._delta_ns = round(delta * _NS_PER_S)
+        self._fallback_ns = round(fallback_s * _NS_PER_S)
+
+        self._next_ns: int | None = None     # the boundary of the next update
+        self._queue: list[tuple[int, int, object]] = []  # (stamp, order, measurement) > next
+        self._tip: TipMeasurement | None = None          # newest observed (valid) pose
+        self._anatomy: AnatomyMeasurement | None = None  # newest observed anatomy
+        self._seen = {'tip': -math.inf, 'anatomy': -math.inf, 'kappa': -math.inf}
+        self._targets: dict[int, np.ndarray] = {}
+        self._obstacles: dict[int, tuple] = {}
+        self._kappa = self._scene.kappa0
+        self._in_flight: IntervalCommand | None = None
+        self._depth = 0.0        # commanded insertion depth [m] (command trajectory positions)
+        self._rotation = 0.0     # commanded shaft rotation [rad]
+        self._updates = 0
+        self._status_ns: int | None = None  # node clock time of the latest status
+        self._counts = {'deadline_misses': 0, 'late_updates': 0, 'poses_rejected': 0,
+                        'anatomy_rejected': 0, 'kappa_rejected': 0, 'holds': 0}
+
+        self._command_pub = self.create_publisher(JointTrajectory, COMMAND_TOPIC,
+                                                  TOPIC_QOS[COMMAND_TOPIC])
+        self._plan_pub = self.create_publisher(Path, '/needle/plan', TOPIC_QOS['/needle/plan'])
+        self._markers_pub = self.create_publisher(MarkerArray, PLAN_MARKERS_TOPIC,
+                                                  TOPIC_QOS[PLAN_MARKERS_TOPIC])
+        self._events_pub = self.create_publisher(String, EVENTS_TOPIC, TOPIC_QOS[EVENTS_TOPIC])
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                               TOPIC_QOS['/diagnostics'])
+        self._tip_sub = self.create_subscription(
+            PoseStamped, '/needle/tip_pose', self._on_tip, TOPIC_QOS['/needle/tip_pose'])
+        # Targets and obstacles are latched (depth 1): a deeper queue keeps every sample.
+        self._targets_sub = self.create_subscription(
+            PoseArray, '/needle/targets', self._on_targets,
+            recording_qos(TOPIC_QOS['/needle/targets']))
+        self._obstacles_sub = self.create_subscription(
+            MarkerArray, '/needle/obstacles', self._on_obstacles,
+            recording_qos(TOPIC_QOS['/needle/obstacles']))
+        self._kappa_sub = self.create_subscription(
+            Vector3Stamped, KAPPA_TOPIC, self._on_kappa, TOPIC_QOS[KAPPA_TOPIC])
+        self._fallback_timer = self.create_timer(1.0 / self._scene.tracking.rate_hz,
+                                                 self._on_fallback)
+        self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_tick)
+
+    @property
+    def procedure(self) -> ReplanningProcedure:
+        """The procedure (read its state; the node alone drives it)."""
+        return self._procedure
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Deadline misses, late updates, holds and rejected measurements."""
+        return dict(self._counts)
+
+    # -- messages in ------------------------------------------------------------------------
+
+    def _on_tip(self, msg: PoseStamped) -> None:
+        stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
+        self._seen['tip'] = max(self._seen['tip'], stamp_ns)
+        try:
+            pose = pose_from_msg(msg)
+        except ValueError:  # zero or non-finite quaternion
+            pose = None
+        if pose is None or not np.all(np.isfinite(pose)):
+            self._counts['poses_rejected'] += 1
+        else:
+            self._take(stamp_ns, TipMeasurement(stamp_ns / _NS_PER_S, pose))
+        self._advance()
+
+    def _on_targets(self, msg: PoseArray) -> None:
+        positions = positions_from_pose_array(msg)
+        if positions.shape[0] != len(self._scene.targets) or not np.all(np.isfinite(positions)):
+            self._counts['anatomy_rejected'] += 1
+            return
+        self._targets[stamp_to_nanoseconds(msg.header.stamp)] = positions
+        self._pair_anatomy()
+
+    def _on_obstacles(self, msg: MarkerArray) -> None:
+        try:
+            obstacles = tuple(markers_to_obstacles(msg, planar=self._scene.planar))
+        except ValueError:
+            self._counts['anatomy_rejected'] += 1
+            return
+        stamp_ns = max((stamp_to_nanoseconds(m.header.stamp) for m in msg.markers),
+                       default=None)
+        if stamp_ns is None:  # a scene without obstacles: nothing to pair
+            return
+        self._obstacles[stamp_ns] = obstacles
+        self._pair_anatomy()
+
+    def _pair_anatomy(self) -> None:
+        """Make one anatomy sample of targets and obstacles of the same stamp."""
+        need_obstacles = bool(self._scene.obstacles)
+        for stamp_ns in sorted(self._targets):
+            if need_obstacles and stamp_ns not in self._obstacles:
+                continue
+            targets = self._targets.pop(stamp_ns)
+            obstacles = self._obstacles.pop(stamp_ns, ())
+            self._seen['anatomy'] = max(self._seen['anatomy'], stamp_ns)
+            self._take(stamp_ns, AnatomyMeasurement(stamp_ns / _NS_PER_S, targets, obstacles))
+        # Unpaired samples older than the newest pair will never pair.
+        for pending in (self._targets, self._obstacles):
+            for stamp_ns in [s for s in pending if s <= self._seen['anatomy']]:
+                del pending[stamp_ns]
+        self._advance()
+
+    def _on_kappa(self, msg: Vector3Stamped) -> None:
+        estimate = kappa_from_msg(msg)
+        if not (math.isfinite(estimate.kappa) and estimate.kappa > 0.0):
+            self._counts['kappa_rejected'] += 1
+            return
+        self._kappa = estimate.kappa
+        self._seen['kappa'] = max(self._seen['kappa'], stamp_to_nanoseconds(msg.header.stamp))
+        self._advance()
+
+    def _take(self, stamp_ns: int, measurement: object) -> None:
+        """Observe a measurement now if it is not after the next update, else queue it."""
+        if self._next_ns is None:
+            # The first update is at the first boundary at or after the first measurement.
+            self._next_ns = -(-stamp_ns // self._delta_ns) * self._delta_ns
+        if stamp_ns <= self._next_ns:
+            self._observe(measurement)
+        else:
+            self._queue.append((stamp_ns, len(self._queue), measurement))
+
+    def _observe(self, measurement: object) -> None:
+        if isinstance(measurement, TipMeasurement):
+            self._procedure.observe_tip(measurement)
+            self._tip = measurement
+        else:
+            self._procedure.observe_anatomy(measurement)
+            self._anatomy = measurement
+
+    # -- updates ----------------------------------------------------------------------------
+
+    def _ready(self) -> bool:
+        t = self._next_ns
+        kappa_ok = self._updates == 0 or self._seen['kappa'] >= t
+        return self._seen['tip'] >= t and self._seen['anatomy'] >= t and kappa_ok
+
+    def _advance(self) -> None:
+        if self._next_ns is None:
+            return
+        newest = min(self._seen['tip'], self._seen['anatomy'])
+        if newest - self._next_ns > MAX_CATCH_UP * self._delta_ns:
+            self.get_logger().warning(f'measurements jumped to {newest / _NS_PER_S:g} s: '
+                                      f'updates from {self._next_ns / _NS_PER_S:g} s skipped')
+            self._next_ns = int(newest) // self._delta_ns * self._delta_ns
+        while self._ready():
+            self._update()
+
+    def _on_fallback(self) -> None:
+        if self._next_ns is None:
+            return
+        now_ns = self.get_clock().now().nanoseconds
+        if now_ns - self._next_ns > MAX_CATCH_UP * self._delta_ns:
+            self.get_logger().warning(f'clock at {now_ns / _NS_PER_S:g} s, far after the next '
+                                      f'update ({self._next_ns / _NS_PER_S:g} s): skipped ahead')
+            self._next_ns = now_ns // self._delta_ns * self._delta_ns
+        if now_ns >= self._next_ns + self._fallback_ns:
+            # One update per tick, each with what there is (the procedure holds on stale data).
+            self._counts['late_updates'] += 1
+            self.get_logger().warning(f'measurements of {self._next_ns / _NS_PER_S:g} s '
+                                      'incomplete: updating with what there is')
+            self._update()
+
+    def _update(self) -> None:
+        """Update the procedure at the next boundary and publish what it gives."""
+        t_ns = self._next_ns
+        t = t_ns / _NS_PER_S
+        stamp = nanoseconds_to_stamp(t_ns)
+        wall0 = time.perf_counter()
+        if self._updates == 0:
+            self._events_pub.publish(event_to_msg({
+                'event': 'procedure_started', 'strategy': self._strategy, 'seed': self._seed,
+                'scene': self._scene.name, 'delta': self._delta, 'stamp': t}))
+        command, events = self._procedure.update(t, self._tip, self._anatomy, self._kappa,
+                                                 self._in_flight)
+        for event in events:
+            self._events_pub.publish(event_to_msg(event.to_dict()))
+        self._command_pub.publish(interval_command_to_msg(command, self._depth, self._rotation))
+        if command.kind == 'insert':
+            self._depth += command.length
+            self._rotation += command.phi
+        elif command.kind == 'retract':
+            self._depth -= command.length
+        else:
+            self._counts['holds'] += 1
+        self._in_flight = command
+        self._updates += 1
+        self._next_ns = t_ns + self._delta_ns
+        wall_s = time.perf_counter() - wall0
+        late_s = (self.get_clock().now().nanoseconds - t_ns) / _NS_PER_S
+        missed = max(wall_s, late_s) > 0.5 * self._delta
+        if missed:
+            self._counts['deadline_misses'] += 1
+            self.get_logger().warning(
+                f'deadline missed at {t:g} s: command out {late_s:.3f} s (node clock) and '
+                f'{wall_s:.3f} s (wall) after the boundary, limit {0.5 * self._delta:g} s')
+        self._plan_pub.publish(positions_to_path(self._procedure.planned_path(), stamp))
+        self._markers_pub.publish(plan_tree_to_markers(self._procedure.tree_segments(), stamp))
+        self._publish_status('WARN' if missed else 'OK',
+                             'deadline missed' if missed else 'replanning',
+                             {'replan_latency_s': self._procedure.replan_latencies[-1],
+                              'update_wall_s': wall_s, 'command_delay_s': late_s})
+        # Measurements that waited for this update belong before the next one.
+        queued = sorted(q for q in self._queue if q[0] <= self._next_ns)
+        self._queue = [q for q in self._queue if q[0] > self._next_ns]
+        for _, _, measurement in queued:
+            self._observe(measurement)
+
+    def _publish_status(self, level: str, message: str, extra: dict) -> None:
+        values = {**extra, 'updates': self._updates, 'kappa_max': self._kappa,
+                  'unvisited': len(self._procedure.unvisited), 'done': self._procedure.done,
+                  **self._counts}
+        now = self.get_clock().now()
+        self._diag_pub.publish(diagnostics_to_msg(now, NODE_NAME, level, message, values))
+        self._status_ns = now.nanoseconds
+
+    def _on_diagnostics_tick(self) -> None:
+        # Each update reports itself (one replan_latency_s per replanning); this fills gaps.
+        quiet_ns = round(max(DIAGNOSTICS_PERIOD_S, self._delta) * _NS_PER_S) + self._fallback_ns
+        now_ns = self.get_clock().now().nanoseconds
+        if self._status_ns is None or now_ns - self._status_ns > quiet_ns:
+            self._publish_status('WARN', 'waiting for measurements', {})
+
+
+def main(args=None) -> int:
+    """Run the node; exit code 2 (one error line, no traceback) on a bad parameter."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ReplannerNode()
+        rclpy.spin(node)
+    except (SceneError, ParameterException) as exc:
+        rclpy.logging.get_logger(NODE_NAME).error(f'cannot start: {exc}')
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,207 @@
+"""
+Ultrasound tracker node: the simulated 25 Hz needle-tip tracker (thesis 5.1.1).
+
+A thin shell over core.tracker.UltrasoundTracker. It is the simulated sensor, so it reads the
+simulation truth (`/sim/tip_pose`, `/sim/targets`) and the scene's obstacles and their motion,
+and publishes what an ultrasound tracker would see: `/needle/tip_pose` (noisy tip pose),
+`/needle/targets` (noisy target positions, scene order) and `/needle/obstacles` (the obstacles
+at their positions at that time, each moved by one noise draw).
+
+Sampling. The tracker samples at the stamps k / rate_hz of the node clock (the scene's
+tracking rate). The sample at stamp g measures the newest truth stamped at or before g, and is
+taken as soon as truth stamped at or after g has arrived (on the device's 2x-rate grid, the
+truth stamped exactly g): every sample therefore measures the same truth whatever the
+message timing, and a recorded run replays exactly. Truth older than one tracker period at g
+is not measured (no stale truth is ever published as new); a silent truth source yields no
+samples, and the tracker publishes nothing until it has truth. The noise draws per sample are
+those of the in-process loop (core.closed_loop): tip, targets, then one vector per obstacle,
+from np.random.default_rng([seed, 1]).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+import math
+import sys
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray, PoseStamped
+import numpy as np
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+import rclpy
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from visualization_msgs.msg import MarkerArray
+
+from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_markers,
+                          pose_from_msg, pose_to_msg, positions_from_pose_array,
+                          positions_to_pose_array, stamp_to_nanoseconds)
+from .qos import recording_qos, TOPIC_QOS
+from ..core.closed_loop import _measure_obstacles, DEFAULT_ORIENTATION_NOISE
+from ..core.scene import load_scene, SceneError
+from ..core.tracker import TrackerConfig, UltrasoundTracker
+
+NODE_NAME = 'ultrasound_tracker'
+DIAGNOSTICS_PERIOD_S = 1.0
+RNG_STREAM = 1  # np.random.default_rng([seed, 1]), as core.closed_loop
+_NS_PER_S = 10**9
+_TRUTH_HISTORY = 8  # truth samples kept to pick the one at a sample stamp
+
+
+class UltrasoundTrackerNode(Node):
+    """Measure the simulation truth at the tracker's rate, with the scene's noise."""
+
+    def __init__(self, **kwargs) -> None:
+        """
+        Declare the parameters, load the scene and subscribe to the truth.
+
+        :param kwargs: passed to Node (context=, parameter_overrides=, cli_args=, ...)
+        :raises SceneError: scene_file missing or malformed
+        :raises ParameterException: a parameter of the wrong type or out of range
+        """
+        super().__init__(NODE_NAME, **kwargs)
+        scene_file = self.declare_parameter(
+            'scene_file', '', ParameterDescriptor(
+                description='scene YAML (contracts/scene.md): tracking rate and noise, '
+                            'obstacles and their motion')).value
+        seed = self.declare_parameter(
+            'seed', 0, ParameterDescriptor(
+                description='random seed; the noise comes from default_rng([seed, 1])',
+                integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)])).value
+        if not scene_file:
+            raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
+        self._scene = load_scene(scene_file)
+        tracking = self._scene.tracking
+        self._tracker = UltrasoundTracker(
+            TrackerConfig(tracking.rate_hz, tracking.position_noise,
+                          tracking.orientation_noise or DEFAULT_ORIENTATION_NOISE),
+            np.random.default_rng([seed, RNG_STREAM]))
+        self._period_ns = round(_NS_PER_S / tracking.rate_hz)
+        self._tips: deque[tuple[int, np.ndarray]] = deque(maxlen=_TRUTH_HISTORY)
+        self._targets: deque[tuple[int, np.ndarray]] = deque(maxlen=_TRUTH_HISTORY)
+        self._next_ns: int | None = None  # stamp of the next sample to take
+        self._counts = {'samples': 0, 'samples_skipped': 0, 'truth_rejected': 0}
+
+        self._tip_pub = self.create_publisher(PoseStamped, '/needle/tip_pose',
+                                              TOPIC_QOS['/needle/tip_pose'])
+        self._targets_pub = self.create_publisher(PoseArray, '/needle/targets',
+                                                  TOPIC_QOS['/needle/targets'])
+        self._obstacles_pub = self.create_publisher(MarkerArray, '/needle/obstacles',
+                                                    TOPIC_QOS['/needle/obstacles'])
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                               TOPIC_QOS['/diagnostics'])
+        self._tip_sub = self.create_subscription(
+            PoseStamped, '/sim/tip_pose', self._on_truth_tip, TOPIC_QOS['/sim/tip_pose'])
+        # /sim/targets is latched (depth 1): a deeper queue keeps every sample of a burst.
+        self._targets_sub = self.create_subscription(
+            PoseArray, '/sim/targets', self._on_truth_targets,
+            recording_qos(TOPIC_QOS['/sim/targets']))
+        self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Samples published and skipped, truth messages rejected."""
+        return dict(self._counts)
+
+    def _on_truth_tip(self, msg: PoseStamped) -> None:
+        try:
+            pose = pose_from_msg(msg)
+        except ValueError:
+            pose = None
+        if pose is None or not np.all(np.isfinite(pose)):
+            self._counts['truth_rejected'] += 1
+            return
+        self._add(self._tips, stamp_to_nanoseconds(msg.header.stamp), pose)
+
+    def _on_truth_targets(self, msg: PoseArray) -> None:
+        positions = positions_from_pose_array(msg)
+        if positions.shape[0] != len(self._scene.targets) or not np.all(np.isfinite(positions)):
+            self._counts['truth_rejected'] += 1
+            return
+        self._add(self._targets, stamp_to_nanoseconds(msg.header.stamp), positions)
+
+    def _add(self, history: deque, stamp_ns: int, value: np.ndarray) -> None:
+        if history and stamp_ns <= history[-1][0]:
+            if stamp_ns < history[-1][0]:  # the clock went back (a replay restarted)
+                self._tips.clear()
+                self._targets.clear()
+                self._next_ns = None
+            else:
+                return
+        history.append((stamp_ns, value))
+        self._sample()
+
+    def _sample(self) -> None:
+        """Take every sample whose truth is complete (both tip and targets caught up)."""
+        if not (self._tips and self._targets):
+            return
+        if self._next_ns is None:
+            first = max(self._tips[0][0], self._targets[0][0])
+            self._next_ns = -(-first // self._period_ns) * self._period_ns
+        while self._next_ns <= min(self._tips[-1][0], self._targets[-1][0]):
+            g = self._next_ns
+            self._next_ns += self._period_ns
+            tip, targets = _at(self._tips, g), _at(self._targets, g)
+            if (tip is None or targets is None or g - tip[0] >= self._period_ns
+                    or g - targets[0] >= self._period_ns):
+                self._counts['samples_skipped'] += 1
+                continue
+            self._publish_sample(g, tip[1], targets[1])
+
+    def _publish_sample(self, stamp_ns: int, true_pose: np.ndarray,
+                        true_targets: np.ndarray) -> None:
+        t = stamp_ns / _NS_PER_S
+        stamp = nanoseconds_to_stamp(stamp_ns)
+        # Draw order of core.closed_loop: tip, targets, obstacles.
+        measured = self._tracker.measure_tip(true_pose)
+        targets = self._tracker.measure_points(true_targets)
+        obstacles = _measure_obstacles(tuple(o.at(t) for o in self._scene.obstacles),
+                                       self._tracker)
+        self._tip_pub.publish(pose_to_msg(measured, stamp))
+        self._targets_pub.publish(positions_to_pose_array(targets, stamp))
+        self._obstacles_pub.publish(obstacles_to_markers(obstacles, stamp))
+        self._counts['samples'] += 1
+
+    def _publish_diagnostics(self) -> None:
+        now = self.get_clock().now()
+        latest = self._tips[-1][0] if self._tips else None
+        level, message = 'OK', 'tracking'
+        if latest is None:
+            level, message = 'WARN', 'no truth received yet'
+        elif now.nanoseconds - latest > 3 * self._period_ns:
+            level, message = 'WARN', 'truth is silent: no samples'
+        age = math.nan if latest is None else (now.nanoseconds - latest) / _NS_PER_S
+        values = {'rate_hz': self._scene.tracking.rate_hz, 'truth_age_s': age, **self._counts}
+        self._diag_pub.publish(diagnostics_to_msg(now, NODE_NAME, level, message, values))
+
+
+def _at(history: deque, stamp_ns: int) -> tuple[int, np.ndarray] | None:
+    """Return the newest (stamp, value) at or before `stamp_ns`, None if there is none."""
+    for entry in reversed(history):
+        if entry[0] <= stamp_ns:
+            return entry
+    return None
+
+
+def main(args=None) -> int:
+    """Run the node; exit code 2 (one error line, no traceback) on a bad parameter."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = UltrasoundTrackerNode()
+        rclpy.spin(node)
+    except (SceneError, ParameterException) as exc:
+        rclpy.logging.get_logger(NODE_NAME).error(f'cannot start: {exc}')
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
