@@ -209,7 +209,8 @@ def run(args: argparse.Namespace) -> int:
     if contents.recovered:
         loss = contents.loss
         print(f'bag {bag} was not closed by its recorder: replaying the '
-              f'{loss.messages_recovered} messages of {loss.chunks_recovered} complete chunks',
+              f'{loss.messages_recovered} messages of {loss.chunks_recovered} complete chunks; '
+              f'{loss.bytes_lost} of {loss.bytes_total} bytes unreadable (the open chunk)',
               file=sys.stderr)
     domain = args.domain_id if args.domain_id is not None else choose_domain_id()
     duration = (items[-1].t_ns - items[0].t_ns) / NS_PER_S
