@@ -1,0 +1,142 @@
+"""
+The real closed loop: `needle-steering run` of the four node processes, recorded and read back.
+
+One run of short-3d-2 (two targets, an obstacle, tissue and tracker noise) with --record, read
+with rosbags' AnyReader (independently of the project's bag code) and held to issue 5: every
+contract topic with its type, the tracker at 25 Hz in stamp time with no sample lost, the
+events, targeting errors, no controller node subscribed to the simulation truth (the live
+graph, as the orchestrator logged it), and the same scene and seed in one process
+(core.closed_loop, what `needle-steering simulate` runs) reaching the same targets with the
+same errors.
+"""
+
+import json
+from pathlib import Path
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from rosbags.highlevel import AnyReader  # noqa: E402
+
+from needle_steering.core.closed_loop import run_closed_loop  # noqa: E402
+from needle_steering.core.report import report_from_record  # noqa: E402
+from needle_steering.core.scene import load_scene  # noqa: E402
+from needle_steering.ros.qos import TOPIC_TYPES  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / 'config' / 'scenes' / 'short-3d-2.yaml'
+SEED = 1
+RUN_TIMEOUT_S = 300  # wall: startup, about 33 s simulated at 3-10x, shutdown, report
+CONTRACT = {
+    '/needle/tip_pose': 'geometry_msgs/msg/PoseStamped',
+    '/needle/targets': 'geometry_msgs/msg/PoseArray',
+    '/needle/obstacles': 'visualization_msgs/msg/MarkerArray',
+    '/needle/plan': 'nav_msgs/msg/Path',
+    '/needle/events': 'std_msgs/msg/String',
+    '/sim/tip_pose': 'geometry_msgs/msg/PoseStamped',
+    '/sim/targets': 'geometry_msgs/msg/PoseArray',
+    '/clock': 'rosgraph_msgs/msg/Clock',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+}
+CONTROLLERS = ('curvature_estimator', 'replanner')
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(2 * RUN_TIMEOUT_S)]
+
+
+def _seconds(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+@pytest.fixture(scope='module')
+def ros_run(tmp_path_factory):
+    """Run the closed loop once; return (the completed process, the bag directory)."""
+    bag = tmp_path_factory.mktemp('integration') / 'bag'
+    result = subprocess.run(
+        [sys.executable, '-m', 'needle_steering.cli', 'run', str(SCENE), '--seed', str(SEED),
+         '--record', str(bag)],
+        capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return result, bag
+
+
+@pytest.fixture(scope='module')
+def recorded(ros_run):
+    """Return the bag read with rosbags: {topic: type} and {topic: [(log time, msg)]}."""
+    _, bag = ros_run
+    with AnyReader([bag]) as reader:
+        types = {conn.topic: conn.msgtype for conn in reader.connections}
+        messages: dict[str, list] = {topic: [] for topic in types}
+        for conn, t_ns, raw in reader.messages():
+            messages[conn.topic].append((t_ns, reader.deserialize(raw, conn.msgtype)))
+    return types, messages
+
+
+@pytest.fixture(scope='module')
+def bag_report(ros_run):
+    """Return the report of the bag (needle-steering report --json)."""
+    _, bag = ros_run
+    out = bag.parent / 'report.json'
+    subprocess.run([sys.executable, '-m', 'needle_steering.cli', 'report', str(bag), '--json',
+                    str(out)], check=True, capture_output=True, timeout=120, cwd=ROOT)
+    return json.loads(out.read_text())
+
+
+def test_every_contract_topic_with_its_type(recorded):
+    types, messages = recorded
+    for topic, msgtype in CONTRACT.items():
+        assert types.get(topic) == msgtype, topic
+        assert messages[topic], f'no {topic} messages'
+    for topic, msgtype in TOPIC_TYPES.items():  # the project's own topics as well
+        assert types.get(topic) == msgtype, topic
+
+
+def test_tracker_at_25_hz_without_loss(recorded):
+    _, messages = recorded
+    stamps = np.array([_seconds(m.header.stamp) for _, m in messages['/needle/tip_pose']])
+    assert np.all(np.diff(stamps) > 0.0)
+    period = np.diff(stamps).mean()
+    assert period == pytest.approx(0.04, rel=0.02)
+    duration = stamps[-1] - stamps[0]
+    assert len(stamps) == pytest.approx(25 * duration + 1, rel=0.01)
+    assert np.diff(stamps).max() < 0.041  # not one sample missing
+
+
+def test_events_and_targeting_errors(recorded, bag_report):
+    _, messages = recorded
+    events = [json.loads(m.data) for _, m in messages['/needle/events']]
+    names = [e['event'] for e in events]
+    assert names[0] == 'procedure_started' and names[-1] == 'procedure_done'
+    reached = [e['target'] for e in events if e['event'] == 'target_reached']
+    assert sorted(reached) == ['T1', 'T2']
+    for target in bag_report['targets']:
+        assert target['reached'] and target['error_m'] <= 1e-3, target
+
+
+def test_no_controller_subscribes_to_the_truth(ros_run):
+    result, bag = ros_run
+    graph = json.loads((bag / 'logs' / 'graph.json').read_text())
+    assert set(graph) == {'connected', 'end'}  # while running: when connected and at the end
+    for snapshot in graph.values():
+        for node in CONTROLLERS:
+            topics = set(snapshot[node]['subscribes'])
+            assert '/needle/tip_pose' in topics  # the graph was really seen
+            assert not [t for t in topics if t.startswith('/sim/')], (node, topics)
+        assert '/sim/tip_pose' in snapshot['ultrasound_tracker']['subscribes']
+
+
+def test_in_process_and_ros_runs_agree(bag_report):
+    record = run_closed_loop(load_scene(SCENE), strategy='multi', seed=SEED, delta=1.0)
+    simulated = report_from_record(record)
+    ros = {t['name']: t for t in bag_report['targets']}
+    sim = {t['name']: t for t in simulated['targets']}
+    assert {n for n, t in ros.items() if t['reached']} == {n for n, t in sim.items()
+                                                          if t['reached']}
+    for name, target in sim.items():
+        if target['reached']:
+            assert abs(ros[name]['error_m'] - target['error_m']) <= 3e-4, name
+    assert bag_report['scene'] == simulated['scene'] == 'short-3d-2'
+    assert (bag_report['strategy'], bag_report['seed']) == ('multi', SEED)
