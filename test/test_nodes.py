@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
@@ -129,6 +130,19 @@ def test_interval_command_round_trip(cmd):
     end = msg.points[-1].positions
     sign = -1.0 if cmd.kind == 'retract' else 1.0
     assert end[0] == pytest.approx(0.01 + sign * cmd.length, abs=1e-15)
+
+
+def test_quaternions_are_scipys_exactly():
+    rng = np.random.default_rng(9)
+    rotations = np.concatenate([
+        Rotation.random(500, random_state=rng).as_matrix(),
+        np.array([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
+                  np.diag([-1.0, -1.0, 1.0])]),
+        Rotation.from_rotvec([[math.pi, 0.0, 0.0], [0.0, 0.0, -math.pi]]).as_matrix()])
+    expected = Rotation.from_matrix(rotations).as_quat(canonical=True)
+    np.testing.assert_array_equal(conv.quaternions_from_rotations(rotations), expected)
+    np.testing.assert_array_equal([conv.quaternions_from_rotations(r) for r in rotations],
+                                  expected)
 
 
 def test_interval_command_alpha_is_the_profile_duty_cycle():
