@@ -666,7 +666,8 @@ class ClosedLoopRun:
             # default one (measured in a run of the real nodes); spun with a timeout (_spin).
             executor = EventsExecutor(context=context)
             driver = None
-            spinner = threading.Thread(target=_spin, args=(executor,), daemon=True)
+            stop_spinning = threading.Event()
+            spinner = threading.Thread(target=_spin, args=(executor, stop_spinning), daemon=True)
             try:
                 driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context)
                 config.log_dir.mkdir(parents=True, exist_ok=True)
@@ -681,8 +682,9 @@ class ClosedLoopRun:
                 outcome = RunOutcome('interrupted', 'interrupted', sim_time_s=self._sim_time_s)
             finally:
                 outcome.exit_codes = stop_processes(self.processes)
-                executor.shutdown()
+                stop_spinning.set()  # the spinner's loop ends within one spin timeout
                 spinner.join(timeout=STOP_GRACE_S)
+                executor.shutdown()
                 if driver is not None:
                     outcome.events = driver.events
                     outcome.deadline_misses = driver.deadline_misses
@@ -754,11 +756,11 @@ class ClosedLoopRun:
         return t_ns / NS_PER_S / wall if wall > 0.0 else 0.0
 
 
-def _spin(executor) -> None:
-    """Spin until shutdown; with a timeout (an events executor's bare spin() never yields)."""
+def _spin(executor, stop: threading.Event) -> None:
+    """Spin until `stop` is set; with a timeout (an events executor's bare spin() never yields)."""
     from rclpy.executors import ExternalShutdownException
     with contextlib.suppress(ExternalShutdownException):
-        while executor.context.ok():
+        while executor.context.ok() and not stop.is_set():
             executor.spin_once(timeout_sec=0.1)
 
 
