@@ -15,6 +15,12 @@
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
     seed: 0
+    # Fault injection, off here (the fault tests turn it on):
+    fault_gap_start: 0.0         # [s] first sample stamp of a silent gap
+    fault_gap_duration: 0.0      # [s], 0: no gap
+    fault_nan_rate: 0.0          # fraction of tip poses with a NaN position
+    fault_outlier_rate: 0.0      # fraction of tip poses moved by fault_outlier_distance
+    fault_outlier_distance: 0.01  # [m]
 
 /**/curvature_estimator:
   ros__parameters:

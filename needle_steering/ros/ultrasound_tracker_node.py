@@ -16,6 +16,13 @@ is not measured (no stale truth is ever published as new); a silent truth source
 samples, and the tracker publishes nothing until it has truth. The noise draws per sample are
 those of the in-process loop (core.closed_loop): tip, targets, then one vector per obstacle,
 from np.random.default_rng([seed, 1]).
+
+Fault injection (all off by default; for the fault tests): `fault_gap_start` and
+`fault_gap_duration` silence the tracker for the samples stamped in that window (no tip pose,
+targets or obstacles); `fault_nan_rate` and `fault_outlier_rate` are the fractions of the
+published tip poses whose position is NaN or moved by `fault_outlier_distance` in a random
+direction. Fault draws come from default_rng([seed, 3]), and every sample is measured as
+without faults, so the noise of the other samples does not change.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ import sys
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -45,6 +52,7 @@ from ..core.tracker import TrackerConfig, UltrasoundTracker
 NODE_NAME = 'ultrasound_tracker'
 DIAGNOSTICS_PERIOD_S = 1.0
 RNG_STREAM = 1  # np.random.default_rng([seed, 1]), as core.closed_loop
+FAULT_RNG_STREAM = 3  # np.random.default_rng([seed, 3]): injected faults only
 _NS_PER_S = 10**9
 _TRUTH_HISTORY = 8  # truth samples kept to pick the one at a sample stamp
 
@@ -69,6 +77,8 @@ class UltrasoundTrackerNode(Node):
             'seed', 0, ParameterDescriptor(
                 description='random seed; the noise comes from default_rng([seed, 1])',
                 integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)])).value
+        self._declare_faults()
+        self._fault_rng = np.random.default_rng([seed, FAULT_RNG_STREAM])
         if not scene_file:
             raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
         self._scene = load_scene(scene_file)
@@ -81,7 +91,8 @@ class UltrasoundTrackerNode(Node):
         self._tips: deque[tuple[int, np.ndarray]] = deque(maxlen=_TRUTH_HISTORY)
         self._targets: deque[tuple[int, np.ndarray]] = deque(maxlen=_TRUTH_HISTORY)
         self._next_ns: int | None = None  # stamp of the next sample to take
-        self._counts = {'samples': 0, 'samples_skipped': 0, 'truth_rejected': 0}
+        self._counts = {'samples': 0, 'samples_skipped': 0, 'truth_rejected': 0,
+                        'fault_gap_samples': 0, 'fault_nan_poses': 0, 'fault_outlier_poses': 0}
 
         self._tip_pub = self.create_publisher(PoseStamped, '/needle/tip_pose',
                                               TOPIC_QOS['/needle/tip_pose'])
@@ -99,9 +110,34 @@ class UltrasoundTrackerNode(Node):
             recording_qos(TOPIC_QOS['/sim/targets']))
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
 
+    def _declare_faults(self) -> None:
+        """Declare the fault-injection parameters (all off by default)."""
+        unit = [FloatingPointRange(from_value=0.0, to_value=1.0)]
+        self._gap_start_ns = round(_NS_PER_S * self.declare_parameter(
+            'fault_gap_start', 0.0, ParameterDescriptor(
+                description='fault injection: first sample stamp of a silent gap [s]')).value)
+        self._gap_end_ns = self._gap_start_ns + round(_NS_PER_S * self.declare_parameter(
+            'fault_gap_duration', 0.0, ParameterDescriptor(
+                description='fault injection: length of the silent gap [s]; 0: no gap',
+                floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6)])
+        ).value)
+        self._nan_rate = self.declare_parameter(
+            'fault_nan_rate', 0.0, ParameterDescriptor(
+                description='fault injection: fraction of tip poses published with a NaN '
+                            'position', floating_point_range=unit)).value
+        self._outlier_rate = self.declare_parameter(
+            'fault_outlier_rate', 0.0, ParameterDescriptor(
+                description='fault injection: fraction of tip poses published as outliers',
+                floating_point_range=unit)).value
+        self._outlier_distance = self.declare_parameter(
+            'fault_outlier_distance', 0.01, ParameterDescriptor(
+                description='fault injection: how far an outlier is from the measurement [m]',
+                floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)])
+        ).value
+
     @property
     def counts(self) -> dict[str, int]:
-        """Samples published and skipped, truth messages rejected."""
+        """Samples published and skipped, truth messages rejected, faults injected."""
         return dict(self._counts)
 
     def _on_truth_tip(self, msg: PoseStamped) -> None:
@@ -158,10 +194,29 @@ class UltrasoundTrackerNode(Node):
         targets = self._tracker.measure_points(true_targets)
         obstacles = _measure_obstacles(tuple(o.at(t) for o in self._scene.obstacles),
                                        self._tracker)
+        if self._gap_start_ns <= stamp_ns < self._gap_end_ns:
+            self._counts['fault_gap_samples'] += 1
+            return
+        measured = self._inject_pose_fault(measured)
         self._tip_pub.publish(pose_to_msg(measured, stamp))
         self._targets_pub.publish(positions_to_pose_array(targets, stamp))
         self._obstacles_pub.publish(obstacles_to_markers(obstacles, stamp))
         self._counts['samples'] += 1
+
+    def _inject_pose_fault(self, pose: np.ndarray) -> np.ndarray:
+        """Return the pose to publish: as measured, or with a NaN or outlier position."""
+        if self._nan_rate <= 0.0 and self._outlier_rate <= 0.0:
+            return pose
+        draw = self._fault_rng.random()
+        direction = self._fault_rng.normal(size=3)
+        pose = pose.copy()
+        if draw < self._nan_rate:
+            pose[:3, 3] = np.nan
+            self._counts['fault_nan_poses'] += 1
+        elif draw < self._nan_rate + self._outlier_rate:
+            pose[:3, 3] += self._outlier_distance * direction / np.linalg.norm(direction)
+            self._counts['fault_outlier_poses'] += 1
+        return pose
 
     def _publish_diagnostics(self) -> None:
         now = self.get_clock().now()
