@@ -6,7 +6,7 @@ NS := $(VENV)/bin/needle-steering
 STAMP := $(VENV)/.installed
 OUT := out
 
-.PHONY: all venv demo test test-core bench clean
+.PHONY: all venv demo bags colcon-check test test-core bench clean
 
 all: test
 
@@ -18,10 +18,24 @@ $(STAMP): setup.py setup.cfg constraints.txt
 
 venv: $(STAMP)
 
+# The closed loop as ROS 2 node processes, recorded, then the report and figure of the bag.
 demo: $(STAMP)
 	mkdir -p $(OUT)
 	$(NS) plan config/scenes/prostate-10.yaml --seed 1 -o $(OUT)/prostate-10.plan.json \
 		--plot $(OUT)/prostate-10.png
+	rm -rf $(OUT)/demo-bag
+	$(NS) run config/scenes/biopsy-3d-7-moving.yaml --seed 1 --record $(OUT)/demo-bag
+	$(NS) report $(OUT)/demo-bag --json $(OUT)/demo-report.json --plot $(OUT)/demo.png
+
+# The committed sample bag (bags/README.md); node logs are left out (machine-specific).
+bags: $(STAMP)
+	rm -rf bags/short-3d-2
+	$(NS) run config/scenes/short-3d-2.yaml --seed 1 --record bags/short-3d-2
+	rm -rf bags/short-3d-2/logs
+
+# colcon build + colcon test of the package in a temporary workspace (also part of make test).
+colcon-check: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider test/test_colcon.py
 
 test: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider

@@ -11,14 +11,14 @@ target_radius: 0.001
 safety_margin: 0.0005
 targets:
 - name: T1
-  position: [0.004, -0.003, 0.032]
+  position: [0.004, -0.003, 0.028]
 - name: T2
-  position: [-0.003, 0.004, 0.026]
+  position: [0.003, -0.002, 0.02]
 obstacles:
 - name: O1
   sphere:
-    center: [0.0, 0.0, 0.015]
-    radius: 0.003
+    center: [0.0, 0.0, 0.012]
+    radius: 0.002
 tissue:
   kappa_layers:
   - {z_min: 0.0, z_max: 0.02, scale: 1.0}
