@@ -906,7 +906,8 @@ def run(args: argparse.Namespace) -> int:
           f'({args.discovery_range}), clock step {closed_loop.plan.step_ns / 1e6:g} ms, '
           f'speed {"max" if args.speed is None else f"{args.speed:g}x"}'
           f'{"" if config.gated else " (free run)"}', file=sys.stderr, flush=True)
-    outcome = closed_loop.execute()
+    with _sigterm_interrupts():
+        outcome = closed_loop.execute()
     code = _print_outcome(outcome, closed_loop, config)
     if work is not None:
         if code == 0:
@@ -914,6 +915,23 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f'needle-steering run: bag and node logs kept in {work}', file=sys.stderr)
     return code
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """Turn SIGTERM into KeyboardInterrupt, so a terminated run still stops its nodes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunConfig) -> int:
