@@ -11,6 +11,7 @@ pytest.importorskip('rclpy')
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402, I100
 from geometry_msgs.msg import PoseArray, PoseStamped, Vector3Stamped  # noqa: E402
+from nav_msgs.msg import Path as PathMsg  # noqa: E402
 import numpy as np  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
@@ -27,15 +28,19 @@ from needle_steering.core.closed_loop import (  # noqa: E402
     _measure_obstacles, DEFAULT_ORIENTATION_NOISE)
 from needle_steering.core.curvature_estimator import (  # noqa: E402
     CurvatureEstimate, CurvatureEstimator)
-from needle_steering.core.datatypes import IntervalCommand  # noqa: E402
+from needle_steering.core.datatypes import (  # noqa: E402
+    AnatomyMeasurement, IntervalCommand, TipMeasurement)
+from needle_steering.core.multi_target import entry_pose  # noqa: E402
 from needle_steering.core.needle_sim import NeedleInTissue  # noqa: E402
+from needle_steering.core.procedure import ProcedureConfig, ReplanningProcedure  # noqa: E402
 from needle_steering.core.scene import load_scene, SceneError  # noqa: E402
 from needle_steering.core.tracker import TrackerConfig, UltrasoundTracker  # noqa: E402
 from needle_steering.ros import conversions as conv  # noqa: E402
 from needle_steering.ros.curvature_estimator_node import CurvatureEstimatorNode  # noqa: E402
 from needle_steering.ros.insertion_device_node import InsertionDeviceNode  # noqa: E402
 from needle_steering.ros.qos import (  # noqa: E402
-    CLOCK_QOS, COMMAND_TOPIC, JOINT_STATES_TOPIC, KAPPA_TOPIC, SCENE_TOPIC, TOPIC_QOS)
+    CLOCK_QOS, COMMAND_TOPIC, JOINT_STATES_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC, SCENE_TOPIC,
+    TOPIC_QOS)
 from needle_steering.ros.replanner_node import ReplannerNode  # noqa: E402
 from needle_steering.ros.ultrasound_tracker_node import UltrasoundTrackerNode  # noqa: E402
 
@@ -43,7 +48,23 @@ pytestmark = [pytest.mark.ros, pytest.mark.timeout(60)]
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config' / 'needle_steering.yaml'
-SCENE = REPO / 'config' / 'scenes' / 'short-3d-2.yaml'
+# The tests' own scene: two targets, and an obstacle on the entry axis (z = 12-18 mm).
+SCENE_TEXT = '''
+name: nodes-test
+dimension: 3
+workspace: {min: [-0.025, -0.025, 0.0], max: [0.025, 0.025, 0.1]}
+entry: {position: [0.0, 0.0, 0.0]}
+needle: {kappa0: 20.0, max_turn_deg: 90}
+target_radius: 0.001
+safety_margin: 0.0005
+targets:
+- {name: T1, position: [0.004, -0.003, 0.032]}
+- {name: T2, position: [-0.003, 0.004, 0.026]}
+obstacles:
+- {name: O1, sphere: {center: [0.0, 0.0, 0.015], radius: 0.003}}
+tissue: {kappa_noise: 0.05, phi_noise_deg: 3.0}
+tracking: {rate_hz: 25, position_noise: 0.0002}
+'''
 NODE_CLASSES = {'insertion_device': InsertionDeviceNode,
                 'ultrasound_tracker': UltrasoundTrackerNode,
                 'curvature_estimator': CurvatureEstimatorNode, 'replanner': ReplannerNode}
@@ -55,10 +76,22 @@ STEP_NS = 10_000_000  # the test clock's step, 0.01 s
 ROS_PARAMETERS = {'use_sim_time', 'start_type_description_service'}
 
 
-def sim_params(**extra):
-    """Parameter overrides of a node on simulated time with the test scene."""
-    values = {'use_sim_time': True, 'scene_file': str(SCENE), **extra}
-    return [Parameter(name, value=value) for name, value in values.items()]
+@pytest.fixture(scope='module')
+def scene_file(tmp_path_factory):
+    """Return the path of the tests' scene file."""
+    path = tmp_path_factory.mktemp('scene') / 'nodes-test.yaml'
+    path.write_text(SCENE_TEXT, encoding='utf8')
+    return path
+
+
+@pytest.fixture
+def sim_params(scene_file):
+    """Return a function giving the overrides of a node on simulated time, test scene."""
+    def _params(**extra):
+        values = {'use_sim_time': True, 'scene_file': str(scene_file), **extra}
+        return [Parameter(name, value=value) for name, value in values.items()]
+
+    return _params
 
 
 def controller_subscriptions(node, names=CONTROLLER_NODES, namespace='/'):
@@ -84,6 +117,7 @@ class Probe:
     """A test node: publishes /clock and records what it subscribes to."""
 
     def __init__(self, context, subscriptions=()):
+        """Create the node; `subscriptions` are (topic, type, QoS) to record."""
         self.node = Node('test_probe', context=context)
         self.clock = self.node.create_publisher(Clock, '/clock', CLOCK_QOS)
         self.received = {}
@@ -92,6 +126,7 @@ class Probe:
             self.node.create_subscription(msg_type, topic, self.received[topic].append, qos)
 
     def publisher(self, msg_type, topic, qos=None):
+        """Return a publisher with the topic's contract QoS."""
         return self.node.create_publisher(msg_type, topic, qos or TOPIC_QOS[topic])
 
     def set_clock(self, wait_for, nodes, t_ns):
@@ -221,7 +256,8 @@ def test_bad_scene_raises_scene_error(name, ros_context):
 
 @pytest.mark.parametrize('module, args', [
     ('insertion_device_node', ['-p', 'scene_file:=test/scenes_bad/empty.yaml']),
-    ('replanner_node', ['-p', f'scene_file:={SCENE}', '-p', 'strategy:=greedy']),
+    ('replanner_node', ['-p', 'scene_file:=config/scenes/prostate-10.yaml', '-p',
+                        'strategy:=greedy']),
 ])
 def test_main_exits_2_with_one_error_line(module, args):
     result = subprocess.run(
@@ -235,8 +271,9 @@ def test_main_exits_2_with_one_error_line(module, args):
 
 # --- ultrasound tracker -------------------------------------------------------------------------
 
-def test_tracker_samples_the_truth_at_25_hz(ros_context, spin, wait_for):
-    scene = load_scene(SCENE)
+def test_tracker_samples_the_truth_at_25_hz(ros_context, spin, wait_for, scene_file,
+                                            sim_params):
+    scene = load_scene(scene_file)
     tracker = UltrasoundTrackerNode(context=ros_context, parameter_overrides=sim_params(seed=3))
     probe = Probe(ros_context, [
         ('/needle/tip_pose', PoseStamped, TOPIC_QOS['/needle/tip_pose']),
@@ -300,7 +337,8 @@ def test_tracker_samples_the_truth_at_25_hz(ros_context, spin, wait_for):
     assert 0.5 * scene.tracking.position_noise < std < 1.5 * scene.tracking.position_noise
 
 
-def test_tracker_publishes_nothing_without_fresh_truth(ros_context, spin, wait_for):
+def test_tracker_publishes_nothing_without_fresh_truth(ros_context, spin, wait_for, scene_file,
+                                                       sim_params):
     tracker = UltrasoundTrackerNode(context=ros_context, parameter_overrides=sim_params())
     probe = Probe(ros_context, [('/needle/tip_pose', PoseStamped,
                                  TOPIC_QOS['/needle/tip_pose'])])
@@ -308,7 +346,7 @@ def test_tracker_publishes_nothing_without_fresh_truth(ros_context, spin, wait_f
     targets_pub = probe.publisher(PoseArray, '/sim/targets')
     spin(tracker, probe.node)
     assert wait_for(lambda: truth_pub.get_subscription_count() == 1, timeout_s=DISCOVERY_S)
-    scene = load_scene(SCENE)
+    scene = load_scene(scene_file)
 
     def publish_truth(t_ns):
         stamp = conv.nanoseconds_to_stamp(t_ns)
@@ -350,8 +388,9 @@ def _insertion(rng, kappa, intervals, noise):
     return commands, samples
 
 
-def test_estimator_node_reproduces_the_core_estimator(ros_context, spin, wait_for):
-    scene = load_scene(SCENE)
+def test_estimator_node_reproduces_the_core_estimator(ros_context, spin, wait_for, scene_file,
+                                                      sim_params):
+    scene = load_scene(scene_file)
     noise = scene.tracking.position_noise
     commands, samples = _insertion(np.random.default_rng(11), 17.0, 10, noise)
     estimator = CurvatureEstimatorNode(context=ros_context, parameter_overrides=sim_params())
@@ -400,8 +439,9 @@ def test_estimator_node_reproduces_the_core_estimator(ros_context, spin, wait_fo
 
 # --- insertion device ---------------------------------------------------------------------------
 
-def test_device_executes_commands_and_its_watchdog_holds(ros_context, spin, wait_for):
-    scene = load_scene(SCENE)
+def test_device_executes_commands_and_its_watchdog_holds(ros_context, spin, wait_for, scene_file,
+                                                         sim_params):
+    scene = load_scene(scene_file)
     device = InsertionDeviceNode(context=ros_context, parameter_overrides=sim_params(seed=4))
     probe = Probe(ros_context, [
         ('/sim/tip_pose', PoseStamped, TOPIC_QOS['/sim/tip_pose']),
@@ -415,7 +455,7 @@ def test_device_executes_commands_and_its_watchdog_holds(ros_context, spin, wait
                     and len(probe.node.get_subscriptions_info_by_topic('/sim/tip_pose')) == 1,
                     timeout_s=DISCOVERY_S)
     assert wait_for(lambda: probe.received[SCENE_TOPIC], timeout_s=DISCOVERY_S)
-    assert yaml.safe_load(probe.received[SCENE_TOPIC][0].data)['name'] == 'short-3d-2'
+    assert yaml.safe_load(probe.received[SCENE_TOPIC][0].data)['name'] == 'nodes-test'
     truth = probe.received['/sim/tip_pose']
     core = NeedleInTissue(scene, np.random.default_rng([4, 0]))
     core.execute(IntervalCommand(0.0, 1.0, 'hold', seq=0))
@@ -437,7 +477,8 @@ def test_device_executes_commands_and_its_watchdog_holds(ros_context, spin, wait
         probe_time[0] = t_ns
 
     probe_time = [0]
-    commands = [IntervalCommand(float(k), 1.0, 'insert', 0.005, 0.3 * k, 0.4, k)
+    # Straight (full duty cycle) along the entry axis z: into obstacle O1 at z = 12-18 mm.
+    commands = [IntervalCommand(float(k), 1.0, 'insert', 0.005, 0.3 * k, 1.0, k)
                 for k in (1, 2, 3)]
     for cmd in commands:
         send(cmd)
@@ -463,7 +504,7 @@ def test_device_executes_commands_and_its_watchdog_holds(ros_context, spin, wait
     assert device.watchdog == 'stale'
     still = truth[-1].pose.position.z
     assert still == pytest.approx(depth[-1], abs=1e-15)
-    # (ERROR, not WARN: these commands drove the tip into O1's safety margin.)
+    # (ERROR, not WARN: the tip is inside O1's safety margin.)
     assert wait_for(lambda: any(level == 'ERROR' and values['watchdog'] == 'stale'
                                 for level, _, values in status_of(
                                     probe.received['/diagnostics'], 'insertion_device')))
@@ -480,9 +521,98 @@ def test_device_executes_commands_and_its_watchdog_holds(ros_context, spin, wait
     assert device.counts['commands_executed'] == 4
 
 
+# --- replanner ----------------------------------------------------------------------------------
+
+def test_replanner_node_reproduces_the_core_procedure(ros_context, spin, wait_for, scene_file,
+                                                      sim_params):
+    scene = load_scene(scene_file)
+    params = sim_params(seed=2, budget_fraction=1.0)  # a budget no update reaches
+    replanner = ReplannerNode(context=ros_context, parameter_overrides=params)
+    probe = Probe(ros_context, [
+        (COMMAND_TOPIC, JointTrajectory, TOPIC_QOS[COMMAND_TOPIC]),
+        ('/needle/events', String, TOPIC_QOS['/needle/events']),
+        ('/needle/plan', PathMsg, TOPIC_QOS['/needle/plan']),
+        (PLAN_MARKERS_TOPIC, MarkerArray, TOPIC_QOS[PLAN_MARKERS_TOPIC]),
+        ('/diagnostics', DiagnosticArray, TOPIC_QOS['/diagnostics'])])
+    tip_pub = probe.publisher(PoseStamped, '/needle/tip_pose')
+    targets_pub = probe.publisher(PoseArray, '/needle/targets')
+    obstacles_pub = probe.publisher(MarkerArray, '/needle/obstacles')
+    kappa_pub = probe.publisher(Vector3Stamped, KAPPA_TOPIC)
+    spin(replanner, probe.node)
+    assert wait_for(lambda: all(p.get_subscription_count() == 1 for p in (
+        tip_pub, targets_pub, obstacles_pub, kappa_pub)) and len(
+            probe.node.get_subscriptions_info_by_topic(COMMAND_TOPIC)) == 1,
+        timeout_s=DISCOVERY_S)
+    core = ReplanningProcedure(scene, 'multi', np.random.default_rng([2, 2]), 1.0, 1.0,
+                               ProcedureConfig(position_noise=scene.tracking.position_noise))
+    rng = np.random.default_rng(8)
+    entry = entry_pose(scene)
+    commands = probe.received[COMMAND_TOPIC]
+    expected, in_flight, tip, anatomy = [], None, None, None
+    for k in range(3):
+        for t_ns in range(max(k - 1, 0) * NS + 40_000_000 * (k > 0), k * NS + 1, 40_000_000):
+            probe.set_clock(wait_for, [replanner], t_ns)
+            stamp = conv.nanoseconds_to_stamp(t_ns)
+            # Measurements as the tracker sends them: a noisy tip at the entry, the anatomy.
+            tip_msg = conv.pose_to_msg(kin.make_pose(
+                np.eye(3), entry[:3, 3] + rng.normal(0.0, 2e-4, 3)), stamp)
+            targets_msg = conv.positions_to_pose_array(
+                scene.target_positions(0.0) + rng.normal(0.0, 2e-4, (2, 3)), stamp)
+            obstacles_msg = conv.obstacles_to_markers(scene.obstacles, stamp)
+            counts = replanner.counts
+            targets_pub.publish(targets_msg)
+            obstacles_pub.publish(obstacles_msg)
+            assert wait_for(lambda: replanner.counts['anatomy_received'] > counts[
+                'anatomy_received'] and (replanner.counts['poses_received'] > counts[
+                    'poses_received'] or tip_pub.publish(tip_msg)), period_s=0.005)
+            tip = TipMeasurement(t_ns / NS, conv.pose_from_msg(tip_msg))
+            anatomy = AnatomyMeasurement(t_ns / NS, conv.positions_from_pose_array(targets_msg),
+                                         tuple(conv.markers_to_obstacles(obstacles_msg)))
+            core.observe_tip(tip)
+            core.observe_anatomy(anatomy)
+        kappa = scene.kappa0 if k == 0 else 19.0
+        if k > 0:
+            kappa_pub.publish(conv.kappa_to_msg(CurvatureEstimate(19.0, 1.0, k, True, 19.0),
+                                                conv.nanoseconds_to_stamp(k * NS)))
+        assert wait_for(lambda: len(commands) == k + 1, timeout_s=DISCOVERY_S)
+        command, _ = core.update(float(k), tip, anatomy, kappa, in_flight)
+        in_flight = command
+        expected.append(command)
+    for msg, cmd in zip(commands, expected):
+        got = conv.interval_command_from_msg(msg)
+        assert (got.kind, got.stamp) == (cmd.kind, cmd.stamp)
+        assert got.length == pytest.approx(cmd.length, abs=1e-15)
+        assert got.phi == pytest.approx(cmd.phi, abs=1e-15)
+        assert got.alpha == pytest.approx(cmd.alpha, abs=1e-8)
+    assert any(cmd.kind == 'insert' for cmd in expected)
+    events = [conv.event_from_msg(m) for m in probe.received['/needle/events']]
+    assert events[0] == {'event': 'procedure_started', 'strategy': 'multi', 'seed': 2,
+                         'scene': 'nodes-test', 'delta': 1.0, 'stamp': 0.0}
+    assert wait_for(lambda: len(probe.received['/needle/plan']) == 3
+                    and len(probe.received[PLAN_MARKERS_TOPIC]) == 3)
+    assert probe.received['/needle/plan'][-1].poses  # a plan toward a target
+
+    # No measurements for boundary 3 until the clock is 0.6 s past it: the fallback update
+    # holds, and the deadline (delta / 2) is missed, which diagnostics say.
+    probe.set_clock(wait_for, [replanner], 3 * NS + 600_000_000)
+    assert wait_for(lambda: len(commands) == 4, timeout_s=DISCOVERY_S)
+    assert conv.interval_command_from_msg(commands[-1]).kind == 'hold'
+    assert replanner.counts['deadline_misses'] == 1 and replanner.counts['late_updates'] == 1
+
+    def replannings():
+        return [s for s in status_of(probe.received['/diagnostics'], 'replanner')
+                if 'replan_latency_s' in s[2]]
+
+    assert wait_for(lambda: len(replannings()) == 4)  # one status per replanning
+    statuses = replannings()
+    assert [level for level, _, _ in statuses] == ['OK', 'OK', 'OK', 'WARN']
+    assert statuses[-1][2]['deadline_misses'] == '1'
+    assert float(statuses[-1][2]['command_delay_s']) == pytest.approx(0.6)
+
+
 # --- the live graph -----------------------------------------------------------------------------
 
-def test_controller_nodes_never_subscribe_to_the_truth(ros_context, spin, wait_for):
+def test_controller_nodes_never_subscribe_to_the_truth(ros_context, spin, wait_for, sim_params):
     estimator = CurvatureEstimatorNode(context=ros_context, parameter_overrides=sim_params())
     replanner = ReplannerNode(context=ros_context, parameter_overrides=sim_params())
     probe = Probe(ros_context)

@@ -140,8 +140,9 @@ class ReplannerNode(Node):
         self._rotation = 0.0     # commanded shaft rotation [rad]
         self._updates = 0
         self._status_ns: int | None = None  # node clock time of the latest status
-        self._counts = {'deadline_misses': 0, 'late_updates': 0, 'poses_rejected': 0,
-                        'anatomy_rejected': 0, 'kappa_rejected': 0, 'holds': 0}
+        self._counts = {'deadline_misses': 0, 'late_updates': 0, 'holds': 0,
+                        'poses_received': 0, 'poses_rejected': 0, 'anatomy_received': 0,
+                        'anatomy_rejected': 0, 'kappa_received': 0, 'kappa_rejected': 0}
 
         self._command_pub = self.create_publisher(JointTrajectory, COMMAND_TOPIC,
                                                   TOPIC_QOS[COMMAND_TOPIC])
@@ -173,7 +174,7 @@ class ReplannerNode(Node):
 
     @property
     def counts(self) -> dict[str, int]:
-        """Deadline misses, late updates, holds and rejected measurements."""
+        """Deadline misses, late updates, holds; measurements received and rejected."""
         return dict(self._counts)
 
     # -- messages in ------------------------------------------------------------------------
@@ -188,6 +189,7 @@ class ReplannerNode(Node):
         if pose is None or not np.all(np.isfinite(pose)):
             self._counts['poses_rejected'] += 1
         else:
+            self._counts['poses_received'] += 1
             self._take(stamp_ns, TipMeasurement(stamp_ns / _NS_PER_S, pose))
         self._advance()
 
@@ -221,6 +223,7 @@ class ReplannerNode(Node):
             targets = self._targets.pop(stamp_ns)
             obstacles = self._obstacles.pop(stamp_ns, ())
             self._seen['anatomy'] = max(self._seen['anatomy'], stamp_ns)
+            self._counts['anatomy_received'] += 1
             self._take(stamp_ns, AnatomyMeasurement(stamp_ns / _NS_PER_S, targets, obstacles))
         # Unpaired samples older than the newest pair will never pair.
         for pending in (self._targets, self._obstacles):
@@ -234,6 +237,7 @@ class ReplannerNode(Node):
             self._counts['kappa_rejected'] += 1
             return
         self._kappa = estimate.kappa
+        self._counts['kappa_received'] += 1
         self._seen['kappa'] = max(self._seen['kappa'], stamp_to_nanoseconds(msg.header.stamp))
         self._advance()
 
