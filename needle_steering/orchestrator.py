@@ -51,6 +51,7 @@ DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 100 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
+END_GRACE_S = 0.5             # wall [s] for the last step's messages after procedure_done
 STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
 DOMAIN_ID_MAX = 232            # largest domain id Fast DDS accepts
 PROGRESS_PERIOD_S = 0.2        # wall [s] between progress line updates
@@ -712,7 +713,7 @@ class ClosedLoopRun:
         start = time.monotonic()
         status = ''
         while not status:
-            if any(e.get('event') == 'procedure_done' for e in driver.events):
+            if driver.done:
                 status = 'done'
                 break
             if t >= timeout_ns:
@@ -722,7 +723,7 @@ class ClosedLoopRun:
             if config.speed is not None:
                 pause = start + t / NS_PER_S / config.speed - time.monotonic()
                 if pause > 0.0:
-                    self._wait(driver, lambda: False, pause)
+                    self._wait(driver, lambda: driver.done, pause)
             driver.publish_clock(t)
             self._sim_time_s = t / NS_PER_S
             for topic in gates:
@@ -736,8 +737,16 @@ class ClosedLoopRun:
                         continue  # still silent: the gate stays open
                     del open_gate[topic]
                 stamp = tick + plan.gate_ahead_ns.get(topic, 0)
-                if not self._wait(driver, lambda topic=topic: driver.progress_ns(topic) >= stamp,
-                                  config.stall_timeout_s):
+
+                def arrived(topic=topic, stamp=stamp) -> bool:
+                    return driver.progress_ns(topic) >= stamp
+
+                if self._wait(driver, lambda: arrived() or driver.done, config.stall_timeout_s):
+                    if not arrived():
+                        # After procedure_done a node may fall silent (the replanner sends no
+                        # more commands): the last step's messages get a short grace only.
+                        self._wait(driver, arrived, END_GRACE_S)
+                else:
                     stalls[topic] += 1
                     open_gate[topic] = driver.arrivals(topic)
             self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start))
@@ -937,10 +946,11 @@ def _sigterm_interrupts():
 def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunConfig) -> int:
     err = sys.stderr
     tracker = outcome.message_counts.get('/needle/tip_pose', 0)
-    expected = outcome.sim_time_s * closed_loop.scene.tracking.rate_hz
+    # Samples at 0, 1 / rate, ... up to the last clock step.
+    expected = math.floor(outcome.sim_time_s * closed_loop.scene.tracking.rate_hz + 1e-9) + 1
     print(f'{outcome.message}: {outcome.sim_time_s:.2f} s simulated in '
           f'{outcome.wall_time_s:.2f} s wall ({outcome.speed:.1f}x); tracker messages '
-          f'{tracker} (expected {expected:.0f})', file=err)
+          f'{tracker} of {expected}', file=err)
     for topic, count in outcome.gate_stalls.items():
         print(f'warning: {topic} fell silent {count} time(s) for {config.stall_timeout_s:g} s; '
               'the clock went on without it', file=err)

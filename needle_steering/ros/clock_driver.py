@@ -118,6 +118,7 @@ class ClockDriverNode(Node):
             for topic, msgtype in topics.items() if topic != CLOCK_TOPIC
         }
         self._events: list[dict] = []
+        self._done = False
         self._deadline_misses: dict[str, int] = {}
         self._flush_timer = self.create_timer(
             flush_period_s, self._writer.flush_if_due,
@@ -147,6 +148,7 @@ class ClockDriverNode(Node):
             return  # not an event object: recorded, not followed
         with self._condition:
             self._events.append(event)
+            self._done = self._done or event['event'] == 'procedure_done'
             self._condition.notify_all()
 
     def _on_diagnostics(self, data: bytes) -> None:
@@ -192,6 +194,12 @@ class ClockDriverNode(Node):
         """The events received so far, in arrival order."""
         with self._condition:
             return list(self._events)
+
+    @property
+    def done(self) -> bool:
+        """Whether a procedure_done event has arrived."""
+        with self._condition:
+            return self._done
 
     @property
     def deadline_misses(self) -> dict[str, int]:
