@@ -951,6 +951,9 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
     print(f'{outcome.message}: {outcome.sim_time_s:.2f} s simulated in '
           f'{outcome.wall_time_s:.2f} s wall ({outcome.speed:.1f}x); tracker messages '
           f'{tracker} of {expected}', file=err)
+    if outcome.status in ('done', 'timeout') and tracker < expected:
+        print(f'warning: {expected - tracker} of {expected} tracker samples were not recorded '
+              '(the nodes did not keep up)', file=err)
     for topic, count in outcome.gate_stalls.items():
         print(f'warning: {topic} fell silent {count} time(s) for {config.stall_timeout_s:g} s; '
               'the clock went on without it', file=err)
