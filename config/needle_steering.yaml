@@ -44,3 +44,7 @@
     budget_fraction: 0.25   # ST-IRRT budget per update, fraction of delta
     speed: 0.005            # insertion speed [m/s]
     fallback_s: 0.08        # [s]
+    # Fault injection, off here (the fault tests turn it on):
+    fault_delay_s: 0.0          # [s] wall, extra planning time per update in the window
+    fault_delay_start: 0.0      # [s] first boundary of the window
+    fault_delay_duration: 0.0   # [s]

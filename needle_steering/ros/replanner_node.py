@@ -23,6 +23,10 @@ of the latest plan, latched), `/needle/plan_markers` (the estimated executed tre
 update, a `/diagnostics` status with `replan_latency_s` (wall time of that update) and
 `deadline_misses`: an update misses its deadline when its command goes out more than
 delta / 2 after the boundary, on the node clock or in wall time (WARN, counted, logged).
+
+Fault injection (off by default; for the fault tests): `fault_delay_s` more wall seconds of
+planning in every update at a boundary in [`fault_delay_start`, `fault_delay_start` +
+`fault_delay_duration`), as a planner that overruns its deadline.
 """
 
 from __future__ import annotations
@@ -112,6 +116,20 @@ class ReplannerNode(Node):
                 description='update this long after a boundary [s] when its measurements '
                             'have not all come (the procedure then holds on stale data)',
                 floating_point_range=_float_range(0.0, 10.0))).value
+        self._delay_s = self.declare_parameter(
+            'fault_delay_s', 0.0, ParameterDescriptor(
+                description='fault injection: extra planning time of each update in the '
+                            'window below [s] (wall time); 0: none',
+                floating_point_range=_float_range(0.0, 60.0))).value
+        delay_start = self.declare_parameter(
+            'fault_delay_start', 0.0, ParameterDescriptor(
+                description='fault injection: first boundary of the delay window [s]')).value
+        delay_duration = self.declare_parameter(
+            'fault_delay_duration', 0.0, ParameterDescriptor(
+                description='fault injection: length of the delay window [s]',
+                floating_point_range=_float_range(0.0, 1e6))).value
+        self._delay_from_ns = round(delay_start * _NS_PER_S)
+        self._delay_to_ns = self._delay_from_ns + round(delay_duration * _NS_PER_S)
         if self._strategy not in STRATEGIES:
             raise InvalidParameterValueException('strategy', self._strategy,
                                                  f'expected one of {", ".join(STRATEGIES)}')
@@ -304,6 +322,8 @@ class ReplannerNode(Node):
                 'scene': self._scene.name, 'delta': self._delta, 'stamp': t}))
         command, events = self._procedure.update(t, self._tip, self._anatomy, self._kappa,
                                                  self._in_flight)
+        if self._delay_s > 0.0 and self._delay_from_ns <= t_ns < self._delay_to_ns:
+            time.sleep(self._delay_s)  # fault injection: planning that overruns its deadline
         for event in events:
             self._events_pub.publish(event_to_msg(event.to_dict()))
         self._command_pub.publish(interval_command_to_msg(command, self._depth, self._rotation))
