@@ -7,15 +7,22 @@ own process group, on loopback discovery and a private domain id. The orchestrat
 itself holds one node, `orchestrator` (ros/clock_driver.py): it publishes /clock, records every
 topic of qos.TOPIC_TYPES to a rosbag2 MCAP bag and watches the run.
 
-Time: every node runs on simulated time (`use_sim_time`). The clock advances in steps that
-divide every timer period, so no timer callback is skipped, and it waits at each step until
-every timer-driven node has published that step's message (its newest header stamp reached
-the step): the nodes never fall behind, whatever the speed, and the run is exact (no lost
-tracker sample). `--speed` caps the pace in simulated seconds per wall second; without it the
-clock goes as fast as the nodes keep up. A node that stays silent (a tracker gap, a fault)
-does not hold the clock: after `GATE_TIMEOUT_S` its gate opens until it publishes again.
-`--free-run` drops the gates (the clock then runs at `--speed` regardless, and a slow
-replanner misses its deadlines, which it reports in /diagnostics and this command repeats).
+Time: every node runs on simulated time (`use_sim_time`) and /clock advances in lockstep.
+Each timer-driven node has a gate (NodeSpec.gate): a topic it publishes at each tick of its
+timer, stamped with the tick (the tracker's samples, the device's truth, the estimator's
+kappa_max, the replanner's command, stamped one interval ahead). After each clock step the
+orchestrator waits until every gate due by then has shown its stamp, so no node falls behind
+and none misses a tick, whatever the speed: the run is exact (no tracker sample lost, the
+messages of the in-process loop). The step is the largest that divides the replanning
+interval and every gate period, except the device's, which publishes each tick it stepped
+over (40 ms with the shipped parameters: one tracker period, so each step's sample is out
+before the next step, and an interval's samples before its boundary). `--speed` caps the
+pace in simulated seconds per wall second; by default the clock goes as fast as the nodes
+keep up. A node that stays silent (a tracker gap, a fault) does not hold the clock: after
+`--stall-timeout` its gate opens until it publishes again, and the run says so. `--free-run`
+drops the gates: the clock then runs at `--speed` regardless, the nodes may fall behind (the
+run counts the tracker samples that went unrecorded) and the replanner may miss deadlines,
+which it reports in /diagnostics and this command repeats.
 
 Waiting for the graph is by counts (nodes, endpoints, matched publishers and subscriptions),
 never by sleeping. A node that exits during the run stops the others; the bag is closed (so it
@@ -48,10 +55,10 @@ from .cli import _check_output, BadInput
 
 NODE_NAMES = ('insertion_device', 'ultrasound_tracker', 'curvature_estimator', 'replanner')
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
-DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 100 s
+DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
-END_GRACE_S = 0.5             # wall [s] for the last step's messages after procedure_done
+END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
 STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
 DOMAIN_ID_MAX = 232            # largest domain id Fast DDS accepts
 PROGRESS_PERIOD_S = 0.2        # wall [s] between progress line updates

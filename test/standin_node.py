@@ -9,7 +9,8 @@ once. The replanner stand-in publishes procedure_started at t = 0, then reaches 
 targets one per interval, then procedure_done.
 Parameters: `die_at` [s] (SIGKILL itself at that simulated time), `deadline_misses` (what the
 replanner stand-in reports in /diagnostics), `silent_from`/`silent_to` [s] (no gate messages
-in between), `skip_endpoint` (a topic of the spec it does not offer). It prints its environment on its first line (the tests read the node log).
+in between), `skip_endpoint` (a topic of the spec it does not offer). It prints its
+environment on its first line (the tests read the node log).
 """
 
 import os
@@ -105,7 +106,8 @@ class StandInNode(Node):
         msg.header.stamp = stamp
         self.pubs[topic].publish(msg)
         if '/needle/joint_states' in self.pubs:
-            self.pubs['/needle/joint_states'].publish(conv.joint_state_to_msg(1e-3 * t, 0.0, stamp))
+            joints = conv.joint_state_to_msg(1e-3 * t, 0.0, stamp)
+            self.pubs['/needle/joint_states'].publish(joints)
         if self.spec.name == 'replanner':
             self._on_interval(t)
 
