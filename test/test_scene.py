@@ -46,8 +46,12 @@ def test_shipped_scenes_load(path):
     assert len(scene.target_names()) == len(set(scene.target_names())) >= 1
 
 
-def test_nine_shipped_scenes():
-    assert len(list(SCENES.glob('*.yaml'))) == 9
+def test_benchmark_scenes_are_shipped():
+    """The nine benchmark scenes are in config/scenes (the project adds its own beside them)."""
+    names = {p.stem for p in SCENES.glob('*.yaml')}
+    assert names >= {'biopsy-3d-7', 'biopsy-3d-7-moving', 'fig4-4-behind', 'fig4-4-in-front',
+                     'homogeneous-3d-5-moving', 'prostate-10', 'unreachable-behind-obstacle',
+                     'workspace-large', 'workspace-small'}
 
 
 def test_prostate_2d_lifting_and_defaults():
