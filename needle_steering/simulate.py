@@ -414,42 +414,77 @@ def _error_boxes(ax, results: Sequence[RunResult], names: Sequence[str], title: 
     ax.set_title(title)
 
 
-def _curvature_panel(ax, results: Sequence[RunResult], names: Sequence[str]) -> None:
-    """Estimated and true natural curvature against depth, coloured by target (Fig. 5.5b)."""
-    from matplotlib.lines import Line2D
+def _curvature_per_target(ax, results: Sequence[RunResult], names: Sequence[str]) -> None:
+    """True and estimated natural curvature of the intervals steered to each target (5.5b)."""
+    from matplotlib.patches import Patch
 
+    from .plotting import PALETTE
+
+    kappa = np.vstack([r.kappa for r in results]) if results else np.zeros((0, 5))
+    style = {'widths': 0.32, 'flierprops': {'markersize': 2}, 'patch_artist': True}
+    for column, offset, color in ((3, -0.18, '0.8'), (2, 0.18, PALETTE[4])):
+        data = [kappa[kappa[:, 4] == k, column] for k in range(len(names))]
+        positions = [k + 1 + offset for k, d in enumerate(data) if len(d)]
+        if positions:
+            ax.boxplot([d for d in data if len(d)], positions=positions,
+                       medianprops={'color': 'black'}, boxprops={'facecolor': color}, **style)
+    ax.set_xticks(range(1, len(names) + 1), names)
+    ax.set_xlim(0.4, len(names) + 0.6)
+    ax.set_xlabel('target steered to')
+    ax.set_ylabel(r'natural curvature $\kappa$ [1/m]')
+    ax.set_title('b) curvature along the path to each target')
+    ax.legend(handles=[Patch(fc='0.8', ec='black', label='true (tissue)'),
+                       Patch(fc=PALETTE[4], ec='black', label=r'estimate $\kappa_{max}$')],
+              fontsize=6.5, frameon=False, loc='best')
+
+
+def _curvature_by_depth(ax, results: Sequence[RunResult], scene: Scene) -> None:
+    """Estimate against tip depth over the tissue's depth bands (Fig. 5.4, all runs)."""
     from .plotting import CM, PALETTE
 
     kappa = np.vstack([r.kappa for r in results]) if results else np.zeros((0, 5))
-    ax.scatter(kappa[:, 1] * CM, kappa[:, 3], s=3, color='0.55', marker='_', lw=0.8,
-               zorder=2)
-    for k, name in enumerate(list(names) + ['(none)']):
-        rows = kappa[kappa[:, 4] == (k if k < len(names) else -1)]
-        if len(rows):
-            ax.scatter(rows[:, 1] * CM, rows[:, 2], s=2.5, color=PALETTE[k % len(PALETTE)],
-                       alpha=0.6, lw=0, zorder=3)
+    lo, hi = scene.workspace.min[2], scene.workspace.max[2]
+    z = np.linspace(lo, hi, 400)
+    ax.plot(z * CM, scene.kappa0 * np.asarray(scene.tissue.scale_at(z)), color='0.3', lw=1.0,
+            ls='--', label=r'tissue model $\kappa_0 \cdot$ band', zorder=4)
+    ax.scatter(kappa[:, 1] * CM, kappa[:, 3], s=2, color='0.65', lw=0, zorder=2,
+               label='true, per interval')
+    edges = np.linspace(lo, hi, 41)
+    bins = np.digitize(kappa[:, 1], edges) - 1
+    stats = [(0.5 * (edges[b] + edges[b + 1]), *np.percentile(kappa[bins == b, 2], [25, 50, 75]))
+             for b in range(len(edges) - 1) if np.sum(bins == b) >= 3]
+    if stats:
+        mid, q1, median, q3 = np.array(stats).T
+        ax.fill_between(mid * CM, q1, q3, color=PALETTE[4], alpha=0.35, lw=0, zorder=3,
+                        label='estimate, interquartile')
+        ax.plot(mid * CM, median, color=PALETTE[0], lw=1.2, zorder=5, label='estimate, median')
+    ax.set_xlim(lo * CM, hi * CM)
     ax.set_xlabel('tip depth z [cm]')
     ax.set_ylabel(r'natural curvature $\kappa$ [1/m]')
-    ax.set_title('b) curvature along the paths')
-    handles = [Line2D([], [], ls='', marker='_', ms=6, color='0.55', label='true (tissue)')]
-    handles += [Line2D([], [], ls='', marker='o', ms=3, color=PALETTE[k % len(PALETTE)],
-                       label=f'estimate, to {name}') for k, name in enumerate(names)]
-    ax.legend(handles=handles, fontsize=6, frameon=False, ncols=2, loc='best')
+    ax.set_title('c) curvature against depth')
+    ax.legend(fontsize=6.5, frameon=False, loc='best')
 
 
-def plot_monte_carlo(path: str | os.PathLike, results: Sequence[RunResult],
-                     names: Sequence[str], title: str) -> None:
-    """Draw Fig. 5.5 (a: targeting error per target, b: curvature along the paths)."""
+def plot_monte_carlo(path: str | os.PathLike, results: Sequence[RunResult], scene: Scene,
+                     title: str) -> None:
+    """
+    Draw Fig. 5.5 over many runs and write it as a PNG atomically.
+
+    a) targeting error per target, b) true and estimated curvature on the way to each target,
+    c) the estimate against depth over the tissue's depth bands (Fig. 5.4).
+    """
     from matplotlib import rc_context
     from matplotlib.figure import Figure
 
     from .plotting import _save_atomic, DPI, STYLE
 
+    names = scene.target_names()
     with rc_context(STYLE):
-        fig = Figure(figsize=(9.0, 3.8), dpi=DPI, layout='constrained')
-        left, right = fig.subplots(1, 2)
-        _error_boxes(left, results, names, f'a) targeting error, {len(results)} runs')
-        _curvature_panel(right, results, names)
+        fig = Figure(figsize=(13.0, 3.9), dpi=DPI, layout='constrained')
+        axes = fig.subplots(1, 3)
+        _error_boxes(axes[0], results, names, f'a) targeting error, {len(results)} runs')
+        _curvature_per_target(axes[1], results, names)
+        _curvature_by_depth(axes[2], results, scene)
         fig.suptitle(title, fontsize=10)
         _save_atomic(fig, [], path)
 
@@ -594,6 +629,6 @@ def _plot(args: argparse.Namespace, scene: Scene, results: dict[str, list[RunRes
                  reach_order=[name for _, name in reached],
                  retraction_states=r.retraction_states, title=title, scene=scene)
     else:
-        plot_monte_carlo(args.plot, runs, names, f'{scene.name}, {args.strategy}, '
+        plot_monte_carlo(args.plot, runs, scene, f'{scene.name}, {args.strategy}, '
                          f'{len(runs)} runs')
 

@@ -1,5 +1,6 @@
 """Run reports (contracts/topics.md): nearest-sample errors, cut length, clearance, latencies."""
 
+import importlib.util
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -346,3 +347,51 @@ def test_report_refuses_a_missing_or_empty_bag(tmp_path):
         run_report([str(junk)])
     with pytest.raises(BadInput, match='is a directory'):
         run_report([str(junk), '--json', str(tmp_path)])
+
+
+def test_report_command_exits_two_on_bad_input(tmp_path, capsys):
+    from needle_steering import cli
+
+    assert cli.main(['report', str(tmp_path / 'nope')]) == 2
+    err = capsys.readouterr().err
+    assert err == f'needle-steering report: error: {tmp_path / "nope"}: no such bag\n'
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(importlib.util.find_spec('needle_steering.core.closed_loop') is None,
+                    reason='core.closed_loop has not landed yet')
+def test_bag_of_a_closed_loop_run_reports_what_simulate_reports(tmp_path):
+    """A run recorded as the truth topics gives the in-process report, cut length aside."""
+    pytest.importorskip('rclpy')
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    from needle_steering import bagio
+    from needle_steering.core.closed_loop import run_closed_loop
+    from needle_steering.ros import conversions as conv
+
+    scene_file = SCENE_FILE.with_name('homogeneous-3d-5-moving.yaml')
+    record = run_closed_loop(load_scene(scene_file), 'multi', seed=2)
+    expected = report_from_record(record)
+    bag = tmp_path / 'run'
+    with bagio.BagWriter(bag, BAG_TOPICS) as writer:
+        writer.write('/sim/scene', 0, serialize_message(String(data=scene_file.read_text())))
+        started = {'event': 'procedure_started', 'stamp': 0.0, 'strategy': 'multi', 'seed': 2}
+        for event in [started] + [e.to_dict() for e in record.events]:
+            writer.write('/needle/events', int(event['stamp'] * 1e9),
+                         serialize_message(conv.event_to_msg(event)))
+        for t, pose, targets in zip(record.stamps, record.true_tip, record.true_targets):
+            t_ns = int(round(t * 1e9))
+            stamp = conv.nanoseconds_to_stamp(t_ns)
+            writer.write('/sim/tip_pose', t_ns, serialize_message(conv.pose_to_msg(pose, stamp)))
+            writer.write('/sim/targets', t_ns, serialize_message(
+                conv.positions_to_pose_array(targets, stamp)))
+    out = tmp_path / 'report.json'
+    assert run_report([str(bag), '--json', str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report['targets'] == expected['targets']
+    assert report['duration_s'] == pytest.approx(expected['duration_s'])
+    # The tip path's chords against the simulation's own forward length.
+    assert report['insertion_length_m'] == pytest.approx(expected['insertion_length_m'],
+                                                         rel=5e-3)

@@ -168,9 +168,6 @@ def test_figures(fake, tmp_path, capsys):
 
 def test_cli_wiring_exits_two_on_bad_input(tmp_path, capsys):
     from needle_steering import cli
-    parser = cli.build_parser()
-    if 'simulate' not in parser._subparsers._group_actions[0].choices:
-        pytest.skip('simulate is not wired into cli.py yet')
     assert cli.main(['simulate', SCENE, '--runs', '0']) == 2
     assert cli.main(['simulate', str(tmp_path / 'nope.yaml')]) == 2
     err = capsys.readouterr().err
@@ -179,15 +176,43 @@ def test_cli_wiring_exits_two_on_bad_input(tmp_path, capsys):
 
 @pytest.mark.skipif(not HAVE_CLOSED_LOOP, reason='core.closed_loop has not landed yet')
 @pytest.mark.timeout(120)
-def test_one_real_run_in_worker_processes(tmp_path, capsys):
-    out = tmp_path / 'runs.json'
-    png = tmp_path / 'run.png'
-    assert simulate.run(parse([SCENE, '--jobs', '2', '--json', str(out),
-                               '--plot', str(png)])) == 0
+def test_one_real_run(monkeypatch, tmp_path, capsys):
+    from needle_steering.core.closed_loop import targeting_errors
+
+    records = []
+
+    def keep(scene, strategy, seed, delta):
+        records.append(real(scene, strategy, seed, delta))
+        return records[-1]
+
+    real = simulate._run_closed_loop
+    monkeypatch.setattr(simulate, '_run_closed_loop', keep)
+    out, png = tmp_path / 'runs.json', tmp_path / 'run.png'
+    assert simulate.run(parse([SCENE, '--json', str(out), '--plot', str(png)])) == 0
     report = json.loads(out.read_text())['runs'][0]
     assert list(report) == REPORT_KEYS and report['seed'] == 0
     assert all(t['reached'] for t in report['targets'])
-    assert max(t['error_m'] for t in report['targets']) <= 1e-3
-    assert report['insertion_length_m'] > 0.0
+    # The report's nearest-sample errors are the closed loop's own.
+    errors = targeting_errors(records[0])
+    assert {t['name']: t['error_m'] for t in report['targets']} == pytest.approx(errors)
+    assert max(errors.values()) <= 1e-3
+    assert report['insertion_length_m'] == records[0].insertion_length
+    assert report['min_obstacle_clearance_m'] is None  # the scene has no obstacles
+    assert report['replan_latency_s']['p95'] > 0.0
     assert png.read_bytes()[:4] == b'\x89PNG'
     assert 'reach rate 5/5 (100.0 %)' in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not HAVE_CLOSED_LOOP, reason='core.closed_loop has not landed yet')
+@pytest.mark.timeout(180)
+def test_real_runs_in_worker_processes_match_in_process_runs(tmp_path):
+    """Both strategies, seed 0, in two spawned workers: the same reports as in process."""
+    pooled = simulate.simulate_runs(SCENE, simulate.STRATEGIES, [0], jobs=2)
+    local = simulate.simulate_runs(SCENE, simulate.STRATEGIES, [0], jobs=1)
+    for strategy in simulate.STRATEGIES:
+        a, b = pooled[strategy][0], local[strategy][0]
+        assert not a.error and not b.error
+        # Everything but the wall-clock latencies repeats.
+        assert dict(a.report, replan_latency_s=None) == dict(b.report, replan_latency_s=None)
+    ratio = simulate.cost_ratios(pooled['multi'], pooled['sequential'])
+    assert ratio.shape == (1,) and 0.0 < ratio[0] < 1.0
