@@ -10,9 +10,11 @@ late) with a deeper queue.
 from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-# Tip poses at 25 Hz: the newest sample matters, a lost one is replaced 40 ms later.
+# Tip poses at 25 Hz: best effort (a lost one is replaced 40 ms later), but with a queue of
+# 2 s of samples: the estimator fits every sample of an interval, and at 10x simulated speed a
+# replanner busy planning for 100 ms would otherwise drop the 25 samples that arrive meanwhile.
 SENSOR_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=5,
+    history=HistoryPolicy.KEEP_LAST, depth=50,
     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 
 # Interval commands to the insertion device: never dropped (E7: never best effort).
