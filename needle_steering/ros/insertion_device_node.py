@@ -210,6 +210,8 @@ class InsertionDeviceNode(Node):
     def _refuse(self, counter: str, message: str) -> None:
         self._counts[counter] += 1
         self.get_logger().warning(message)
+        # At once, not at the next periodic status: each refusal is a WARN naming it.
+        self._publish_diagnostics(message)
 
     # -- the truth timeline -----------------------------------------------------------------
 
@@ -299,15 +301,18 @@ class InsertionDeviceNode(Node):
         joints.velocity = [speed, 0.0]
         self._joints_pub.publish(joints)
 
-    def _publish_diagnostics(self) -> None:
+    def _publish_diagnostics(self, refusal: str = '') -> None:
         level, message = 'OK', 'executing commands'
         if not self._commanded_once:
             message = 'waiting for the first command'
         if self.watchdog == 'stale':
             level, message = 'WARN', (f'watchdog: no command for {self._without_command} '
                                       'intervals, holding')
+        if refusal:
+            level, message = 'WARN', refusal
         if self._in_margin:
-            level, message = 'ERROR', 'true tip within the safety margin of an obstacle'
+            level, message = 'ERROR', ('true tip within the safety margin of an obstacle'
+                                       + (f'; {refusal}' if refusal else ''))
         values = {'depth_m': self._sim.depth, 'insertion_length_m': self._sim.insertion_length,
                   'rotation_rad': self._rotation, 'watchdog': self.watchdog,
                   'intervals_without_command': self._without_command,
