@@ -297,16 +297,34 @@ def choose_domain_id(pid: int | None = None, caller: str | None = None) -> int:
     return domain
 
 
+def network_environment(discovery_range: str = 'LOCALHOST',
+                        static_peers: str = '') -> dict[str, str | None]:
+    """
+    Return the discovery variables of the graph (None: unset).
+
+    An inherited ROS_STATIC_PEERS is dropped unless given here: static peers are contacted
+    whatever the discovery range, so they would take a LOCALHOST graph off the machine.
+    """
+    return {'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery_range,
+            'ROS_STATIC_PEERS': static_peers or None}
+
+
 def child_environment(domain_id: int, discovery_range: str = 'LOCALHOST',
-                      base: Mapping[str, str] | None = None) -> dict[str, str]:
+                      base: Mapping[str, str] | None = None,
+                      static_peers: str = '') -> dict[str, str]:
     """
     Return the environment of a node process.
 
-    Loopback discovery (unless told otherwise), the run's domain id, AMENT_PREFIX_PATH (the
-    venv prefix when unset: the PyPI wheels do not set it), unbuffered output for the logs.
+    Loopback discovery (unless told otherwise), no static peers (unless given), the run's
+    domain id, AMENT_PREFIX_PATH (the venv prefix when unset: the PyPI wheels do not set it),
+    unbuffered output for the logs.
     """
     env = dict(os.environ if base is None else base)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = discovery_range
+    for key, value in network_environment(discovery_range, static_peers).items():
+        if value is None:
+            env.pop(key, None)
+        else:
+            env[key] = value
     env['ROS_DOMAIN_ID'] = str(int(domain_id))
     env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
     env['PYTHONUNBUFFERED'] = '1'
@@ -452,6 +470,7 @@ class RunConfig:
     params_file: Path = field(default_factory=default_params_file)
     domain_id: int = 0
     discovery_range: str = 'LOCALHOST'
+    static_peers: str = ''          # ROS_STATIC_PEERS of the graph ('': none)
     specs: tuple[NodeSpec, ...] = NODE_SPECS
     gated: bool = True
     startup_timeout_s: float = STARTUP_TIMEOUT_S
@@ -517,10 +536,14 @@ class Progress:
 
 
 @contextlib.contextmanager
-def _environment(values: Mapping[str, str]):
-    """Set environment variables for the block (rmw reads them at init), then restore them."""
+def _environment(values: Mapping[str, str | None]):
+    """Set (None: unset) variables for the block (rmw reads them at init), then restore them."""
     saved = {key: os.environ.get(key) for key in values}
-    os.environ.update(values)
+    for key, value in values.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
     try:
         yield
     finally:
@@ -663,12 +686,13 @@ class ClosedLoopRun:
         from .ros.qos import TOPIC_TYPES
 
         config = self.config
-        env = child_environment(config.domain_id, config.discovery_range)
+        env = child_environment(config.domain_id, config.discovery_range,
+                                static_peers=config.static_peers)
         context = Context()
         wall0 = time.monotonic()
         outcome = RunOutcome('interrupted', 'interrupted')
         gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
-        with _environment({'ROS_AUTOMATIC_DISCOVERY_RANGE': config.discovery_range}):
+        with _environment(network_environment(config.discovery_range, config.static_peers)):
             rclpy.init(context=context, domain_id=config.domain_id)
             # The events executor costs this process 2.5x less CPU per message than the
             # default one (measured in a run of the real nodes); spun with a timeout (_spin).
@@ -842,6 +866,10 @@ def add_network_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--discovery-range', choices=DISCOVERY_RANGES, default='LOCALHOST',
                         help='ROS_AUTOMATIC_DISCOVERY_RANGE (default: LOCALHOST, nothing '
                         'leaves the machine; SUBNET to reach other machines)')
+    parser.add_argument('--static-peers', default='', metavar='HOSTS',
+                        help='ROS_STATIC_PEERS: semicolon-separated addresses of other '
+                        'machines to discover, whatever the range (default: none; an '
+                        'inherited ROS_STATIC_PEERS is dropped)')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -915,11 +943,14 @@ def run(args: argparse.Namespace) -> int:
         scene_file=Path(scene_file), bag_path=bag, log_dir=bag / 'logs',
         strategy=args.strategy, seed=args.seed, speed=args.speed, delta_s=args.delta,
         timeout_s=args.timeout, params_file=params_file, domain_id=domain,
-        discovery_range=args.discovery_range, specs=tuple(specs), gated=not args.free_run,
+        discovery_range=args.discovery_range, static_peers=args.static_peers,
+        specs=tuple(specs), gated=not args.free_run,
         startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     print(f'scene {closed_loop.scene.name}: {len(specs)} nodes on ROS_DOMAIN_ID={domain} '
-          f'({args.discovery_range}), clock step {closed_loop.plan.step_ns / 1e6:g} ms, '
+          f'({args.discovery_range}'
+          f'{f"; static peers {args.static_peers}" if args.static_peers else ""}), '
+          f'clock step {closed_loop.plan.step_ns / 1e6:g} ms, '
           f'speed {"max" if args.speed is None else f"{args.speed:g}x"}'
           f'{"" if config.gated else " (free run)"}', file=sys.stderr, flush=True)
     with _sigterm_interrupts():

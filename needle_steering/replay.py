@@ -26,7 +26,7 @@ import time
 
 from .cli import BadInput
 from .orchestrator import (_environment, _speed_arg, add_network_arguments, choose_domain_id,
-                           NS_PER_S)
+                           network_environment, NS_PER_S)
 
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
@@ -228,7 +228,7 @@ def _replay(items: Sequence[ReplayItem], types: Mapping[str, str], args: argpars
     from rclpy.node import Node
 
     context = Context()
-    with _environment({'ROS_AUTOMATIC_DISCOVERY_RANGE': args.discovery_range}):
+    with _environment(network_environment(args.discovery_range, args.static_peers)):
         rclpy.init(context=context, domain_id=domain)
         node = None
         try:
