@@ -19,7 +19,9 @@ over (40 ms with the shipped parameters: one tracker period, so each step's samp
 before the next step, and an interval's samples before its boundary). `--speed` caps the
 pace in simulated seconds per wall second; by default the clock goes as fast as the nodes
 keep up. A node that stays silent (a tracker gap, a fault) does not hold the clock: after
-`--stall-timeout` its gate opens until it publishes again, and the run says so. `--free-run`
+`--stall-timeout` its gate opens until it publishes again, and the run says so (the
+replanner's, whose command is for the next interval, holds the clock once more, for as long,
+at the start of that interval: a command arriving after it would be refused). `--free-run`
 drops the gates: the clock then runs at `--speed` regardless, the nodes may fall behind (the
 run counts the tracker samples that went unrecorded) and the replanner may miss deadlines,
 which it reports in /diagnostics and this command repeats.
@@ -739,6 +741,7 @@ class ClosedLoopRun:
         waited = plan.gate_ticks(config.specs)  # the newest tick waited for, per gate [ns]
         stalls = dict.fromkeys(gates, 0)
         open_gate: dict[str, int] = {}  # topic -> arrivals when its gate opened
+        owed: dict[str, int] = {}  # stalled ahead gate -> the stamp it has not delivered [ns]
         t = 0
         driver.publish_clock(t)
         start = time.monotonic()
@@ -751,6 +754,17 @@ class ClosedLoopRun:
                 status = 'timeout'
                 break
             t += step
+            # A stalled ahead gate (the replanner waiting for data falls back only as
+            # simulated time passes) still holds the clock at the interval its message is for:
+            # entering it without the command would make the device refuse it as late.
+            for topic, stamp in list(owed.items()):
+                if t < stamp:
+                    continue
+                del owed[topic]
+                if not self._wait(driver, lambda topic=topic, stamp=stamp: driver.done
+                                  or driver.progress_ns(topic) >= stamp,
+                                  config.stall_timeout_s):
+                    stalls[topic] += 1
             if config.speed is not None:
                 pause = start + t / NS_PER_S / config.speed - time.monotonic()
                 if pause > 0.0:
@@ -780,6 +794,8 @@ class ClosedLoopRun:
                 else:
                     stalls[topic] += 1
                     open_gate[topic] = driver.arrivals(topic)
+                    if plan.gate_ahead_ns.get(topic):
+                        owed[topic] = stamp
             self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start))
         wall = time.monotonic() - start
         self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start), force=True)
