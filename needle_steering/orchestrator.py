@@ -366,8 +366,33 @@ def describe_exit(code: int) -> str:
     return f'exit code {code}'
 
 
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _parent_death_signal() -> Callable[[], None] | None:
+    """
+    Return a preexec function that makes the child get SIGINT when the orchestrator dies.
+
+    A node in its own session outlives a killed orchestrator (kill -9: no cleanup runs); on
+    Linux the kernel can signal it instead. The libc call is looked up here, in the parent,
+    so the child only makes one C call between fork and exec. None where there is no prctl.
+    """
+    if not sys.platform.startswith('linux'):
+        return None
+    try:
+        import ctypes
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(_PR_SET_PDEATHSIG, int(signal.SIGINT))  # as stop_processes begins
+
+
 class NodeProcess:
-    """A node process in its own process group, its output captured to a log file."""
+    """
+    A node process in its own process group, its output captured to a log file.
+
+    It gets SIGINT when the orchestrator's process dies, however (Linux).
+    """
 
     def __init__(self, spec: NodeSpec, argv: Sequence[str], env: Mapping[str, str],
                  log_path: Path) -> None:
@@ -378,7 +403,8 @@ class NodeProcess:
         with log_path.open('wb') as log:
             self._popen = subprocess.Popen(
                 self.argv, env=dict(env), stdin=subprocess.DEVNULL, stdout=log,
-                stderr=subprocess.STDOUT, start_new_session=True)
+                stderr=subprocess.STDOUT, start_new_session=True,
+                preexec_fn=_parent_death_signal())
 
     @property
     def name(self) -> str:
