@@ -13,6 +13,7 @@ import json
 import os
 from pathlib import Path
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -265,3 +266,91 @@ def test_replayed_recovery_reaches_a_subscriber(complete_bag, tmp_path, ros_cont
         events = [json.loads(m.data)['event'] for m in received['/needle/events']]
     assert events == [json.loads(m.data)['event'] for t, _, m in expected
                       if t == '/needle/events']
+
+
+# --- A real recorder killed mid-run ----------------------------------------------------------
+
+RUN_TIMEOUT_S = 240  # wall [s]
+
+
+def _reference_count(mcap_path: Path) -> int:
+    """Messages mcap's own non-seeking reader gets out of a crashed file before it fails."""
+    from mcap.reader import NonSeekingReader
+
+    count = 0
+    with mcap_path.open('rb') as stream:
+        try:
+            for _ in NonSeekingReader(stream).iter_messages(log_time_order=False):
+                count += 1
+        except Exception:  # noqa: BLE001 - a truncated file ends in some parse error
+            pass
+    return count
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+def test_orchestrator_killed_mid_run(tmp_path, ros_context, spin, wait_for, capsys):
+    """
+    kill -9 of `needle-steering run` itself (the recorder): its nodes exit, the bag is read.
+
+    The bag then has no metadata.yaml and an .mcap without summary or footer, cut wherever the
+    writer was; report and replay recover every complete chunk of it.
+    """
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from needle_steering.ros.qos import JOINT_STATES_TOPIC, TOPIC_QOS
+
+    depth = [0.0]
+    probe = Node('recorder_kill_probe', context=ros_context)
+    probe.create_subscription(JointState, JOINT_STATES_TOPIC,
+                              lambda msg: depth.__setitem__(0, max(depth[0], msg.position[0])),
+                              TOPIC_QOS[JOINT_STATES_TOPIC])
+    spin(probe)
+    bag = tmp_path / 'bag'
+    with (tmp_path / 'run.log').open('w') as log:
+        proc = subprocess.Popen(
+            [sys.executable, '-m', 'needle_steering.cli', 'run', str(SCENE_FILE), '--record',
+             str(bag), '--domain-id', os.environ['ROS_DOMAIN_ID']],
+            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            assert wait_for(lambda: depth[0] >= 0.008 or proc.poll() is not None,
+                            timeout_s=RUN_TIMEOUT_S)
+            assert proc.poll() is None, (tmp_path / 'run.log').read_text()
+            proc.send_signal(signal.SIGKILL)
+            assert proc.wait(timeout=30) == -signal.SIGKILL
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    nodes = json.loads((bag / 'logs' / 'processes.json').read_text())
+
+    def all_gone():
+        for node in nodes:
+            try:
+                os.kill(node['pid'], 0)
+            except ProcessLookupError:
+                continue
+            return False
+        return True
+
+    assert wait_for(all_gone, timeout_s=30.0), 'node processes outlived the orchestrator'
+    assert not (bag / 'metadata.yaml').exists()
+    contents = bagio.read_bag(bag)
+    assert contents.recovered and contents.loss.summary_missing
+    loss = contents.loss
+    assert loss.messages_recovered == _reference_count(bag / 'bag_0.mcap') > 0
+    assert contents.topic('/sim/tip_pose') and contents.topic('/needle/events')
+    capsys.readouterr()
+    out = tmp_path / 'report.json'
+    assert main(['report', str(bag), '--json', str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f'bag {bag} was not closed by its recorder: recovered '
+                           f'{loss.messages_recovered} messages in {loss.chunks_recovered} '
+                           f'chunks; {loss.bytes_lost} of {loss.bytes_total} bytes unreadable')
+    report = json.loads(out.read_text())
+    assert report['insertion_length_m'] > 0.0
+    result = replay(bag, '--speed', 'max')
+    assert result.returncode == 0, result.stderr
+    assert (f'replaying the {loss.messages_recovered} messages of {loss.chunks_recovered} '
+            'complete chunks') in result.stderr
