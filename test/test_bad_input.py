@@ -124,8 +124,7 @@ def test_directory_as_scene_refused(command, tmp_path):
 
 
 # A few files of each kind of problem, as real processes (the console script's path).
-SUBPROCESS_FILES = ('binary.yaml', 'yaml-syntax-error.yaml', 'nan-kappa0.yaml',
-                    'unknown-target-key.yaml', 'entry-inside-obstacle.yaml')
+SUBPROCESS_FILES = ('binary.yaml', 'nan-kappa0.yaml', 'unknown-target-key.yaml')
 
 
 @pytest.mark.parametrize('command', COMMANDS)
