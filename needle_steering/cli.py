@@ -20,6 +20,23 @@ class BadInput(Exception):
     """Input the user can fix; reported on one line with exit code 2."""
 
 
+class RunFailure(Exception):
+    """A failure of the run itself (e.g. ROS 2 cannot start); one line, exit code 1."""
+
+
+def init_ros(context, domain_id: int) -> None:
+    """
+    Initialise an rclpy context; a failure (rmw, discovery or security settings) is RunFailure.
+
+    With ROS_SECURITY_STRATEGY=Enforce, for one, a process without valid keys cannot start.
+    """
+    import rclpy
+    try:
+        rclpy.init(context=context, domain_id=domain_id)
+    except Exception as exc:  # noqa: BLE001 - rclpy's RCLError lives in a private module
+        raise RunFailure(f'cannot start ROS 2: {" ".join(str(exc).split())}') from None
+
+
 class _Parser(argparse.ArgumentParser):
     """ArgumentParser whose errors are one line (no usage dump) and exit 2."""
 
@@ -126,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     except (SceneError, BadInput) as exc:
         print(f'needle-steering {args.command}: error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
+    except RunFailure as exc:
+        print(f'needle-steering {args.command}: {exc}', file=sys.stderr)
+        return EXIT_FAILURE
     except KeyboardInterrupt:
         print(f'needle-steering {args.command}: interrupted', file=sys.stderr)
         return EXIT_FAILURE

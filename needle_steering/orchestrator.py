@@ -53,7 +53,7 @@ from typing import IO
 
 import yaml
 
-from .cli import _check_output, BadInput
+from .cli import _check_output, BadInput, init_ros
 
 NODE_NAMES = ('insertion_device', 'ultrasound_tracker', 'curvature_estimator', 'replanner')
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
@@ -721,7 +721,7 @@ class ClosedLoopRun:
         outcome = RunOutcome('interrupted', 'interrupted')
         gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
         with _environment(network_environment(config.discovery_range, config.static_peers)):
-            rclpy.init(context=context, domain_id=config.domain_id)
+            init_ros(context, config.domain_id)
             # The events executor costs this process 2.5x less CPU per message than the
             # default one (measured in a run of the real nodes); spun with a timeout (_spin).
             executor = EventsExecutor(context=context)

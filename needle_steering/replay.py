@@ -24,7 +24,7 @@ from pathlib import Path
 import sys
 import time
 
-from .cli import BadInput
+from .cli import BadInput, init_ros
 from .orchestrator import (_environment, _speed_arg, add_network_arguments, choose_domain_id,
                            network_environment, NS_PER_S)
 
@@ -229,7 +229,7 @@ def _replay(items: Sequence[ReplayItem], types: Mapping[str, str], args: argpars
 
     context = Context()
     with _environment(network_environment(args.discovery_range, args.static_peers)):
-        rclpy.init(context=context, domain_id=domain)
+        init_ros(context, domain)
         node = None
         try:
             node = Node('bag_replay', context=context, start_parameter_services=False)
