@@ -152,4 +152,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    # Run as `python -m needle_steering.cli`, this file is __main__ while the subcommands
+    # raise the BadInput and RunFailure of needle_steering.cli: use that module's main.
+    from needle_steering.cli import main as package_main
+    sys.exit(package_main())
