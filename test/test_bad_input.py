@@ -278,3 +278,23 @@ def test_mutated_scene_documents_load_or_are_refused(doc):
         plan = read_plan(out / 'plan.json')
         assert validate_plan(plan, scene) == []
         assert sorted(plan.reached + plan.unreached) == sorted(scene.target_names())
+
+
+@pytest.mark.parametrize('argv, expected', [
+    (['run', str(SCENES / 'short-3d-2.yaml'), '--record', '{nonempty}'], 'not empty'),
+    (['simulate', str(SCENES / 'short-3d-2.yaml'), '--runs', '0'], '--runs'),
+    (['report', '{missing}'], 'no such bag'),
+    (['replay', '{missing}'], 'no such bag'),
+])
+def test_bad_options_of_other_modules_in_a_real_process(argv, expected, tmp_path):
+    """BadInput raised outside cli.py is one line too when run as `python -m ...cli`."""
+    nonempty = tmp_path / 'full'
+    nonempty.mkdir()
+    (nonempty / 'keep').write_text('x')
+    argv = [a.format(nonempty=nonempty, missing=tmp_path / 'missing') for a in argv]
+    proc = subprocess.run([sys.executable, '-m', 'needle_steering.cli', *argv],
+                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert_refused(proc.returncode, proc.stderr, argv[0])
+    assert expected in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['full']
+    assert [p.name for p in nonempty.iterdir()] == ['keep']

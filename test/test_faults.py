@@ -458,3 +458,18 @@ def test_every_node_process_gets_private_discovery(options, expected_range, expe
         assert process.parent_env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': expected_range,
                                       'ROS_STATIC_PEERS': expected_peers}
     assert len({p.env['ROS_DOMAIN_ID'] for p in started}) == 1
+
+
+@pytest.mark.timeout(RUN_TIMEOUT_S)
+def test_enforced_security_without_keys_refuses_to_start(tmp_path):
+    """SROS2 with ROS_SECURITY_STRATEGY=Enforce and no keystore: nothing starts, one line."""
+    env = dict(os.environ, ROS_SECURITY_ENABLE='true', ROS_SECURITY_STRATEGY='Enforce',
+               ROS_SECURITY_KEYSTORE=str(tmp_path / 'no-keystore'))
+    bag = tmp_path / 'bag'
+    result = subprocess.run(run_command(bag, CONFIG), capture_output=True, text=True,
+                            timeout=RUN_TIMEOUT_S, cwd=ROOT, env=env)
+    assert result.returncode == 1
+    assert 'Traceback' not in result.stderr
+    assert result.stderr.splitlines()[-1].startswith(
+        'needle-steering run: cannot start ROS 2: failed to initialize rcl: SECURITY ERROR')
+    assert not bag.exists()
