@@ -797,6 +797,9 @@ class ClosedLoopRun:
                     self._wait(driver, lambda: driver.done, pause)
             driver.publish_clock(t)
             self._sim_time_s = t / NS_PER_S
+            # Every step, not only when a wait times out: a gate whose node died unseen
+            # (the estimator's, once per interval) would let the device go on a whole interval.
+            self.check_processes()
             for topic in gates:
                 period = plan.gate_periods_ns[topic]
                 tick = t // period * period  # the node's newest tick by now
