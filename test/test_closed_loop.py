@@ -1,0 +1,134 @@
+"""Closed-loop runs in one process (core/closed_loop.py): the issue's acceptance, a few seeds."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from needle_steering.core.closed_loop import run_closed_loop, RunRecord, targeting_errors
+from needle_steering.core.scene import load_scene, parse_scene
+
+SCENES = Path(__file__).resolve().parent.parent / 'config' / 'scenes'
+
+
+def _load(name: str):
+    return load_scene(str(SCENES / f'{name}.yaml'))
+
+
+def _short_scene():
+    """Two breathing targets 3-4 cm deep, one obstacle, banded noisy tissue."""
+    return parse_scene({
+        'name': 'short-2-moving', 'dimension': 3,
+        'workspace': {'min': [-0.02, -0.02, 0.0], 'max': [0.02, 0.02, 0.06]},
+        'entry': {'position': [0.0, 0.0, 0.0]},
+        'needle': {'kappa0': 20.0},
+        'safety_margin': 0.0005,
+        'targets': [
+            {'name': 'T1', 'position': [0.006, -0.004, 0.042],
+             'motion': {'kind': 'sinusoid', 'amplitude': [0.0015, 0.001, 0.0005],
+                        'period': 5.0, 'phase': 1.0}},
+            {'name': 'T2', 'position': [0.001, 0.004, 0.03],
+             'motion': {'kind': 'sinusoid', 'amplitude': [-0.001, 0.0015, 0.001],
+                        'period': 5.0, 'phase': 4.0}},
+        ],
+        'obstacles': [{'name': 'O1', 'sphere': {'center': [0.0, 0.0, 0.02], 'radius': 0.003}}],
+        'tissue': {'kappa_layers': [{'z_min': 0.0, 'z_max': 0.02, 'scale': 1.0},
+                                    {'z_min': 0.02, 'z_max': 0.06, 'scale': 0.9}],
+                   'kappa_noise': 0.05, 'phi_noise_deg': 3.0},
+        'tracking': {'rate_hz': 25, 'position_noise': 0.0002},
+    })
+
+
+def _check_record(record: RunRecord, scene) -> dict[str, float]:
+    """Check the record's shapes and bookkeeping; return the targeting errors."""
+    n, t = len(scene.targets), record.stamps.size
+    assert record.stamps[0] == 0.0 and np.all(np.diff(record.stamps) > 0.0)
+    assert record.true_tip.shape == record.measured_tip.shape == (t, 4, 4)
+    assert record.true_targets.shape == (t, n, 3)
+    assert record.target_names == scene.target_names()
+    assert record.kappa_estimate.shape == record.kappa_true.shape
+    np.testing.assert_array_equal(record.kappa_estimate[:, 0], record.kappa_true[:, 0])
+    assert record.replan_latency_s.shape == (len(record.commands),)
+    assert len(record.applied) == len(record.commands) - 1
+    inserted = sum(a.length for a in record.applied if a.kind == 'insert')
+    assert record.insertion_length == pytest.approx(inserted)
+    assert record.path_points.shape[1] == 3 and record.retraction_states.shape[1] == 3
+    assert record.events[-1].event == 'procedure_done'
+    assert record.duration_s == pytest.approx(record.events[-1].stamp)
+    # The true tip never entered an obstacle (sampled at the tracker's rate).
+    assert record.min_obstacle_clearance >= 0.0
+    # The needle is out at the end.
+    np.testing.assert_allclose(record.true_tip[-1, :3, 3], scene.entry_position, atol=1e-9)
+    return targeting_errors(record)
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_biopsy_reaches_every_moving_target_accurately(seed):
+    scene = _load('biopsy-3d-7-moving')
+    record = run_closed_loop(scene, 'multi', seed)
+    errors = _check_record(record, scene)
+    assert sorted(errors) == sorted(scene.target_names())
+    values = np.array(list(errors.values()))
+    assert values.mean() <= 5e-4 and values.max() <= 1e-3
+    # The tissue is banded: the true curvature per interval spans the bands (Fig. 5.4).
+    assert record.kappa_true[:, 1].min() < 18.0 < 21.0 < record.kappa_true[:, 1].max()
+    # Reinsertions from retraction states: the tree-like path of MT-RRT.
+    assert len(record.retraction_states) >= 3
+    assert np.isnan(record.path_points).any()
+
+
+def test_homogeneous_multi_target_cuts_less_than_sequential():
+    scene = _load('homogeneous-3d-5-moving')
+    multi = run_closed_loop(scene, 'multi', 0)
+    sequential = run_closed_loop(scene, 'sequential', 0)
+    for record in (multi, sequential):
+        errors = _check_record(record, scene)
+        assert sorted(errors) == sorted(scene.target_names())
+        assert max(errors.values()) <= 1e-3
+    # Fig. 5.6: 36 % less over 50 runs in the thesis; this seed's ratio.
+    assert multi.insertion_length / sequential.insertion_length <= 0.66
+    entries = [e for e in sequential.events if e.event == 'entry_aim']
+    assert len(entries) == len(scene.targets)
+
+
+def test_same_seed_same_run():
+    scene = _short_scene()
+    first, second = (run_closed_loop(scene, 'multi', 3) for _ in range(2))
+    assert [e.to_dict() for e in first.events] == [e.to_dict() for e in second.events]
+    assert first.commands == second.commands and first.applied == second.applied
+    np.testing.assert_array_equal(first.true_tip, second.true_tip)
+    np.testing.assert_array_equal(first.measured_tip, second.measured_tip)
+    np.testing.assert_array_equal(first.kappa_estimate, second.kappa_estimate)
+    other = run_closed_loop(scene, 'multi', 4)
+    assert not np.array_equal(other.measured_tip[:25], first.measured_tip[:25])
+
+
+def test_short_intervals_keep_accuracy_and_report_latency():
+    scene = _short_scene()
+    record = run_closed_loop(scene, 'multi', 0, delta=0.1)
+    errors = _check_record(record, scene)
+    assert sorted(errors) == ['T1', 'T2']
+    assert max(errors.values()) <= 1e-3
+    assert record.delta == 0.1
+    # One latency per interval, all recorded (their size depends on the machine).
+    assert record.replan_latency_s.size == len(record.commands) > 300
+    assert np.all(record.replan_latency_s > 0.0)
+    # Commands are one tenth of a second long and about 0.5 mm.
+    inserts = [c.length for c in record.commands if c.kind == 'insert' and c.length > 0.0]
+    assert np.median(inserts) == pytest.approx(5e-4, rel=0.3)
+
+
+def test_targeting_error_is_true_tip_to_true_target_at_the_reach_stamp():
+    scene = _short_scene()
+    record = run_closed_loop(scene, 'sequential', 1)
+    errors = targeting_errors(record)
+    for event in record.events:
+        if event.event != 'target_reached':
+            continue
+        k = int(np.argmin(np.abs(record.stamps - event.stamp)))
+        j = record.target_names.index(event.target)
+        expected = np.linalg.norm(record.true_tip[k, :3, 3] - scene.targets[j].position_at(
+            record.stamps[k]))
+        assert errors[event.target] == pytest.approx(expected)
+        # The procedure's own estimate of it is close to the truth.
+        assert abs(event.extra['estimated_error_m'] - errors[event.target]) < 3e-4
