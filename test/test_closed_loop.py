@@ -57,8 +57,12 @@ def _check_record(record: RunRecord, scene) -> dict[str, float]:
     assert record.duration_s == pytest.approx(record.events[-1].stamp)
     # The true tip never entered an obstacle (sampled at the tracker's rate).
     assert record.min_obstacle_clearance >= 0.0
-    # The needle is out at the end.
-    np.testing.assert_allclose(record.true_tip[-1, :3, 3], scene.entry_position, atol=1e-9)
+    # The needle is out at the end (the last tracker sample may precede the last interval's
+    # end by a fraction of a sample period).
+    moved = [a for a in record.applied if a.kind != 'hold']
+    assert moved[-1].kind == 'retract' and moved[-1].depth == 0.0
+    assert np.linalg.norm(record.true_tip[-1, :3, 3] - scene.entry_position) <= \
+        moved[-1].length / moved[-1].duration / 25.0 + 1e-9
     return targeting_errors(record)
 
 

@@ -55,16 +55,17 @@ jump, no command is issued on it: the next interval is a hold.
 
 Target motion. Each target's (and obstacle's) tracked position is fitted over the last
 `history_s` with a constant velocity plus a sinusoid whose period is searched (breathing),
-chosen over the line by BIC and only once 1.4 periods have been seen; a line is used after
-10 s, before that the latest position. Mean (p95) error of the position predicted 2 s ahead,
-0.2 mm tracker noise, 5 seeds x 10-60 s, scene order of all targets:
+chosen over the line by BIC once two periods have been seen; a line after 10 s, before that
+the latest position. Mean (p95) error of the position predicted 2 s ahead, 0.2 mm tracker
+noise at 25 Hz, all targets, 5 seeds, from 15 s to 60 s:
 
     scene                      hold latest       line             sinusoid + line (this)
-    biopsy-3d-7-moving         3.72 (5.83) mm    2.16 (3.37) mm   0.062 (0.116) mm
-    homogeneous-3d-5-moving    0.122 (0.202) mm  0.031 (0.062) mm 0.033 (0.066) mm
+    biopsy-3d-7-moving         3.71 (5.79) mm    2.12 (3.30) mm   0.038 (0.076) mm
+    homogeneous-3d-5-moving    0.151 (0.257) mm  0.029 (0.056) mm 0.029 (0.056) mm
 
-The same at 1 s and 5 s ahead: 0.060 and 0.069 mm (biopsy). The sinusoid is identified
-from about 8 s of data (5 s period).
+1 s and 5 s ahead: 0.037 and 0.042 mm (biopsy). Before the 5 s breathing is identified
+(about 10 s) the latest position is held: 3.7 mm mean error 2 s ahead; extrapolating a line
+or a sinusoid fitted to part of a cycle did worse (up to 7 mm).
 
 Messages in, messages out: tracked poses and anatomy go in through `observe_tip`,
 `observe_anatomy` (any rate) and `update` (once per interval, with the clock's time), which
@@ -103,7 +104,8 @@ class ProcedureConfig:
     :param speed: insertion speed v [m/s]; an interval inserts v Delta
     :param retract_speed: retraction speed [m/s]; None: `speed`
     :param budget_s: ST-IRRT time budget per interval [s]; None: 0.25 Delta
-    :param kappa_memory: kappa_max estimates kept (one per update) for kappa_low and the spread
+    :param kappa_memory_s: kappa_max estimates of this last time span [s] give kappa_low
+        and the spread
     :param kappa_quantile: kappa_low is the lower of the estimate and this quantile of the
         kept ones
     :param reserve_bounds: bounds of the fraction of kappa_low plans keep in reserve
@@ -114,8 +116,8 @@ class ProcedureConfig:
     :param final_stretch: the last interval may insert up to this many v Delta
     :param goal_radius: goal region of the replanning ST-IRRT [m]; its connect-to-goal aims
         at the target's centre
-    :param rrt: forest of each interval's ST-IRRT
-    :param entry_rrt: forest of a new insertion (from the entry or a retraction state)
+    :param rrt: forest of each interval's ST-IRRT and of a new branch
+    :param entry_rrt: forest of an insertion from the entry (its trunk candidates)
     :param retry_factor: iteration multiplier of the second try from the entry
     :param trunk_candidates: shortest forest paths scored as the trunk (multi)
     :param retraction_spacing: distance between retraction states along the path [m]
@@ -131,7 +133,9 @@ class ProcedureConfig:
     :param jump: a tracked position this far from the robust fit is an outlier [m]
     :param max_rotation_jump: a tracked orientation this far from the robust mean is an
         outlier [rad]
-    :param max_attempts: a target missed or aborted this often is declared unreachable
+    :param max_attempts: a target missed or aborted this often is left to a trunk of its own
+    :param max_entry_failures: a target is given up when this many insertions of it from
+        the entry missed or were aborted
     :param reach_fraction: a target is declared reached when the estimated tip ends within
         this fraction of the scene's target radius of the estimated target (the estimates
         err by about 0.1 mm: this keeps the true error within the radius); else it is
@@ -144,7 +148,7 @@ class ProcedureConfig:
     speed: float = 0.005
     retract_speed: float | None = None
     budget_s: float | None = None
-    kappa_memory: int = 30
+    kappa_memory_s: float = 30.0
     kappa_quantile: float = 0.1
     reserve_bounds: tuple[float, float] = (0.03, 0.2)
     reserve_gain: float = 2.0
@@ -168,6 +172,7 @@ class ProcedureConfig:
     jump: float = 0.003
     max_rotation_jump: float = math.radians(20.0)
     max_attempts: int = 3
+    max_entry_failures: int = 2
     reach_fraction: float = 0.6
     motion_model: str = 'auto'
     history_s: float = 30.0
@@ -181,14 +186,17 @@ class MotionPredictor:
     Predict tracked points (targets, obstacle centres) from their measurement history.
 
     Least squares over bins of `bin_s` of the last `history_s`: per point a line c + v t plus,
-    when it pays (BIC) and 1.4 periods are in the data, a sinusoid a sin(w t) + b cos(w t)
-    whose w is searched on a grid of periods from `min_period_s` to the span / 1.2 and
-    refined; the search is redone when the span has grown by a quarter or every 5 s. The
-    line is used after `line_after_s` of data, before that the latest position.
+    when it pays (BIC) and `cycles` periods are in the data, a sinusoid a sin(w t) +
+    b cos(w t) whose w is searched on a grid of periods from `min_period_s` to the span / 1.2
+    and refined; the search is redone when the span has grown by a quarter or every 5 s. The
+    line is used after `line_after_s` of data, before that the latest position; a trend is
+    not extrapolated further ahead than the data reach back (a short history's slope is
+    mostly the curve of a motion not yet seen whole).
     """
 
     def __init__(self, model: str = 'auto', history_s: float = 30.0, bin_s: float = 0.2,
-                 min_period_s: float = 1.0, line_after_s: float = 10.0) -> None:
+                 min_period_s: float = 1.0, line_after_s: float = 10.0,
+                 cycles: float = 2.0) -> None:
         """
         Create an empty predictor.
 
@@ -201,6 +209,7 @@ class MotionPredictor:
         self._bin = float(bin_s)
         self._min_period = float(min_period_s)
         self._line_after = float(line_after_s)
+        self._cycles = float(cycles)
         self._t: list[float] = []
         self._p: list[np.ndarray] = []
         self._fit: tuple | None = None
@@ -254,10 +263,12 @@ class MotionPredictor:
         if line is None or span < self._line_after and not np.any(use):
             return latest.copy()
         tau = t - t_ref
-        out = line[0] + line[1] * tau if span >= self._line_after else latest.copy()
+        # Trends are not extrapolated further ahead than the data reach back.
+        drift = min(tau, span)
+        out = line[0] + line[1] * drift if span >= self._line_after else latest.copy()
         if sinusoid is not None and np.any(use):
             omega, coef = sinusoid
-            basis = np.stack([np.ones_like(omega), np.full_like(omega, tau),
+            basis = np.stack([np.ones_like(omega), np.full_like(omega, drift),
                               np.sin(omega * tau), np.cos(omega * tau)], axis=1)
             fitted = np.einsum('nk,nkd->nd', basis, coef)
             out = np.where(use[:, None], fitted, out)
@@ -302,12 +313,17 @@ class MotionPredictor:
         with np.errstate(divide='ignore'):
             bic_line = m * np.log(np.maximum(rss_line, 1e-300) / m) + 6 * np.log(m)
             bic_sine = m * np.log(np.maximum(rss, 1e-300) / m) + 13 * np.log(m)
-        use = (bic_sine < bic_line) & (1.4 * 2.0 * np.pi / omega <= span)
+        use = (bic_sine < bic_line) & (self._cycles * 2.0 * np.pi / omega <= span)
         return t_ref, latest, line, (omega, coef), use, span
 
     def _search_omega(self, lin: np.ndarray, tau: np.ndarray, pts: np.ndarray, w: np.ndarray,
                       span: float) -> np.ndarray:
-        """Return the best angular frequency per point [rad/s]: grid, then a finer grid."""
+        """
+        Return the best angular frequency per point [rad/s]: a grid, then two finer ones.
+
+        A frequency off by 0.5 % drifts the phase of a 5 s period by a tenth of a radian over
+        a 30 s history, a third of a millimetre at the amplitudes of breathing.
+        """
         omega = 2.0 * np.pi / np.geomspace(self._min_period, span / 1.2, 48)
         design = np.concatenate([np.broadcast_to(lin, (omega.size,) + lin.shape),
                                  np.sin(omega[:, None] * tau)[..., None],
@@ -316,12 +332,17 @@ class MotionPredictor:
         best = np.argmin(rss, axis=0)
         lo = omega[np.minimum(best + 1, omega.size - 1)]
         hi = omega[np.maximum(best - 1, 0)]
-        fine = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, 17)   # (n, F)
-        design = np.concatenate([np.broadcast_to(lin, fine.shape + lin.shape),
-                                 np.sin(fine[..., None] * tau)[..., None],
-                                 np.cos(fine[..., None] * tau)[..., None]], axis=-1)
-        _, rss = _weighted_lsq(design, pts[:, None], w)                # (n, F)
-        return fine[np.arange(fine.shape[0]), np.argmin(rss, axis=1)]
+        rows = np.arange(pts.shape[0])
+        for _ in range(2):
+            fine = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, 17)   # (n, F)
+            design = np.concatenate([np.broadcast_to(lin, fine.shape + lin.shape),
+                                     np.sin(fine[..., None] * tau)[..., None],
+                                     np.cos(fine[..., None] * tau)[..., None]], axis=-1)
+            _, rss = _weighted_lsq(design, pts[:, None], w)            # (n, F)
+            best = np.argmin(rss, axis=1)
+            step = (hi - lo) / 16.0
+            lo, hi = fine[rows, best] - step, fine[rows, best] + step
+        return fine[rows, best]
 
 
 def _weighted_lsq(design: np.ndarray, y: np.ndarray, w: np.ndarray
@@ -604,6 +625,7 @@ class ReplanningProcedure:
         n = len(self._names)
         self._unvisited = set(range(n))
         self._attempts = np.zeros(n, dtype=int)
+        self._entry_failures = np.zeros(n, dtype=int)
         self._targets = MotionPredictor(cfg.motion_model, cfg.history_s)
         self._obstacle_refs = MotionPredictor(cfg.motion_model, cfg.history_s)
         self._obstacles: tuple = tuple(o.at(0.0) for o in scene.obstacles)
@@ -613,6 +635,7 @@ class ReplanningProcedure:
         self._last_tip_stamp = -math.inf
         self._kappa = scene.kappa0
         self._kappa_history: list[float] = []
+        self._kappa_stamps: list[float] = []
         self._issued: list[_Issued] = []
         self._seq = 0
         self._roll = 0.0
@@ -629,7 +652,7 @@ class ReplanningProcedure:
         self._script = (self._script_multi() if strategy == 'multi'
                         else self._script_sequential())
         self._script_done = False
-        self._pending: tuple[int, float] | None = None
+        self._pending: tuple[int, float, bool] | None = None
         self._approach_depth = 0.0
         self._done = False
         self._checker_cache: tuple[float, ArcChecker] | None = None
@@ -728,7 +751,10 @@ class ReplanningProcedure:
         if kappa_max is not None and math.isfinite(kappa_max) and kappa_max > 0.0:
             self._kappa = float(kappa_max)
         self._kappa_history.append(self._kappa)
-        self._kappa_history = self._kappa_history[-self._cfg.kappa_memory:]
+        self._kappa_stamps.append(now)
+        while self._kappa_stamps[0] < now - self._cfg.kappa_memory_s:
+            self._kappa_stamps.pop(0)
+            self._kappa_history.pop(0)
         self._checker_cache = None
         self._t_next = now + self._delta
         self._tips = [s for s in self._tips
@@ -900,7 +926,7 @@ class ReplanningProcedure:
         """At the end of a final approach: declare the target reached, or missed."""
         if self._pending is None or now < self._pending[1] - _EPS_T:
             return
-        j, end = self._pending
+        j, end, from_entry = self._pending
         self._pending = None
         target = self._targets.predict(now)[j]
         error = float(np.linalg.norm(estimate[:3, 3] - target))
@@ -908,12 +934,8 @@ class ReplanningProcedure:
             self._events.append(Event('target_reached', end, self._names[j],
                                       {'estimated_error_m': error}))
             return
-        self._attempts[j] += 1
-        if self._attempts[j] >= self._cfg.max_attempts:
-            self._events.append(Event('target_unreachable', now, self._names[j],
-                                      {'reason': 'missed'}))
-        else:
-            self._unvisited.add(j)
+        self._unvisited.add(j)
+        self._failed(j, from_entry, 'missed', now)
 
     # -- commands -----------------------------------------------------------------------------
 
@@ -998,18 +1020,29 @@ class ReplanningProcedure:
         if command is None:
             self._plan = None
             if first and goal.from_entry:
-                self._give_up(goal.target, 'no plan from the entry')
+                self._give_up(goal.target, 'no plan from the entry', self._t_next - self._delta)
             elif not first:
-                self._attempts[goal.target] += 1
-                if self._attempts[goal.target] >= self._cfg.max_attempts:
-                    self._give_up(goal.target, 'aborted')
+                self._failed(goal.target, goal.from_entry, 'aborted', self._t_next - self._delta)
             self._outcome = 'failed'
         return command
 
-    def _give_up(self, j: int, reason: str) -> None:
+    def _failed(self, j: int, from_entry: bool, reason: str, stamp: float) -> None:
+        """
+        Count a missed or aborted approach of target j.
+
+        After `max_attempts` failures new branches leave the target to a trunk of its own
+        from the entry; it is given up only when `max_entry_failures` of those failed.
+        """
+        self._attempts[j] += 1
+        if from_entry:
+            self._entry_failures[j] += 1
+            if self._entry_failures[j] >= self._cfg.max_entry_failures:
+                self._give_up(j, reason, stamp)
+
+    def _give_up(self, j: int, reason: str, stamp: float) -> None:
         self._unvisited.discard(j)
-        self._events.append(Event('target_unreachable', self._t_next - self._delta,
-                                  self._names[j], {'reason': reason}))
+        self._events.append(Event('target_unreachable', stamp, self._names[j],
+                                  {'reason': reason}))
 
     # -- planning -----------------------------------------------------------------------------
 
@@ -1147,21 +1180,26 @@ class ReplanningProcedure:
         if self._planar:
             phi = math.pi if local[1] > 0.0 else 0.0
         rho = math.hypot(local[0], local[1])
-        kappas = np.linspace(0.0, kappa, 33)
-        lengths = np.linspace(0.0, max_length, 65)
-        points = arc_local_position(lengths[None, :], kappas[:, None])        # (K, S, 3)
         aim = np.array([0.0, -rho, local[2]])
+        # A coarse grid of (curvature, length), then a fine one around its best point.
+        kappas, lengths = np.linspace(0.0, kappa, 33), np.linspace(0.0, max_length, 65)
+        points = arc_local_position(lengths[None, :], kappas[:, None])        # (K, S, 3)
+        k, s = np.unravel_index(int(np.argmin(np.linalg.norm(points - aim, axis=-1))),
+                                points.shape[:2])
+        kappas = np.clip(kappas[k] + (kappas[1] - kappas[0]) * np.linspace(-1.0, 1.0, 17),
+                         0.0, kappa)
+        lengths = np.clip(lengths[s] + (lengths[1] - lengths[0]) * np.linspace(-1.0, 1.0, 33),
+                          lengths[1], max_length)   # a step moves: zero length is no step
+        points = arc_local_position(lengths[None, :], kappas[:, None])
         dist = np.linalg.norm(points - aim, axis=-1).ravel()
         order = np.argsort(dist, kind='stable')[:16]
         k, s = np.unravel_index(order, (kappas.size, lengths.size))
-        s = np.maximum(s, 1)   # zero length is the hold of the final approach, not a step
         ok = self._checker().arcs_valid(np.broadcast_to(start, (order.size, 4, 4)),
                                         lengths[s], kappas[k], np.full(order.size, phi))
         if not ok.any():
             return None, math.inf
         i = int(np.argmax(ok))
-        miss = float(np.linalg.norm(points[k[i], s[i]] - aim))
-        return [(float(lengths[s[i]]), float(kappas[k[i]]), phi)], miss
+        return [(float(lengths[s[i]]), float(kappas[k[i]]), phi)], float(dist[order[i]])
 
     @staticmethod
     def _length(arcs: list | None) -> float:
@@ -1175,7 +1213,10 @@ class ReplanningProcedure:
         distance = float(np.linalg.norm(self._targets.predict(self._t_next)[j] - start[:3, 3]))
         target = self._goal_at(j, 1.05 * distance)
         problem = self._problem(start, target, self._kappa_plan(), free)
-        result = self._rrt(problem, self._cfg.entry_rrt, self._entry_budget)
+        # A trunk's forest is large (its shape decides the branches); a branch's is the
+        # interval's, next to its single arc and turn-then-straight path.
+        forest = self._cfg.entry_rrt if goal.from_entry else self._cfg.rrt
+        result = self._rrt(problem, forest, self._entry_budget)
         if not result.ok and goal.from_entry:
             retry = replace(self._cfg.entry_rrt, max_iterations=self._cfg.entry_rrt.max_iterations
                             * self._cfg.retry_factor)
@@ -1205,6 +1246,14 @@ class ReplanningProcedure:
         self._plan = _Plan(j, trunk, self._x_nest, arcs)
         rest = self._length(arcs)
         left = self._commit(goal, rest)
+        if left != self._intervals_for(1.05 * distance):
+            # The plan aimed at where the target is after a guess of the intervals; re-aim
+            # it at where it is at the arrival now fixed.
+            better = self._replan(self._plan, self._targets.predict(
+                self._t_next + left * self._delta)[j], rest)
+            if better is not None:
+                self._plan = _Plan(j, trunk, self._x_nest, better)
+                rest = self._length(better)
         if left == 1:
             return self._final_approach(j, self._targets.predict(self._t_next + self._delta)[j],
                                         rest)
@@ -1386,7 +1435,7 @@ class ReplanningProcedure:
         self._display = (self._x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
-        self._pending = (j, self._t_next + self._delta)
+        self._pending = (j, self._t_next + self._delta, self._goal.from_entry)
         self._unvisited.discard(j)
         self._approach_depth = self._depth_nest + length
         return self._issue('insert', length, phi, alpha)
@@ -1443,9 +1492,14 @@ class ReplanningProcedure:
         return out
 
     def _reachable_from(self, candidates: list[int] | None = None) -> list[int]:
-        """Unvisited targets a single collision-free arc reaches from X_nest, closest first."""
-        order = sorted(self._unvisited if candidates is None
-                       else set(candidates) & self._unvisited)
+        """
+        Return the unvisited targets a single collision-free arc reaches from X_nest.
+
+        Closest first; targets that failed `max_attempts` times are left to a trunk.
+        """
+        order = sorted(j for j in (self._unvisited if candidates is None
+                                   else set(candidates) & self._unvisited)
+                       if self._attempts[j] < self._cfg.max_attempts)
         if not order:
             return []
         now_positions = self._targets.predict(self._t_next)[order]
