@@ -35,7 +35,9 @@ def _anatomy(scene, stamp):
 
 
 def _start(scene, **kwargs):
-    procedure = ReplanningProcedure(scene, rng=np.random.default_rng(3), **kwargs)
+    # Static targets: no need to watch them move first.
+    procedure = ReplanningProcedure(scene, rng=np.random.default_rng(3),
+                                    config=ProcedureConfig(warmup_s=0.0), **kwargs)
     tip = TipMeasurement(0.0, make_pose(np.eye(3), scene.entry_position))
     command, events = procedure.update(0.0, tip, _anatomy(scene, 0.0), scene.kappa0, None)
     return procedure, command, events
@@ -97,7 +99,8 @@ def test_bad_or_stale_data_gives_a_hold(bad):
 
 def _perfect_loop(scene, strategy='multi', delta=1.0, max_time=120.0):
     """Drive the procedure with exact measurements of a noise-free needle."""
-    procedure = ReplanningProcedure(scene, strategy, np.random.default_rng(5), delta)
+    procedure = ReplanningProcedure(scene, strategy, np.random.default_rng(5), delta,
+                                    config=ProcedureConfig(warmup_s=0.0))
     sim = NeedleInTissue(scene, np.random.default_rng(6))
     events, commands, in_flight, aim = [], [], None, None
     k = 0

@@ -18,8 +18,8 @@ the seed (np.random.default_rng([seed, k])), so a seed gives the same run.
 Tracker orientation noise: the scenes give position noise only; tracked orientations get
 `orientation_noise` (default 1 deg per rotation-vector axis, an ultrasound tracker infers the
 tip frame from the needle's shape), unless the scene's tracking sets orientation_noise_deg.
-Targets are measured at the tracker's rate with its position noise, obstacles at 5 Hz (they
-move by hundredths of a millimetre per second) as a whole: one noise vector per obstacle.
+Targets and obstacles are measured with the tracker's position noise at every sample, in this
+order: tip, targets, then one noise vector per obstacle (an obstacle moves as a whole).
 
 The curvature estimator fits duty-cycle intervals of about one second (appendix B: 25 tracked
 positions). With Delta < 1 s, consecutive insertion intervals are grouped into one estimation
@@ -43,7 +43,6 @@ from .scene import Obstacle, ObstacleSet
 from .tracker import TrackerConfig, UltrasoundTracker
 
 DEFAULT_ORIENTATION_NOISE = math.radians(1.0)   # [rad], see the module docstring
-OBSTACLE_RATE_HZ = 5.0                          # obstacles are measured at this rate
 _EPS_T = 1e-9
 
 
@@ -202,8 +201,6 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
     estimator = CurvatureEstimator(scene.kappa0, position_noise=tracking.position_noise or None,
                                    interval=estimator_interval_s, **(estimator_options or {}))
     group = max(1, int(round(estimator_interval_s / delta)))
-    obstacle_rate = tracking.rate_hz
-    obstacle_every = max(1, int(round(tracking.rate_hz / OBSTACLE_RATE_HZ)))
 
     stamps, true_tip, measured_tip, true_targets = [], [], [], []
     clearance = _Clearance(scene)
@@ -227,9 +224,7 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
         for t, pose, targets in zip(t_values, poses, all_targets):
             t = float(t)
             measured = tracker.measure_tip(pose)
-            # Obstacles are tracked at a lower rate (they move far less than a sample's noise).
-            obstacles = () if int(round(t * obstacle_rate)) % obstacle_every else \
-                _measure_obstacles(tuple(o.at(t) for o in scene.obstacles), tracker)
+            obstacles = _measure_obstacles(tuple(o.at(t) for o in scene.obstacles), tracker)
             anatomy = AnatomyMeasurement(t, tracker.measure_points(targets), obstacles)
             latest_tip = TipMeasurement(t, measured)
             latest_anatomy = anatomy

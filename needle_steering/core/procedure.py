@@ -118,6 +118,8 @@ class ProcedureConfig:
         at the target's centre
     :param rrt: forest of each interval's ST-IRRT and of a new branch
     :param entry_rrt: forest of an insertion from the entry (its trunk candidates)
+    :param rrt_retry_s: an interval's ST-IRRT that found nothing is not run again for this
+        long [s]
     :param retry_factor: iteration multiplier of the second try from the entry
     :param trunk_candidates: shortest forest paths scored as the trunk (multi)
     :param retraction_spacing: distance between retraction states along the path [m]
@@ -141,8 +143,13 @@ class ProcedureConfig:
         err by about 0.1 mm: this keeps the true error within the radius); else it is
         missed and tried again
     :param motion_model: 'auto' (sinusoid + line when it pays), 'linear' or 'constant'
+    :param warmup_s: the anatomy is watched this long before the first insertion [s]: two
+        periods of a 5 s breathing, the least from which it is predicted (held positions of
+        targets breathing by +-3 mm miss by 3.7 mm on average)
     :param history_s: anatomy history used by the motion fits [s]
     :param collision_step: spacing of the fine obstacle check [m]
+    :param plan_clearance: new paths keep this much more than the safety margin from
+        obstacles [m] (paths being followed, the margin)
     """
 
     speed: float = 0.005
@@ -158,6 +165,7 @@ class ProcedureConfig:
     rrt: RRTConfig = RRTConfig(trees=16, max_iterations=100, quorum=0.5, goal_fraction=0.0)
     entry_rrt: RRTConfig = RRTConfig(trees=64, max_iterations=200, quorum=0.75,
                                      goal_fraction=0.0)
+    rrt_retry_s: float = 1.0
     retry_factor: int = 3
     trunk_candidates: int = 32
     retraction_spacing: float = 0.005
@@ -175,8 +183,10 @@ class ProcedureConfig:
     max_entry_failures: int = 2
     reach_fraction: float = 0.6
     motion_model: str = 'auto'
+    warmup_s: float = 10.0
     history_s: float = 30.0
     collision_step: float = 5e-4
+    plan_clearance: float = 2.5e-4
 
 
 # --- Motion of tracked points -----------------------------------------------------------------
@@ -228,6 +238,11 @@ class MotionPredictor:
     def latest_stamp(self) -> float:
         """Stamp of the newest measurement [s] (-inf when none)."""
         return self._t[-1] if self._t else -math.inf
+
+    @property
+    def span(self) -> float:
+        """Time covered by the measurements kept [s]."""
+        return self._t[-1] - self._t[0] if self._t else 0.0
 
     def add(self, stamp: float, points: np.ndarray) -> None:
         """Add one measurement of all points, (n, 3) [m]; older or non-finite ones are dropped."""
@@ -655,6 +670,8 @@ class ReplanningProcedure:
         self._pending: tuple[int, float, bool] | None = None
         self._approach_depth = 0.0
         self._done = False
+        self._issued_insert = False
+        self._rrt_failed_at = -math.inf
         self._checker_cache: tuple[float, ArcChecker] | None = None
         self._x_nest = entry_pose(scene)
         self._depth_nest = 0.0
@@ -764,6 +781,9 @@ class ReplanningProcedure:
         if self._done:
             command = self._issue_hold()
         elif not (latest_ok and self._anatomy_ok(now, anatomy)) or self._targets.count == 0:
+            command = self._issue_hold()
+        elif not self._issued_insert and self._targets.span < self._cfg.warmup_s - _EPS_T:
+            # Watch the anatomy move before the first insertion (see `warmup_s`).
             command = self._issue_hold()
         else:
             self._predict_nest(estimate, in_flight, now)
@@ -946,6 +966,7 @@ class ReplanningProcedure:
                               float(alpha), self._seq)
         phases = []
         if kind == 'insert':
+            self._issued_insert = True
             if self._run is None or self._run.end is not None:
                 # A new branch from here: the shaft beyond is gone, its root is known.
                 self._shaft.truncate(self._depth_nest)
@@ -1046,18 +1067,26 @@ class ReplanningProcedure:
 
     # -- planning -----------------------------------------------------------------------------
 
-    def _checker(self) -> ArcChecker:
-        """Return the arc checker with the obstacles predicted at the next interval's start."""
+    def _checker(self, strict: bool = True) -> ArcChecker:
+        """
+        Return the arc checker with the obstacles predicted at the next interval's start.
+
+        New paths keep `plan_clearance` more than the scene's safety margin from them; a
+        path already followed (and a final approach) only the margin, so that a plan hugging
+        an obstacle is not dropped for the noise of the next estimate.
+        """
         if self._checker_cache is None:
             obstacles = self._obstacles
             if obstacles and self._obstacle_refs.count:
                 refs = self._obstacle_refs.predict(self._t_next)
                 obstacles = tuple(_translated(o, r - m) for o, r, m in
                                   zip(obstacles, refs, self._obstacle_ref_latest))
-            self._checker_cache = (self._t_next, ArcChecker(
-                ObstacleSet(obstacles), self._scene.workspace, self._scene.safety_margin,
-                self._cfg.collision_step))
-        return self._checker_cache[1]
+            obstacles = ObstacleSet(obstacles)
+            margin = self._scene.safety_margin
+            self._checker_cache = tuple(
+                ArcChecker(obstacles, self._scene.workspace, m, self._cfg.collision_step)
+                for m in (margin + self._cfg.plan_clearance, margin))
+        return self._checker_cache[0 if strict else 1]
 
     def _kappa_low(self) -> float:
         """
@@ -1119,7 +1148,8 @@ class ReplanningProcedure:
     def _rrt(self, problem: Problem, config: RRTConfig, budget: float):
         return st_rrt(problem, replace(config, time_budget_s=budget), self._rng)
 
-    def _chain_valid(self, start: np.ndarray, arcs: list, kappa: float) -> bool:
+    def _chain_valid(self, start: np.ndarray, arcs: list, kappa: float,
+                     strict: bool = True) -> bool:
         """Whether a chain of arcs from `start` is reachable at `kappa` and collision-free."""
         poses = [start]
         for length, curvature, phi in arcs[:-1]:
@@ -1129,17 +1159,18 @@ class ReplanningProcedure:
             return False
         moving = a[:, 0] > 0.0
         if not moving.any():
-            return bool(self._checker().points_valid(start[None, :3, 3])[0])
-        return bool(self._checker().arcs_valid(np.array(poses)[moving], a[moving, 0],
+            return bool(self._checker(strict).points_valid(start[None, :3, 3])[0])
+        return bool(self._checker(strict).arcs_valid(np.array(poses)[moving], a[moving, 0],
                                                a[moving, 1], a[moving, 2]).all())
 
-    def _single(self, start: np.ndarray, goal: np.ndarray, kappa: float) -> list | None:
+    def _single(self, start: np.ndarray, goal: np.ndarray, kappa: float,
+                strict: bool = True) -> list | None:
         """The single arc from a pose to a point, if reachable at kappa and collision-free."""
         arc = arc_to_point(start, goal, self._planar)
         if not (bool(reachable(arc, kappa, self._scene.max_turn)) and float(arc.length) > 0.0):
             return None
         arcs = [(float(arc.length), float(arc.curvature), float(arc.phi))]
-        return arcs if self._chain_valid(start, arcs, kappa) else None
+        return arcs if self._chain_valid(start, arcs, kappa, strict) else None
 
     def _turn_then_straight(self, start: np.ndarray, goal: np.ndarray,
                             kappa: float) -> list | None:
@@ -1194,7 +1225,7 @@ class ReplanningProcedure:
         dist = np.linalg.norm(points - aim, axis=-1).ravel()
         order = np.argsort(dist, kind='stable')[:16]
         k, s = np.unravel_index(order, (kappas.size, lengths.size))
-        ok = self._checker().arcs_valid(np.broadcast_to(start, (order.size, 4, 4)),
+        ok = self._checker(strict=False).arcs_valid(np.broadcast_to(start, (order.size, 4, 4)),
                                         lengths[s], kappas[k], np.full(order.size, phi))
         if not ok.any():
             return None, math.inf
@@ -1340,10 +1371,10 @@ class ReplanningProcedure:
         arcs = self._replan(previous, target, rest)
         if arcs is not None:
             self._plan = _Plan(j, previous.trunk if previous else False, self._x_nest, arcs)
-        elif previous is not None and rest <= self._cfg.final_zone and self._chain_valid(
-                self._x_nest, previous.arcs, self._kappa_hi()):
+        elif previous is not None and self._keep_previous(previous, target, rest):
             # Close to the target the noise of a new estimate can ask for more curvature than
-            # there is (2 e / d^2): keep to the plan made from the earlier estimate.
+            # there is (2 e / d^2), and a target moving behind an obstacle's margin can leave
+            # no new path: keep to the plan made earlier while it is clear.
             self._plan = _Plan(j, previous.trunk, self._x_nest, list(previous.arcs))
         else:
             # Nothing reaches the target: go on bending toward it only while that still ends
@@ -1357,6 +1388,19 @@ class ReplanningProcedure:
                 return None
             self._plan = _Plan(j, False, self._x_nest, arcs)
         return self._step_along(self._plan, self._length(self._plan.arcs) / left)
+
+    def _keep_previous(self, previous: _Plan, target: np.ndarray, rest: float) -> bool:
+        """Whether the previous plan, re-anchored at X_nest, is clear and still good enough."""
+        if not previous.arcs or not self._chain_valid(self._x_nest, previous.arcs,
+                                                      self._kappa_hi(), strict=False):
+            return False
+        if rest <= self._cfg.final_zone:
+            return True
+        end = self._x_nest
+        for arc in previous.arcs:
+            end = end @ arc_transform(*arc)
+        miss = float(np.linalg.norm(end[:3, 3] - target))
+        return miss <= self._cfg.reach_fraction * self._scene.target_radius
 
     def _replan(self, previous: _Plan | None, target: np.ndarray, rest: float) -> list | None:
         """
@@ -1379,11 +1423,16 @@ class ReplanningProcedure:
         candidates = [arcs for arcs in (self._repaired(target, kappa_plan),
                                         self._single(self._x_nest, target, kappa_plan))
                       if arcs is not None]
-        if self._budget > 0.0:
+        # A forest that found nothing is not regrown for `rrt_retry_s` (the previous plan,
+        # if clear, is followed meanwhile): at Delta = 0.1 s it would take most intervals.
+        if self._budget > 0.0 and self._t_next >= self._rrt_failed_at + self._cfg.rrt_retry_s \
+                - _EPS_T:
             result = self._rrt(self._problem(self._x_nest, target, kappa_plan), self._cfg.rrt,
                                self._budget)
             if result.ok:
                 candidates.append([(a.length, a.curvature, a.phi) for a in result.arcs])
+            else:
+                self._rrt_failed_at = self._t_next
         if not candidates:
             kappa_hi = self._kappa_hi()
             candidates = [arcs for arcs in (self._repaired(target, kappa_hi),
@@ -1404,13 +1453,13 @@ class ReplanningProcedure:
         """
         kappa = self._cfg.kappa_reserve * self._kappa
         longest = 1.2 * max(rest, self._cfg.final_stretch * self._step)
-        arcs = self._single(self._x_nest, goal, kappa)
+        arcs = self._single(self._x_nest, goal, kappa, strict=False)
         exact = arcs is not None and arcs[0][0] <= longest
         if not exact and previous is not None and previous.arcs:
             end = previous.start
             for arc in previous.arcs:
                 end = end @ arc_transform(*arc)
-            arcs = self._single(self._x_nest, end[:3, 3], kappa)
+            arcs = self._single(self._x_nest, end[:3, 3], kappa, strict=False)
             exact = arcs is not None and arcs[0][0] <= longest
             goal = end[:3, 3] if exact else goal
         if not exact:
@@ -1427,7 +1476,7 @@ class ReplanningProcedure:
                 probe = IntervalCommand(self._t_next, self._delta, 'insert', length, phi, alpha)
                 end = self._x_nest @ _turn(phi) @ self._motion(probe)
                 aim = aim + (goal - end[:3, 3])
-                better = self._single(self._x_nest, aim, kappa)
+                better = self._single(self._x_nest, aim, kappa, strict=False)
                 if better is None:
                     break
                 length, curvature, phi = better[0]
