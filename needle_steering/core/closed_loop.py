@@ -154,6 +154,7 @@ class _Clearance:
         self.value = math.inf
 
     def add(self, stamps: np.ndarray, points: np.ndarray) -> None:
+        """Take tip positions (n, 3) [m] at stamps (n,) [s] into the minimum."""
         for obstacles, motion in self._sets:
             # Distance to an obstacle moved by m(t) is the distance of p - m(t) to it at 0.
             shifted = points if motion is None else points - (motion.offset(stamps)
@@ -238,6 +239,7 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
                                               measured_tip[-t_values.size:])]
 
     def close_group(end: float) -> None:
+        """End an estimation interval: the group's mean duty cycle, its summed rotations."""
         if not pending:
             return
         lengths = np.array([a.length for a in pending])

@@ -16,7 +16,9 @@ trunk among the forest's shortest paths that leaves the least to insert for the 
 retraction to the retraction states of the executed trunk, reinsertion to the closest
 collision-free reachable target, the second level along that branch (S_r2), and a new trunk
 when the entry is reached with targets left; finally a full retraction. `sequential` is the
-traditional practice: one full insertion and retraction per target, in scene order.
+traditional practice: one full insertion and retraction per target, in scene order. Before
+the first insertion the anatomy is watched for `warmup_s` (two breathing periods: see the
+target motion below).
 
 Each insertion interval re-plans from X_nest to the target's position predicted for the
 arrival instant, which an insertion fixes when it starts (re-deciding it every interval lets
@@ -26,8 +28,13 @@ a point, turn-then-straight: it reaches what a single arc reaches and does its t
 first, so the approach is straight and every bending direction is left for corrections. A
 trunk keeps the shape it was chosen for until its last `approach_length`. When obstacles
 block the direct paths: the previous plan re-anchored, the single arc and ST-IRRT within the
-time budget, the shortest. Only the first part is executed: one arc (bevel rotation phi of
-the plan's first arc, duty cycle alpha = 1 - kappa_arc / kappa, section 3.4). The last
+time budget, the shortest (in free tissue ST-IRRT cannot beat the turn-then-straight path,
+so it is grown only for blocked paths). When nothing reaches the target (noise close to it,
+a target breathing into an obstacle's shadow) the previous plan is followed while it is
+clear and ends near the target; otherwise the approach is given up and the target tried
+later (after `max_attempts` only by a trunk of its own, given up after
+`max_entry_failures` of those). Only the first part is executed: one arc (bevel rotation
+phi of the plan's first arc, duty cycle alpha = 1 - kappa_arc / kappa, section 3.4). The last
 interval inserts exactly the single arc to the target (aimed off by what the duty cycle's
 straight spins miss), so that the tip stops at the target at the interval's end; at that
 moment `target_reached` is declared if the estimated tip is within `reach_fraction` of the
@@ -45,8 +52,8 @@ and the final interval's duty cycle comes from the estimate itself (nothing corr
 The tip pose estimate. One tracked pose has 0.2 mm noise per axis (0.35 mm in 3D), as much
 as the targeting error allowed, so the estimate is a smoother over the last
 `smoothing_window_s` of the current insertion run: every tracked pose is carried to now
-through the commanded motion (arcs at the latest kappa_max, including the duty cycle's
-spinning, which turns the measured bevel) and averaged, rotations first (chordal mean),
+through the commanded motion (duty-cycled at the latest kappa_max; the spinning turns the
+measured bevel) and averaged, rotations first (chordal mean),
 then positions with that rotation, together with the previous estimate carried the same
 way as a prior. 25 poses give 0.04 mm per axis; carrying them over 5 mm with a 10 % kappa
 error moves them by l^2 dkappa / 2 = 0.02 mm. Poses far (`jump`) from the robust median of
