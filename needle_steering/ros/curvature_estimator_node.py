@@ -4,7 +4,7 @@ Curvature estimator node: kappa_max online from the tracked tip (thesis appendix
 A thin shell over core.curvature_estimator.CurvatureEstimator. Controller side: it sees the
 needle only through the tracker (`/needle/tip_pose`) and the commands the replanner sent
 (`/needle/command`: each interval's kind, duty cycle alpha and bevel rotation phi); it never
-subscribes to a `/sim/...` topic.
+subscribes to a simulation-truth topic.
 
 Intervals are [k delta, (k + 1) delta) on the node clock, each run by the command stamped at
 its start (a hold when there was none: the device does nothing without a command). Interval k
@@ -34,14 +34,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Vector3Stamped
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-import rclpy
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectory
 
 from .conversions import (diagnostics_to_msg, interval_command_from_msg, kappa_to_msg,
                           nanoseconds_to_stamp, pose_from_msg, stamp_to_nanoseconds)
+from .node_main import run_node
 from .qos import COMMAND_TOPIC, KAPPA_TOPIC, TOPIC_QOS
 from ..core.curvature_estimator import CurvatureEstimate, CurvatureEstimator
 from ..core.datatypes import IntervalCommand
@@ -292,21 +290,7 @@ class CurvatureEstimatorNode(Node):
 
 def main(args=None) -> int:
     """Run the node; exit code 2 (one error line, no traceback) on a bad parameter."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = CurvatureEstimatorNode()
-        rclpy.spin(node)
-    except (SceneError, ParameterException) as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f'cannot start: {exc}')
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(CurvatureEstimatorNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -36,9 +36,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-import rclpy
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -47,6 +44,7 @@ from trajectory_msgs.msg import JointTrajectory
 from .conversions import (diagnostics_to_msg, event_from_msg, event_to_msg,
                           interval_command_from_msg, joint_state_to_msg, nanoseconds_to_stamp,
                           pose_to_msg, positions_to_pose_array, stamp_to_nanoseconds)
+from .node_main import run_node
 from .qos import COMMAND_TOPIC, JOINT_STATES_TOPIC, SCENE_TOPIC, TOPIC_QOS
 from ..core.datatypes import IntervalCommand
 from ..core.needle_sim import NeedleInTissue
@@ -323,21 +321,7 @@ class InsertionDeviceNode(Node):
 
 def main(args=None) -> int:
     """Run the node; exit code 2 (one error line, no traceback) on a bad parameter."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = InsertionDeviceNode()
-        rclpy.spin(node)
-    except (SceneError, ParameterException) as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f'cannot start: {exc}')
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(InsertionDeviceNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -4,7 +4,7 @@ Replanner node: the multi-target replanning procedure of thesis 5.3-5.4 (MT-RRT_
 A thin shell over core.procedure.ReplanningProcedure. Controller side: it sees the needle and
 the anatomy only through the tracker (`/needle/tip_pose`, `/needle/targets`,
 `/needle/obstacles`) and the curvature estimator (`/needle/kappa_max`); it never subscribes to
-a `/sim/...` topic.
+a simulation-truth topic.
 
 Time. Intervals are [k delta, (k + 1) delta) on the node clock. At boundary t = k delta the
 procedure is updated with the newest measurements stamped at or before t and the command in
@@ -40,9 +40,7 @@ from geometry_msgs.msg import PoseArray, PoseStamped, Vector3Stamped
 from nav_msgs.msg import Path
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-import rclpy
-from rclpy.exceptions import InvalidParameterValueException, ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
@@ -52,6 +50,7 @@ from .conversions import (diagnostics_to_msg, event_to_msg, interval_command_to_
                           kappa_from_msg, markers_to_obstacles, nanoseconds_to_stamp,
                           plan_tree_to_markers, pose_from_msg, positions_from_pose_array,
                           positions_to_path, stamp_to_nanoseconds)
+from .node_main import run_node
 from .qos import COMMAND_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC, recording_qos, TOPIC_QOS
 from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
 from ..core.procedure import ProcedureConfig, ReplanningProcedure
@@ -375,21 +374,7 @@ class ReplannerNode(Node):
 
 def main(args=None) -> int:
     """Run the node; exit code 2 (one error line, no traceback) on a bad parameter."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ReplannerNode()
-        rclpy.spin(node)
-    except (SceneError, ParameterException) as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f'cannot start: {exc}')
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(ReplannerNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

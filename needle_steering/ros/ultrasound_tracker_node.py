@@ -35,15 +35,13 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-import rclpy
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
 from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_markers,
                           pose_from_msg, pose_to_msg, positions_from_pose_array,
                           positions_to_pose_array, stamp_to_nanoseconds)
+from .node_main import run_node
 from .qos import recording_qos, TOPIC_QOS
 from ..core.closed_loop import _measure_obstacles, DEFAULT_ORIENTATION_NOISE
 from ..core.scene import load_scene, SceneError
@@ -241,21 +239,7 @@ def _at(history: deque, stamp_ns: int) -> tuple[int, np.ndarray] | None:
 
 def main(args=None) -> int:
     """Run the node; exit code 2 (one error line, no traceback) on a bad parameter."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = UltrasoundTrackerNode()
-        rclpy.spin(node)
-    except (SceneError, ParameterException) as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f'cannot start: {exc}')
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(UltrasoundTrackerNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':
