@@ -549,7 +549,10 @@ def test_replanner_node_reproduces_the_core_procedure(ros_context, spin, wait_fo
     entry = entry_pose(scene)
     commands = probe.received[COMMAND_TOPIC]
     expected, in_flight, tip, anatomy = [], None, None, None
-    for k in range(3):
+    # The procedure watches the anatomy for ProcedureConfig.warmup_s (10 s) before its first
+    # insertion, so the run goes on until past it.
+    n = int(ProcedureConfig().warmup_s) + 3
+    for k in range(n):
         for t_ns in range(max(k - 1, 0) * NS + 40_000_000 * (k > 0), k * NS + 1, 40_000_000):
             probe.set_clock(wait_for, [replanner], t_ns)
             stamp = conv.nanoseconds_to_stamp(t_ns)
@@ -588,14 +591,14 @@ def test_replanner_node_reproduces_the_core_procedure(ros_context, spin, wait_fo
     events = [conv.event_from_msg(m) for m in probe.received['/needle/events']]
     assert events[0] == {'event': 'procedure_started', 'strategy': 'multi', 'seed': 2,
                          'scene': 'nodes-test', 'delta': 1.0, 'stamp': 0.0}
-    assert wait_for(lambda: len(probe.received['/needle/plan']) == 3
-                    and len(probe.received[PLAN_MARKERS_TOPIC]) == 3)
+    assert wait_for(lambda: len(probe.received['/needle/plan']) == n
+                    and len(probe.received[PLAN_MARKERS_TOPIC]) == n)
     assert probe.received['/needle/plan'][-1].poses  # a plan toward a target
 
-    # No measurements for boundary 3 until the clock is 0.6 s past it: the fallback update
+    # No measurements for boundary n until the clock is 0.6 s past it: the fallback update
     # holds, and the deadline (delta / 2) is missed, which diagnostics say.
-    probe.set_clock(wait_for, [replanner], 3 * NS + 600_000_000)
-    assert wait_for(lambda: len(commands) == 4, timeout_s=DISCOVERY_S)
+    probe.set_clock(wait_for, [replanner], n * NS + 600_000_000)
+    assert wait_for(lambda: len(commands) == n + 1, timeout_s=DISCOVERY_S)
     assert conv.interval_command_from_msg(commands[-1]).kind == 'hold'
     assert replanner.counts['deadline_misses'] == 1 and replanner.counts['late_updates'] == 1
 
@@ -603,9 +606,9 @@ def test_replanner_node_reproduces_the_core_procedure(ros_context, spin, wait_fo
         return [s for s in status_of(probe.received['/diagnostics'], 'replanner')
                 if 'replan_latency_s' in s[2]]
 
-    assert wait_for(lambda: len(replannings()) == 4)  # one status per replanning
+    assert wait_for(lambda: len(replannings()) == n + 1)  # one status per replanning
     statuses = replannings()
-    assert [level for level, _, _ in statuses] == ['OK', 'OK', 'OK', 'WARN']
+    assert [level for level, _, _ in statuses] == ['OK'] * n + ['WARN']
     assert statuses[-1][2]['deadline_misses'] == '1'
     assert float(statuses[-1][2]['command_delay_s']) == pytest.approx(0.6)
 
