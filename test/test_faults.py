@@ -353,7 +353,7 @@ def test_procedure_resumes_after_the_tracker_faults(faulty_tracker_run, tmp_path
 
 # --- a replanner late for its deadline ---------------------------------------------------------
 
-DELAY_FROM, DELAY_FOR = 4.0, 3.0  # [s] boundaries whose planning overruns
+DELAY_FROM, DELAY_FOR = 12.0, 3.0  # [s] boundaries whose planning overruns (after the 10 s warm-up)
 FREE_SPEED = 2.0                  # simulated s per wall s of the free-running clock
 DELAY_S = 1.0                     # wall [s] more per update: 2 s simulated, past the interval
 
@@ -365,9 +365,9 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
         'fault_delay_s': DELAY_S, 'fault_delay_start': DELAY_FROM,
         'fault_delay_duration': DELAY_FOR}})
     proc = start(run_command(bag, params, '--free-run', '--speed', str(FREE_SPEED),
-                             '--timeout', '12'), tmp_path / 'out')
+                             '--timeout', '20'), tmp_path / 'out')
     code, stdout, stderr = finish(proc, tmp_path / 'out')
-    assert code == 1 and 'timed out at 12 s' in stderr, stderr  # (stopped early on purpose)
+    assert code == 1 and 'timed out at 20 s' in stderr, stderr  # (stopped early on purpose)
     assert 'the replanner missed' in stderr and 'Traceback' not in stderr + stdout
     contents = read_bag(bag)
     assert not contents.recovered
