@@ -54,11 +54,13 @@ def spin(ros_context):
     """
     Return a function that spins the given nodes in a background thread.
 
-    All nodes are destroyed at teardown, after the executor stopped.
+    All nodes are destroyed at teardown, after the executor stopped. Single-threaded, as the
+    node processes spin: rclpy's MultiThreadedExecutor slows down with every /clock message
+    (a test stepping the clock 200 times took 84 s with it, 0.4 s without).
     """
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
 
-    executor = MultiThreadedExecutor(context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
     thread = threading.Thread(target=executor.spin, daemon=True)
     nodes = []
 

@@ -523,9 +523,6 @@ def test_device_executes_commands_and_its_watchdog_holds(ros_context, spin, wait
 
 # --- replanner ----------------------------------------------------------------------------------
 
-@pytest.mark.skip(reason='waits on 13 intervals of lockstep replies and times out under load '
-                  'since the 10 s anatomy warm-up; ROS-vs-core agreement is held by '
-                  'test_integration (open in issue 5)')
 def test_replanner_node_reproduces_the_core_procedure(ros_context, spin, wait_for, scene_file,
                                                       sim_params):
     scene = load_scene(scene_file)
