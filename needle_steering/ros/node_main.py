@@ -3,8 +3,28 @@
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 
 from ..core.scene import SceneError
+
+SPIN_TIMEOUT_S = 0.1  # how soon a spin notices shutdown (SIGINT, SIGTERM)
+
+
+def spin(node) -> None:
+    """
+    Spin `node` until its context shuts down, on rclpy's events executor.
+
+    It costs a node 30-40 % less CPU per message than rclpy.spin()'s wait-set executor (the
+    whole closed loop of biopsy-3d-7-moving: 7.1x -> 10.1x real time, BENCHMARKS.md). Its bare
+    spin() never returns on a signal, so it spins with a timeout (ros-from-pypi.md).
+    """
+    executor = EventsExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        while node.context.ok():
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+    finally:
+        executor.shutdown()
 
 
 def run_node(node_class, name: str, args=None) -> int:
@@ -17,7 +37,7 @@ def run_node(node_class, name: str, args=None) -> int:
     node = None
     try:
         node = node_class()
-        rclpy.spin(node)
+        spin(node)
     except (SceneError, ParameterException) as exc:
         rclpy.logging.get_logger(name).error(f'cannot start: {exc}')
         return 2
