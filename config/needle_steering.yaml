@@ -6,7 +6,7 @@
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
     seed: 0
     delta: 1.0              # interval Delta [s]
-    publish_period: 0.02    # /sim/tip_pose and /sim/targets period [s] (twice 25 Hz)
+    publish_period: 0.0     # /sim/tip_pose and /sim/targets period [s]; 0: the tracking period
     max_depth: 0.0          # [m], 0: no limit beyond the workspace
     max_speed: 0.02         # [m/s]
     watchdog_intervals: 2

@@ -84,6 +84,7 @@ class Gate:
     :ivar period: where the tick period comes from: 'tracking' (1 / the scene's tracking
         rate), 'delta' (the replanning interval) or the name of one of the node's parameters
     :ivar default_s: that parameter's default [s], when the parameters file does not set it
+        (0: the tracking period)
     :ivar catches_up: the node publishes every tick up to the clock's time, also when the
         clock stepped over some (the insertion device does), so its period need not divide
         the clock step
@@ -125,7 +126,7 @@ NODE_SPECS = (
              publishes=('/sim/tip_pose', '/sim/targets', '/sim/scene', '/needle/joint_states',
                         EVENTS_TOPIC, DIAGNOSTICS_TOPIC),
              subscribes=('/needle/command', EVENTS_TOPIC),
-             gate=Gate('/sim/tip_pose', 'publish_period', 0.02, catches_up=True)),
+             gate=Gate('/sim/tip_pose', 'publish_period', 0.0, catches_up=True)),
     NodeSpec('ultrasound_tracker', 'needle_steering.ros.ultrasound_tracker_node',
              publishes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
                         DIAGNOSTICS_TOPIC),
@@ -272,6 +273,8 @@ def timer_plan(scene, params: Mapping, delta_s: float | None,
             period = float(delta_s)
         else:
             period = float(node_parameters(params, spec.name).get(gate.period, gate.default_s))
+            if period <= 0.0:  # 0: the node's default, the tracking period
+                period = 1.0 / float(scene.tracking.rate_hz)
         periods[gate.topic] = period
         if not gate.catches_up:
             strict.append(period)
@@ -692,13 +695,18 @@ class ClosedLoopRun:
                 raise NodeDied(process, code)
 
     def _wait(self, driver, predicate: Callable[[], bool], timeout_s: float) -> bool:
-        """Wait for a predicate in short slices, watching the processes in between."""
+        """
+        Wait for a predicate in short slices, watching the processes in between.
+
+        Each slice that ends unsatisfied repeats the clock (ClockDriverNode.repeat_clock).
+        """
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
             if driver.wait(predicate, min(0.05, max(remaining, 0.0))):
                 return True
             self.check_processes()
+            driver.repeat_clock()
             if remaining <= 0.0:
                 return False
 

@@ -57,7 +57,7 @@ class StandInNode(Node):
                                               lambda msg: None, TOPIC_QOS[topic])
                      for topic in self.spec.subscribes if topic != skip]
         params = {'/**': {'ros__parameters': {
-            'publish_period': self.declare_parameter('publish_period', 0.02).value}}}
+            'publish_period': self.declare_parameter('publish_period', 0.0).value}}}
         plan = timer_plan(self.scene, params, self._delta, NODE_SPECS)
         self._latched_sent = False
         self._ticks = 0

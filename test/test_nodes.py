@@ -442,7 +442,8 @@ def test_estimator_node_reproduces_the_core_estimator(ros_context, spin, wait_fo
 def test_device_executes_commands_and_its_watchdog_holds(ros_context, spin, wait_for, scene_file,
                                                          sim_params):
     scene = load_scene(scene_file)
-    device = InsertionDeviceNode(context=ros_context, parameter_overrides=sim_params(seed=4))
+    device = InsertionDeviceNode(context=ros_context,
+                                 parameter_overrides=sim_params(seed=4, publish_period=0.02))
     probe = Probe(ros_context, [
         ('/sim/tip_pose', PoseStamped, TOPIC_QOS['/sim/tip_pose']),
         (JOINT_STATES_TOPIC, JointState, TOPIC_QOS[JOINT_STATES_TOPIC]),

@@ -52,7 +52,7 @@ def test_timer_plan_from_scene_and_parameters():
     # The command line's --delta wins, and the step divides it.
     plan = orch.timer_plan(scene, {}, 0.5, orch.NODE_SPECS)
     assert (plan.delta_s, plan.step_ns) == (0.5, 20_000_000)
-    assert plan.gate_periods_ns['/sim/tip_pose'] == 20_000_000  # the device's default
+    assert plan.gate_periods_ns['/sim/tip_pose'] == 40_000_000  # default: the tracking period
 
 
 def test_node_parameters_wildcards_then_node_blocks():
@@ -220,7 +220,7 @@ def test_lockstep_run_with_standins(tmp_path):
     assert len(clock) == round(25 * end) + 1  # 40 ms steps from 0
     assert len(stamps) == round(25 * end) + 1  # from t = 0
     assert stamps == pytest.approx([0.04 * k for k in range(len(stamps))], abs=1e-9)
-    assert len(contents.topic('/sim/tip_pose')) == round(50 * end) + 1  # every tick, caught up
+    assert len(contents.topic('/sim/tip_pose')) == round(25 * end) + 1  # the tracking period
     # Log times are the simulated time each message arrived at.
     commands = contents.topic('/needle/command')
     # (tick 0 is caught up at the first step, 40 ms)

@@ -186,7 +186,8 @@ def test_device_node_keeps_its_limits_and_reports_refusals(name, ros_context, sp
     scene_file = SCENES / 'short-3d-2.yaml'
     scene = load_scene(scene_file)
     limits, aim, sends = _scenario(name)
-    params = {'use_sim_time': True, 'scene_file': str(scene_file), 'seed': 3, **limits}
+    params = {'use_sim_time': True, 'scene_file': str(scene_file), 'seed': 3,
+              'publish_period': 0.02, **limits}
     device = InsertionDeviceNode(context=ros_context, parameter_overrides=[
         Parameter(key, value=value) for key, value in params.items()])
     probe = Node('safety_probe', context=ros_context)

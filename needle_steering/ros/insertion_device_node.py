@@ -41,6 +41,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
+from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, event_from_msg, event_to_msg,
                           interval_command_from_msg, joint_state_to_msg, nanoseconds_to_stamp,
                           pose_to_msg, positions_to_pose_array, stamp_to_nanoseconds)
@@ -89,10 +90,11 @@ class InsertionDeviceNode(Node):
                 description='interval Delta [s]; commands run at k Delta on the node clock',
                 floating_point_range=_float_range(0.01, 60.0))).value
         publish_period = self.declare_parameter(
-            'publish_period', 0.02, ParameterDescriptor(
-                description='period of /sim/tip_pose and /sim/targets [s]; it should divide '
-                            'the tracker period (0.02 s: twice 25 Hz) and delta',
-                floating_point_range=_float_range(0.001, 1.0))).value
+            'publish_period', 0.0, ParameterDescriptor(
+                description='period of /sim/tip_pose and /sim/targets [s]; 0: the scene\'s '
+                            'tracking period (the tracker samples each truth once); it should '
+                            'divide the tracking period and delta',
+                floating_point_range=_float_range(0.0, 1.0))).value
         max_depth = self.declare_parameter(
             'max_depth', 0.0, ParameterDescriptor(
                 description='largest insertion depth along the needle [m]; 0: no limit '
@@ -115,8 +117,10 @@ class InsertionDeviceNode(Node):
         self._sim = NeedleInTissue(self._scene, np.random.default_rng([seed, RNG_STREAM]),
                                    max_depth if max_depth > 0.0 else None, max_speed)
         self._delta_ns = round(delta * _NS_PER_S)
-        self._period_ns = round(publish_period * _NS_PER_S)
         tracker_ns = round(_NS_PER_S / self._scene.tracking.rate_hz)
+        if publish_period <= 0.0:
+            publish_period = tracker_ns / _NS_PER_S
+        self._period_ns = round(publish_period * _NS_PER_S)
         if tracker_ns % self._period_ns or self._delta_ns % self._period_ns:
             self.get_logger().warning(
                 f'publish_period {publish_period:g} s does not divide the tracker period '
@@ -152,7 +156,7 @@ class InsertionDeviceNode(Node):
         self._events_sub = self.create_subscription(
             String, EVENTS_TOPIC, self._on_event, TOPIC_QOS[EVENTS_TOPIC])
         self._scene_pub.publish(String(data=scene_text))
-        self._tick_timer = self.create_timer(publish_period, self._on_tick)
+        self._ticks = create_ticks(self, publish_period, self._on_tick)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
 
     @property
