@@ -95,6 +95,7 @@ class ClockDriverNode(Node):
         super().__init__(node_name, start_parameter_services=False, **kwargs)
         self._condition = threading.Condition()
         self._now_ns = 0
+        self._clock_started = False
         topics = dict(topics)
         profiles = {topic: TOPIC_QOS.get(topic, ANY_QOS) for topic in topics}
         self._writer = BagWriter(
@@ -166,9 +167,21 @@ class ClockDriverNode(Node):
         """Publish simulated time `t_ns` [ns] on /clock (and record it)."""
         data = clock_cdr(t_ns)
         self._now_ns = int(t_ns)
+        self._clock_started = True
         self._clock_pub.publish(data)
         if self._record_clock and not self._writer.closed:
             self._writer.write(CLOCK_TOPIC, self._now_ns, data)
+
+    def repeat_clock(self) -> None:
+        """
+        Publish the current simulated time again (not recorded).
+
+        /clock is best effort, as every node's time source subscribes to it: a lost message
+        would leave a node behind until the next step, so a waiting clock repeats itself.
+        The same time again changes nothing in a node that has it.
+        """
+        if self._clock_started:
+            self._clock_pub.publish(clock_cdr(self._now_ns))
 
     @property
     def clock_subscribers(self) -> int:

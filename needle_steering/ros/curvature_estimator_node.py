@@ -37,6 +37,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectory
 
+from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, interval_command_from_msg, kappa_to_msg,
                           nanoseconds_to_stamp, pose_from_msg, stamp_to_nanoseconds)
 from .node_main import run_node
@@ -149,8 +150,8 @@ class CurvatureEstimatorNode(Node):
             PoseStamped, '/needle/tip_pose', self._on_tip, TOPIC_QOS['/needle/tip_pose'])
         self._command_sub = self.create_subscription(
             JointTrajectory, COMMAND_TOPIC, self._on_command, TOPIC_QOS[COMMAND_TOPIC])
-        self._fallback_timer = self.create_timer(1.0 / scene.tracking.rate_hz,
-                                                 self._on_fallback)
+        self._fallback_ticks = create_ticks(self, 1.0 / scene.tracking.rate_hz,
+                                            self._on_fallback)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
 
     @property

@@ -46,6 +46,7 @@ from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
+from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, event_to_msg, interval_command_to_msg,
                           kappa_from_msg, markers_to_obstacles, nanoseconds_to_stamp,
                           plan_tree_to_markers, pose_from_msg, positions_from_pose_array,
@@ -180,8 +181,8 @@ class ReplannerNode(Node):
             recording_qos(TOPIC_QOS['/needle/obstacles']))
         self._kappa_sub = self.create_subscription(
             Vector3Stamped, KAPPA_TOPIC, self._on_kappa, TOPIC_QOS[KAPPA_TOPIC])
-        self._fallback_timer = self.create_timer(1.0 / self._scene.tracking.rate_hz,
-                                                 self._on_fallback)
+        self._fallback_ticks = create_ticks(self, 1.0 / self._scene.tracking.rate_hz,
+                                            self._on_fallback)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_tick)
 
     @property
