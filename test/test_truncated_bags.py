@@ -316,6 +316,11 @@ def test_orchestrator_killed_mid_run(tmp_path, ros_context, spin, wait_for, caps
         try:
             assert wait_for(lambda: depth[0] >= 0.008 or proc.poll() is not None,
                             timeout_s=RUN_TIMEOUT_S)
+            # Then one more chunk on disk (the writer flushes each wall second), so the part
+            # of the bag that survives holds some insertion, however fast the run goes.
+            size = (bag / 'bag_0.mcap').stat().st_size
+            assert wait_for(lambda: (bag / 'bag_0.mcap').stat().st_size > size
+                            or proc.poll() is not None, timeout_s=RUN_TIMEOUT_S)
             assert proc.poll() is None, (tmp_path / 'run.log').read_text()
             proc.send_signal(signal.SIGKILL)
             assert proc.wait(timeout=30) == -signal.SIGKILL
