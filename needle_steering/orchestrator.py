@@ -1060,13 +1060,13 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
             if tail:
                 print(f'last output of {process.name} ({process.log_path}):\n{tail}', file=err)
     if config.bag_path.joinpath('metadata.yaml').exists():
-        _print_report(config.bag_path, config.scene_file, misses)
+        _print_report(config.bag_path, config.scene_file)
     if outcome.status == 'done':
         return 0
     return 1
 
 
-def _print_report(bag: Path, scene_file: Path, deadline_misses: int) -> None:
+def _print_report(bag: Path, scene_file: Path) -> None:
     """Print the report of the recorded bag (report_cli), or why there is none."""
     from .bagio import read_bag
     from .core.report import format_report
@@ -1077,6 +1077,4 @@ def _print_report(bag: Path, scene_file: Path, deadline_misses: int) -> None:
     except (BadInput, OSError, ValueError) as exc:
         print(f'no report: {exc}')
         return
-    print(format_report(report))
-    if deadline_misses:
-        print(f'replanning deadlines missed: {deadline_misses}')
+    print(format_report(report))  # with the deadlines missed, from the bag's /diagnostics

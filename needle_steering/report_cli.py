@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, field
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,7 @@ SCENE_TOPIC = '/sim/scene'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 LATENCY_STATUS = 'replanner'
 LATENCY_KEY = 'replan_latency_s'
+DEADLINE_MISSES_KEY = 'deadline_misses'
 
 
 @dataclass
@@ -50,6 +52,7 @@ class BagRun:
     events: list[dict]
     scene: Scene | None
     latencies: np.ndarray | None  # (K,) [s]; None when no replanner diagnostics were recorded
+    deadline_misses: int | None = None  # the replanner's count; None when not recorded
     notes: list[str] = field(default_factory=list)  # what the reader had to work around
 
 
@@ -79,7 +82,8 @@ def _scene_from_bag(contents: BagContents) -> Scene | None:
     return parse_scene(doc, SCENE_TOPIC)
 
 
-def _latencies(contents: BagContents) -> np.ndarray | None:
+def _replanner_values(contents: BagContents, key: str) -> list[float]:
+    """Return the values of `key` in the replanner's /diagnostics statuses, in bag order."""
     values = []
     for message in contents.topic(DIAGNOSTICS_TOPIC):
         for status in message.message.status:
@@ -87,12 +91,23 @@ def _latencies(contents: BagContents) -> np.ndarray | None:
                     LATENCY_STATUS + ':'):
                 continue
             for item in status.values:
-                if item.key == LATENCY_KEY:
+                if item.key == key:
                     try:
                         values.append(float(item.value))
                     except ValueError:
                         continue
+    return values
+
+
+def _latencies(contents: BagContents) -> np.ndarray | None:
+    values = _replanner_values(contents, LATENCY_KEY)
     return np.array(values, dtype=float) if values else None
+
+
+def _deadline_misses(contents: BagContents) -> int | None:
+    """The replanner's count of missed deadlines at its last status (None: not recorded)."""
+    values = [v for v in _replanner_values(contents, DEADLINE_MISSES_KEY) if math.isfinite(v)]
+    return int(max(values)) if values else None
 
 
 def extract_run(contents: BagContents, scene: Scene | None = None) -> BagRun:
@@ -145,7 +160,7 @@ def extract_run(contents: BagContents, scene: Scene | None = None) -> BagRun:
         notes.append(f'no {LATENCY_STATUS} {LATENCY_KEY} in {DIAGNOSTICS_TOPIC}: '
                      'replanning latency is not known')
     return BagRun(tip_stamps, tip_positions, target_stamps, target_positions, events, scene,
-                  latencies, notes)
+                  latencies, _deadline_misses(contents), notes)
 
 
 def _started(events: list[dict]) -> dict | None:
@@ -176,7 +191,8 @@ def report_from_bag(run: BagRun) -> dict:
         strategy if isinstance(strategy, str) else None,
         seed if isinstance(seed, int) and not isinstance(seed, bool) else None,
         run.tip_stamps, run.tip_positions, run.target_stamps, run.target_positions, names,
-        run.events, clearance, run.latencies, end - start)
+        run.events, clearance, run.latencies, end - start,
+        deadline_misses=run.deadline_misses)
 
 
 def _loss_line(contents: BagContents) -> str:

@@ -16,7 +16,7 @@ from needle_steering.core.report import (
 from needle_steering.core.scene import load_scene, Motion, Obstacle
 
 REPORT_KEYS = ['scene', 'strategy', 'seed', 'targets', 'insertion_length_m',
-               'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s']
+               'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s', 'deadline_misses']
 
 
 def series(duration=4.0, rate=25.0):
@@ -226,8 +226,11 @@ def record_bag(path, scene_topic=True, diagnostics=True, chunk_size=64 * 1024):
         messages.append(('/sim/targets', t_ns + 2,
                          conv.positions_to_pose_array(targets[k], stamp)))
         if diagnostics and k % 25 == 0:
-            status = [DiagnosticStatus(name=name, values=[KeyValue(
-                key='replan_latency_s', value=repr(0.01 * (k // 25 + 1)))])
+            # The replanner's deadline count grows to 2 (the tracker's key is not its own).
+            status = [DiagnosticStatus(name=name, values=[
+                KeyValue(key='replan_latency_s', value=repr(0.01 * (k // 25 + 1))),
+                KeyValue(key='deadline_misses',
+                         value=str(k // 25 // 5 + 5 * (name != 'replanner')))])
                 for name in ('replanner', 'ultrasound_tracker')]
             messages.append(('/diagnostics', t_ns + 4, DiagnosticArray(status=status)))
     messages.sort(key=lambda m: m[1])
@@ -278,6 +281,8 @@ def test_report_of_a_bag(tmp_path, capsys):
     assert report['replan_latency_s'] == {'p50': pytest.approx(0.075), 'p95': pytest.approx(
         np.percentile(latencies, 95)), 'max': pytest.approx(0.14)}
     assert report['duration_s'] == 13.0
+    assert report['deadline_misses'] == 2
+    assert 'replanning deadlines missed: 2 (commands later than delta / 2)' in text
     assert 'recovered' not in text and 'note:' not in text
     assert 'T3  reached at    6.01 s' in text and 'targets reached 1/7' in text
     assert png.read_bytes()[:4] == b'\x89PNG'
@@ -296,6 +301,7 @@ def test_report_of_a_bag_without_scene_or_diagnostics(tmp_path, capsys):
     assert not any(t['reached'] for t in report['targets'])  # events name T3, not 2
     assert report['min_obstacle_clearance_m'] is None
     assert report['replan_latency_s'] == {'p50': None, 'p95': None, 'max': None}
+    assert report['deadline_misses'] is None and 'deadlines missed' not in text
     assert 'note: no /sim/scene and no --scene' in text
     assert 'note: no replanner replan_latency_s' in text
     # The scene file fills in what the bag lacks.

@@ -150,7 +150,8 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
                    target_names: Sequence[str], events: Sequence[Mapping],
                    obstacle_clearance: float | None,
                    replan_latencies: np.ndarray | Sequence[float] | None,
-                   duration_s: float, insertion_length_m: float | None = None) -> dict:
+                   duration_s: float, insertion_length_m: float | None = None,
+                   deadline_misses: int | None = None) -> dict:
     """
     Return the report of one run, as contracts/topics.md lays it out.
 
@@ -168,6 +169,9 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
     :param replan_latencies: one latency per replanning [s], or None when not recorded
     :param duration_s: length of the run [s]
     :param insertion_length_m: tissue cut [m] when known; else `cut_length` of the tip path
+    :param deadline_misses: replannings whose command came later than delta / 2 (None when
+        not known, as in process where there is no wall deadline); an optional field beyond
+        topics.md, so a run that could not keep its deadline says so
     :returns: a JSON-ready dict (Python floats, None for null)
     """
     tip_stamps = np.asarray(tip_stamps, dtype=float).reshape(-1)
@@ -213,6 +217,7 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
         'min_obstacle_clearance_m': clearance,
         'replan_latency_s': latency_summary(replan_latencies),
         'duration_s': float(duration_s),
+        'deadline_misses': None if deadline_misses is None else int(deadline_misses),
     }
 
 
@@ -268,4 +273,7 @@ def format_report(report: Mapping) -> str:
     latency = report['replan_latency_s']
     lines.append(f'replanning latency p50 {_ms(latency["p50"])}, p95 {_ms(latency["p95"])}, '
                  f'max {_ms(latency["max"])}')
+    misses = report.get('deadline_misses')
+    if misses:
+        lines.append(f'replanning deadlines missed: {misses} (commands later than delta / 2)')
     return '\n'.join(lines)
