@@ -353,7 +353,7 @@ def test_procedure_resumes_after_the_tracker_faults(faulty_tracker_run, tmp_path
 
 # --- a replanner late for its deadline ---------------------------------------------------------
 
-DELAY_FROM, DELAY_FOR = 12.0, 3.0  # [s] boundaries whose planning overruns (after the 10 s warm-up)
+DELAY_FROM, DELAY_FOR = 12.0, 3.0  # [s] boundaries whose planning overruns (after warm-up)
 FREE_SPEED = 2.0                  # simulated s per wall s of the free-running clock
 DELAY_S = 1.0                     # wall [s] more per update: 2 s simulated, past the interval
 

@@ -24,8 +24,7 @@ from visualization_msgs.msg import MarkerArray  # noqa: E402
 import yaml  # noqa: E402
 
 from needle_steering.core import kinematics as kin  # noqa: E402
-from needle_steering.core.closed_loop import (  # noqa: E402
-    _measure_obstacles, DEFAULT_ORIENTATION_NOISE)
+from needle_steering.core.closed_loop import DEFAULT_ORIENTATION_NOISE  # noqa: E402
 from needle_steering.core.curvature_estimator import (  # noqa: E402
     CurvatureEstimate, CurvatureEstimator)
 from needle_steering.core.datatypes import (  # noqa: E402
@@ -329,7 +328,7 @@ def test_tracker_samples_the_truth_at_25_hz(ros_context, spin, wait_for, scene_f
         np.testing.assert_allclose(conv.pose_from_msg(tip), measured, atol=1e-12)
         np.testing.assert_array_equal(conv.positions_from_pose_array(targets),
                                       core.measure_points(scene.target_positions(t)))
-        obstacles = _measure_obstacles(tuple(o.at(t) for o in scene.obstacles), core)
+        obstacles = core.measure_obstacles(tuple(o.at(t) for o in scene.obstacles))
         np.testing.assert_array_equal(conv.markers_to_obstacles(markers)[0].center,
                                       obstacles[0].center)
         errors.append(measured[:3, 3] - truth_at(t_ns)[:3, 3])

@@ -39,7 +39,7 @@ from .curvature_estimator import CurvatureEstimator
 from .datatypes import AnatomyMeasurement, AppliedInterval, Event, IntervalCommand, TipMeasurement
 from .needle_sim import NeedleInTissue
 from .procedure import ProcedureConfig, ReplanningProcedure
-from .scene import Obstacle, ObstacleSet
+from .scene import ObstacleSet
 from .tracker import TrackerConfig, UltrasoundTracker
 
 DEFAULT_ORIENTATION_NOISE = math.radians(1.0)   # [rad], see the module docstring
@@ -127,25 +127,6 @@ def _target_positions(scene, stamps: np.ndarray) -> np.ndarray:
     return out
 
 
-def _measure_obstacles(obstacles: tuple, tracker: UltrasoundTracker) -> tuple:
-    """Return the obstacles moved by one tracker noise draw each."""
-    if not obstacles:
-        return ()
-    noise = tracker.measure_points(np.zeros((len(obstacles), 3)))
-    out = []
-    for obstacle, delta in zip(obstacles, noise):
-        if obstacle.kind == 'polygon':
-            delta = np.array([0.0, delta[1], delta[2]])
-        out.append(Obstacle(
-            obstacle.name, obstacle.kind,
-            box_min=None if obstacle.box_min is None else obstacle.box_min + delta,
-            box_max=None if obstacle.box_max is None else obstacle.box_max + delta,
-            center=None if obstacle.center is None else obstacle.center + delta,
-            radius=obstacle.radius,
-            vertices=None if obstacle.vertices is None else obstacle.vertices + delta[1:]))
-    return tuple(out)
-
-
 class _Clearance:
     """Smallest signed distance of tip positions to the moving true obstacles."""
 
@@ -225,7 +206,7 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
         for t, pose, targets in zip(t_values, poses, all_targets):
             t = float(t)
             measured = tracker.measure_tip(pose)
-            obstacles = _measure_obstacles(tuple(o.at(t) for o in scene.obstacles), tracker)
+            obstacles = tracker.measure_obstacles(tuple(o.at(t) for o in scene.obstacles))
             anatomy = AnatomyMeasurement(t, tracker.measure_points(targets), obstacles)
             latest_tip = TipMeasurement(t, measured)
             latest_anatomy = anatomy

@@ -16,6 +16,8 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .scene import Obstacle
+
 
 @dataclass(frozen=True)
 class TrackerConfig:
@@ -107,6 +109,30 @@ class UltrasoundTracker:
         if self._target_noise > 0.0:
             positions += self._rng.normal(0.0, self._target_noise, positions.shape)
         return positions
+
+    def measure_obstacles(self, obstacles: tuple[Obstacle, ...]) -> tuple[Obstacle, ...]:
+        """
+        Return the obstacles as measured: each moved by one measure_points draw.
+
+        Polygons (2D scenes, the (y, z) plane) move in y and z only.
+
+        :param obstacles: the obstacles at the sample time (Obstacle.at)
+        """
+        if not obstacles:
+            return ()
+        noise = self.measure_points(np.zeros((len(obstacles), 3)))
+        out = []
+        for obstacle, delta in zip(obstacles, noise):
+            if obstacle.kind == 'polygon':
+                delta = np.array([0.0, delta[1], delta[2]])
+            out.append(Obstacle(
+                obstacle.name, obstacle.kind,
+                box_min=None if obstacle.box_min is None else obstacle.box_min + delta,
+                box_max=None if obstacle.box_max is None else obstacle.box_max + delta,
+                center=None if obstacle.center is None else obstacle.center + delta,
+                radius=obstacle.radius,
+                vertices=None if obstacle.vertices is None else obstacle.vertices + delta[1:]))
+        return tuple(out)
 
     def sample_times(self, t0: float, t1: float) -> np.ndarray:
         """

@@ -33,14 +33,14 @@ import sys
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Vector3Stamped
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectory
 
 from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, interval_command_from_msg, kappa_to_msg,
                           nanoseconds_to_stamp, pose_from_msg, stamp_to_nanoseconds)
-from .node_main import run_node
+from .node_main import float_range, run_node
 from .qos import COMMAND_TOPIC, KAPPA_TOPIC, TOPIC_QOS
 from ..core.curvature_estimator import CurvatureEstimate, CurvatureEstimator
 from ..core.datatypes import IntervalCommand
@@ -54,10 +54,6 @@ _COMMAND_HISTORY = 16
 # Intervals closed one by one at most; a longer jump (clock or stamps from another time base)
 # restarts the chain at the new time instead of closing thousands of empty intervals.
 MAX_CATCH_UP = 10
-
-
-def _float_range(low: float, high: float) -> list[FloatingPointRange]:
-    return [FloatingPointRange(from_value=low, to_value=high)]
 
 
 class CurvatureEstimatorNode(Node):
@@ -79,12 +75,12 @@ class CurvatureEstimatorNode(Node):
         delta = self.declare_parameter(
             'delta', 1.0, ParameterDescriptor(
                 description='interval Delta [s]; boundaries at k Delta on the node clock',
-                floating_point_range=_float_range(0.01, 60.0))).value
+                floating_point_range=float_range(0.01, 60.0))).value
         estimation_interval = self.declare_parameter(
             'estimation_interval', 1.0, ParameterDescriptor(
                 description='length of one estimation interval [s] (appendix B: about 1 s, '
                             '25 positions); round(estimation_interval / delta) insertion '
-                            'intervals each', floating_point_range=_float_range(0.01, 60.0))
+                            'intervals each', floating_point_range=float_range(0.01, 60.0))
         ).value
         window = self.declare_parameter(
             'window_intervals', 6, ParameterDescriptor(
@@ -94,30 +90,30 @@ class CurvatureEstimatorNode(Node):
         prior_rel_std = self.declare_parameter(
             'prior_rel_std', 0.25, ParameterDescriptor(
                 description='prior standard deviation of kappa_max, relative to kappa0',
-                floating_point_range=_float_range(0.001, 10.0))).value
+                floating_point_range=float_range(0.001, 10.0))).value
         process_rel_std = self.declare_parameter(
             'process_rel_std', 0.05, ParameterDescriptor(
                 description='random-walk standard deviation of kappa_max per estimation '
                             'interval, relative to kappa0',
-                floating_point_range=_float_range(0.0, 1.0))).value
+                floating_point_range=float_range(0.0, 1.0))).value
         gate_sigma = self.declare_parameter(
             'gate_sigma', 3.0, ParameterDescriptor(
                 description='Mahalanobis gate on the innovation [sigma]',
-                floating_point_range=_float_range(0.5, 100.0))).value
+                floating_point_range=float_range(0.5, 100.0))).value
         tissue_rel_std = self.declare_parameter(
             'tissue_rel_std', 0.05, ParameterDescriptor(
                 description='relative per-interval variability of the tissue curvature',
-                floating_point_range=_float_range(0.0, 1.0))).value
+                floating_point_range=float_range(0.0, 1.0))).value
         position_noise = self.declare_parameter(
             'position_noise', 0.0, ParameterDescriptor(
                 description='tracker position noise per axis [m]; 0: the scene\'s '
                             'tracking.position_noise (learnt from the fits if that is 0)',
-                floating_point_range=_float_range(0.0, 0.01))).value
+                floating_point_range=float_range(0.0, 0.01))).value
         fallback_s = self.declare_parameter(
             'fallback_s', 0.08, ParameterDescriptor(
                 description='a silent tracker: close an interval this long after its end '
                             '[s] with the positions received',
-                floating_point_range=_float_range(0.0, 10.0))).value
+                floating_point_range=float_range(0.0, 10.0))).value
         if not scene_file:
             raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
         scene = load_scene(scene_file)

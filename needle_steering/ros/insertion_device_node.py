@@ -35,7 +35,7 @@ import sys
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -45,7 +45,7 @@ from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, event_from_msg, event_to_msg,
                           interval_command_from_msg, joint_state_to_msg, nanoseconds_to_stamp,
                           pose_to_msg, positions_to_pose_array, stamp_to_nanoseconds)
-from .node_main import run_node
+from .node_main import float_range, run_node
 from .qos import COMMAND_TOPIC, JOINT_STATES_TOPIC, SCENE_TOPIC, TOPIC_QOS
 from ..core.datatypes import IntervalCommand
 from ..core.needle_sim import NeedleInTissue
@@ -58,10 +58,6 @@ EVENTS_TOPIC = '/needle/events'
 _NS_PER_S = 10**9
 _COMMAND_QUEUE = 8       # commands kept for future boundaries
 _LENGTH_TOL = 1e-12      # [m] an applied length this much shorter was limited
-
-
-def _float_range(low: float, high: float) -> list[FloatingPointRange]:
-    return [FloatingPointRange(from_value=low, to_value=high)]
 
 
 class InsertionDeviceNode(Node):
@@ -88,22 +84,22 @@ class InsertionDeviceNode(Node):
         delta = self.declare_parameter(
             'delta', 1.0, ParameterDescriptor(
                 description='interval Delta [s]; commands run at k Delta on the node clock',
-                floating_point_range=_float_range(0.01, 60.0))).value
+                floating_point_range=float_range(0.01, 60.0))).value
         publish_period = self.declare_parameter(
             'publish_period', 0.0, ParameterDescriptor(
                 description='period of /sim/tip_pose and /sim/targets [s]; 0: the scene\'s '
                             'tracking period (the tracker samples each truth once); it should '
                             'divide the tracking period and delta',
-                floating_point_range=_float_range(0.0, 1.0))).value
+                floating_point_range=float_range(0.0, 1.0))).value
         max_depth = self.declare_parameter(
             'max_depth', 0.0, ParameterDescriptor(
                 description='largest insertion depth along the needle [m]; 0: no limit '
-                            'beyond the workspace', floating_point_range=_float_range(0.0, 10.0))
+                            'beyond the workspace', floating_point_range=float_range(0.0, 10.0))
         ).value
         max_speed = self.declare_parameter(
             'max_speed', 0.02, ParameterDescriptor(
                 description='largest insertion or retraction speed [m/s]',
-                floating_point_range=_float_range(0.0001, 1.0))).value
+                floating_point_range=float_range(0.0001, 1.0))).value
         self._watchdog_intervals = self.declare_parameter(
             'watchdog_intervals', 2, ParameterDescriptor(
                 description='intervals without a fresh command before the watchdog reports '

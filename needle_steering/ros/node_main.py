@@ -1,5 +1,6 @@
-"""The jazzy-style main() shared by the four nodes."""
+"""The jazzy-style main() shared by the four nodes, and their parameter helpers."""
 
+from rcl_interfaces.msg import FloatingPointRange
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -8,6 +9,11 @@ from rclpy.experimental import EventsExecutor
 from ..core.scene import SceneError
 
 SPIN_TIMEOUT_S = 0.1  # how soon a spin notices shutdown (SIGINT, SIGTERM)
+
+
+def float_range(low: float, high: float) -> list[FloatingPointRange]:
+    """Return a ParameterDescriptor's floating_point_range: [low, high], any step."""
+    return [FloatingPointRange(from_value=low, to_value=high)]
 
 
 def spin(node) -> None:

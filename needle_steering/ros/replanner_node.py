@@ -39,7 +39,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped, Vector3Stamped
 from nav_msgs.msg import Path
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from std_msgs.msg import String
@@ -51,7 +51,7 @@ from .conversions import (diagnostics_to_msg, event_to_msg, interval_command_to_
                           kappa_from_msg, markers_to_obstacles, nanoseconds_to_stamp,
                           plan_tree_to_markers, pose_from_msg, positions_from_pose_array,
                           positions_to_path, stamp_to_nanoseconds)
-from .node_main import run_node
+from .node_main import float_range, run_node
 from .qos import COMMAND_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC, recording_qos, TOPIC_QOS
 from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
 from ..core.procedure import ProcedureConfig, ReplanningProcedure
@@ -66,10 +66,6 @@ _NS_PER_S = 10**9
 # Fallback updates are one per timer tick; a clock further ahead than this many intervals
 # (another time base) skips to its own interval instead.
 MAX_CATCH_UP = 10
-
-
-def _float_range(low: float, high: float) -> list[FloatingPointRange]:
-    return [FloatingPointRange(from_value=low, to_value=high)]
 
 
 class ReplannerNode(Node):
@@ -97,7 +93,7 @@ class ReplannerNode(Node):
         delta = self.declare_parameter(
             'delta', 1.0, ParameterDescriptor(
                 description='interval Delta [s]; one update at every k Delta of the node '
-                            'clock', floating_point_range=_float_range(0.01, 60.0))).value
+                            'clock', floating_point_range=float_range(0.01, 60.0))).value
         self._strategy = self.declare_parameter(
             'strategy', 'multi', ParameterDescriptor(
                 description='multi: MT-RRT_3D multi-target tree; sequential: one insertion '
@@ -105,29 +101,29 @@ class ReplannerNode(Node):
         budget_fraction = self.declare_parameter(
             'budget_fraction', 0.25, ParameterDescriptor(
                 description='ST-IRRT time budget of an insertion update, as a fraction of '
-                            'delta (wall time)', floating_point_range=_float_range(0.0, 1.0))
+                            'delta (wall time)', floating_point_range=float_range(0.0, 1.0))
         ).value
         speed = self.declare_parameter(
             'speed', 0.005, ParameterDescriptor(
                 description='insertion speed v [m/s]; an interval inserts v delta',
-                floating_point_range=_float_range(0.0001, 0.02))).value
+                floating_point_range=float_range(0.0001, 0.02))).value
         fallback_s = self.declare_parameter(
             'fallback_s', 0.08, ParameterDescriptor(
                 description='update this long after a boundary [s] when its measurements '
                             'have not all come (the procedure then holds on stale data)',
-                floating_point_range=_float_range(0.0, 10.0))).value
+                floating_point_range=float_range(0.0, 10.0))).value
         self._delay_s = self.declare_parameter(
             'fault_delay_s', 0.0, ParameterDescriptor(
                 description='fault injection: extra planning time of each update in the '
                             'window below [s] (wall time); 0: none',
-                floating_point_range=_float_range(0.0, 60.0))).value
+                floating_point_range=float_range(0.0, 60.0))).value
         delay_start = self.declare_parameter(
             'fault_delay_start', 0.0, ParameterDescriptor(
                 description='fault injection: first boundary of the delay window [s]')).value
         delay_duration = self.declare_parameter(
             'fault_delay_duration', 0.0, ParameterDescriptor(
                 description='fault injection: length of the delay window [s]',
-                floating_point_range=_float_range(0.0, 1e6))).value
+                floating_point_range=float_range(0.0, 1e6))).value
         self._delay_from_ns = round(delay_start * _NS_PER_S)
         self._delay_to_ns = self._delay_from_ns + round(delay_duration * _NS_PER_S)
         if self._strategy not in STRATEGIES:

@@ -43,7 +43,7 @@ from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to
                           positions_to_pose_array, stamp_to_nanoseconds)
 from .node_main import run_node
 from .qos import recording_qos, TOPIC_QOS
-from ..core.closed_loop import _measure_obstacles, DEFAULT_ORIENTATION_NOISE
+from ..core.closed_loop import DEFAULT_ORIENTATION_NOISE
 from ..core.scene import load_scene, SceneError
 from ..core.tracker import TrackerConfig, UltrasoundTracker
 
@@ -190,8 +190,8 @@ class UltrasoundTrackerNode(Node):
         # Draw order of core.closed_loop: tip, targets, obstacles.
         measured = self._tracker.measure_tip(true_pose)
         targets = self._tracker.measure_points(true_targets)
-        obstacles = _measure_obstacles(tuple(o.at(t) for o in self._scene.obstacles),
-                                       self._tracker)
+        obstacles = self._tracker.measure_obstacles(
+            tuple(o.at(t) for o in self._scene.obstacles))
         if self._gap_start_ns <= stamp_ns < self._gap_end_ns:
             self._counts['fault_gap_samples'] += 1
             return
