@@ -413,6 +413,22 @@ def _order_handle() -> list:
 
 # --- 3D ------------------------------------------------------------------------------------------
 
+def style_3d_axes(ax, lo: np.ndarray, hi: np.ndarray, title: str, zoom: float) -> None:
+    """Give a 3D axes the box [lo, hi] [m] at true aspect, cm ticks, clear panes, labels."""
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(hi - lo, zoom=zoom)
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_formatter(_cm_formatter())
+        axis.set_pane_color((1.0, 1.0, 1.0, 0.0))
+    ax.set_xlabel('x [cm]', labelpad=-2)
+    ax.set_ylabel('y [cm]', labelpad=-2)
+    ax.set_zlabel('z, insertion depth [cm]', labelpad=2)
+    ax.tick_params(pad=0)
+    ax.set_title(title)
+
+
 def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Return the 8 corners of an axis-aligned box, index bits (x, y, z), shape (8, 3)."""
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
@@ -501,18 +517,7 @@ def _draw_3d(ax, plan: Plan, scene: Scene, title: str, retraction_states: bool):
                    depthshade=False, zorder=5)
     ax.scatter(*scene.entry_position, marker='^', s=40, facecolor='white', edgecolor='black',
                depthshade=False, zorder=5)
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(hi - lo, zoom=1.1)
-    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
-        axis.set_major_formatter(_cm_formatter())
-        axis.set_pane_color((1.0, 1.0, 1.0, 0.0))
-    ax.set_xlabel('x [cm]', labelpad=-2)
-    ax.set_ylabel('y [cm]', labelpad=-2)
-    ax.set_zlabel('z, insertion depth [cm]', labelpad=2)
-    ax.tick_params(pad=0)
-    ax.set_title(title)
+    style_3d_axes(ax, lo, hi, title, zoom=1.1)
 
     def place() -> None:
         proj = ax.get_proj()

@@ -326,7 +326,7 @@ def plot_run(path: str | os.PathLike, *, path_points: np.ndarray,
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
-    from .plotting import (_cm_formatter, _save_atomic, DPI, PALETTE, STATE_3D_COLORS, STYLE,
+    from .plotting import (_save_atomic, DPI, PALETTE, STATE_3D_COLORS, STYLE, style_3d_axes,
                            UNREACHED)
 
     points = np.asarray(path_points, dtype=float).reshape(-1, 3)
@@ -368,18 +368,7 @@ def plot_run(path: str | os.PathLike, *, path_points: np.ndarray,
             label = f' {name}' + (f' ({rank[name]})' if name in rank else '')
             ax.text(*p, label, fontsize=6.5, color='black' if name in rank else UNREACHED,
                     zorder=6)
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_zlim(lo[2], hi[2])
-        ax.set_box_aspect(hi - lo, zoom=1.05)
-        for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
-            axis.set_major_formatter(_cm_formatter())
-            axis.set_pane_color((1.0, 1.0, 1.0, 0.0))
-        ax.set_xlabel('x [cm]', labelpad=-2)
-        ax.set_ylabel('y [cm]', labelpad=-2)
-        ax.set_zlabel('z, insertion depth [cm]', labelpad=2)
-        ax.tick_params(pad=0)
-        ax.set_title(title)
+        style_3d_axes(ax, lo, hi, title, zoom=1.05)
         handles = [Line2D([], [], color=PALETTE[0], lw=1.3, label='executed needle path'),
                    Line2D([], [], ls='', marker='o', ms=3, color=PALETTE[4],
                           label='target at the start'),
