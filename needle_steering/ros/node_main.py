@@ -4,7 +4,11 @@ from rcl_interfaces.msg import FloatingPointRange
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
+
+try:
+    from rclpy.experimental import EventsExecutor
+except ImportError:  # an older Jazzy rclpy than the wheels' 7.1.6
+    EventsExecutor = None
 
 from ..core.scene import SceneError
 
@@ -22,8 +26,12 @@ def spin(node) -> None:
 
     It costs a node 30-40 % less CPU per message than rclpy.spin()'s wait-set executor (the
     whole closed loop of biopsy-3d-7-moving: 7.1x -> 10.1x real time, BENCHMARKS.md). Its bare
-    spin() never returns on a signal, so it spins with a timeout (ros-from-pypi.md).
+    spin() never returns on a signal, so it spins with a timeout (ros-from-pypi.md). Without
+    it (an older rclpy) the default executor spins.
     """
+    if EventsExecutor is None:
+        rclpy.spin(node)
+        return
     executor = EventsExecutor(context=node.context)
     executor.add_node(node)
     try:
