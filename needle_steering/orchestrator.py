@@ -1048,6 +1048,12 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
     for topic, count in outcome.gate_stalls.items():
         print(f'warning: {topic} fell silent {count} time(s) for {config.stall_timeout_s:g} s; '
               'the clock went on without it', file=err)
+    for name, code in outcome.exit_codes.items():
+        if code == 0 or name == outcome.dead_node:
+            continue
+        # A clean stop on SIGINT exits 0; a node that needed SIGTERM or SIGKILL is reported.
+        how = 'still running' if code is None else describe_exit(code)
+        print(f'warning: node {name} did not stop cleanly ({how})', file=err)
     misses = sum(outcome.deadline_misses.values())
     if misses:
         print(f'warning: the replanner missed {misses} replanning deadline(s) at this speed '

@@ -128,6 +128,13 @@ def test_no_controller_subscribes_to_the_truth(ros_run):
         assert '/sim/tip_pose' in snapshot['ultrasound_tracker']['subscribes']
 
 
+def test_clock_never_stalled_and_nodes_stopped_cleanly(ros_run):
+    result, _ = ros_run
+    # Every gate answered in time (an exact lockstep run) and SIGINT stopped every node (0).
+    assert 'fell silent' not in result.stderr, result.stderr
+    assert 'did not stop cleanly' not in result.stderr, result.stderr
+
+
 def test_in_process_and_ros_runs_agree(bag_report):
     record = run_closed_loop(load_scene(SCENE), strategy='multi', seed=SEED, delta=1.0)
     simulated = report_from_record(record)
