@@ -34,7 +34,7 @@ setup(
             'ros-jazzy-common-interfaces',
             'ros-jazzy-rmw-fastrtps-cpp',
         ],
-        'test': ['pytest', 'pytest-timeout', 'hypothesis'],
+        'test': ['pytest', 'pytest-timeout', 'hypothesis', 'flake8'],
     },
     zip_safe=True,
     maintainer='needle_steering maintainers',

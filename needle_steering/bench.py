@@ -798,9 +798,9 @@ def _md_replanning_3d(s: dict) -> list[str]:
            f'quorum {r["quorum"]}), fixed orientation, time budget {budget}. Quality: cost / '
            f'cost of an unhurried best-of-{ref["trees"]} (K = {ref["max_iterations"]}) from '
            'the same pose.', '']
-    rows = [[c['scene'], str(c['n']), _f(c['success'] * 100, 1), _f(c['time_s']['median'], 1,
-                                                                      1e3),
-             _f(c['time_s']['p95'], 1, 1e3), _f(c['time_s']['max'], 1, 1e3),
+    rows = [[c['scene'], str(c['n']), _f(c['success'] * 100, 1),
+             _f(c['time_s']['median'], 1, 1e3), _f(c['time_s']['p95'], 1, 1e3),
+             _f(c['time_s']['max'], 1, 1e3),
              _f(c['quality']['mean'], 4), _f(c['quality']['p95'], 4),
              _f(c['reference_time_s']['median'], 1, 1e3)] for c in s['cells']]
     return out + _table(['scene', 'poses', 'success [%]', 'time p50 [ms]', 'time p95 [ms]',

@@ -334,8 +334,8 @@ def _draw_2d(ax, plan: Plan, scene: Scene, title: str, retraction_states: bool):
         keep = np.flatnonzero(tree.trunk == trunk)
         if keep.size:
             ax.add_collection(LineCollection(
-                [tree.points[i][:, 1:] for i in keep], colors=[_color(tree.insertion[i])
-                                                              for i in keep],
+                [tree.points[i][:, 1:] for i in keep],
+                colors=[_color(tree.insertion[i]) for i in keep],
                 linewidths=width, capstyle='round', joinstyle='round', zorder=4))
     if retraction_states and len(tree.states):
         ax.plot(tree.states[:, 1], tree.states[:, 2], 'o', ms=3.2, mfc='black', mec='white',

@@ -620,4 +620,3 @@ def _plot(args: argparse.Namespace, scene: Scene, results: dict[str, list[RunRes
     else:
         plot_monte_carlo(args.plot, runs, scene, f'{scene.name}, {args.strategy}, '
                          f'{len(runs)} runs')
-

@@ -140,8 +140,8 @@ def test_in_process_and_ros_runs_agree(bag_report):
     simulated = report_from_record(record)
     ros = {t['name']: t for t in bag_report['targets']}
     sim = {t['name']: t for t in simulated['targets']}
-    assert {n for n, t in ros.items() if t['reached']} == {n for n, t in sim.items()
-                                                          if t['reached']}
+    assert ({n for n, t in ros.items() if t['reached']}
+            == {n for n, t in sim.items() if t['reached']})
     for name, target in sim.items():
         if target['reached']:
             assert abs(ros[name]['error_m'] - target['error_m']) <= 3e-4, name

@@ -13,7 +13,7 @@ from needle_steering.core.kinematics import make_pose
 from needle_steering.core.multi_target import checker_for, default_config, plan_scene
 from needle_steering.core.plan import plan_from_dict, plan_to_dict, read_plan, validate_plan, \
     write_plan
-from needle_steering.core.rrt import PlanStatus, Problem, RRTConfig, st_rrt
+from needle_steering.core.rrt import PlanStatus, Problem, st_rrt
 from needle_steering.core.scene import load_scene, parse_scene
 
 SCENES = Path(__file__).resolve().parents[1] / 'config' / 'scenes'
@@ -123,7 +123,7 @@ def _random_scene(rng, dimension):
     n = int(rng.integers(3, 7))
     if dimension == 2:
         targets = [{'name': f'T{i}', 'position': [float(rng.uniform(-0.015, 0.015)),
-                                                   float(rng.uniform(0.05, 0.09))]}
+                                                  float(rng.uniform(0.05, 0.09))]}
                    for i in range(n)]
         obstacles = [{'name': 'O1', 'sphere': {'center': [float(rng.choice([-1, 1]) * 0.03),
                                                           0.05], 'radius': 0.004}}]
@@ -133,7 +133,7 @@ def _random_scene(rng, dimension):
         targets = [{'name': f'T{i}', 'position': [float(v) for v in rng.uniform(
             [-0.012, -0.012, 0.05], [0.012, 0.012, 0.09])]} for i in range(n)]
         obstacles = [{'name': 'O1', 'sphere': {'center': [0.018, 0.018, 0.04],
-                                                'radius': 0.004}}]
+                                               'radius': 0.004}}]
         ws = {'min': [-0.025, -0.025, 0.0], 'max': [0.025, 0.025, 0.1]}
         entry = {'position': [0.0, 0.0, 0.0]}
     return parse_scene({'name': f'random-{dimension}d', 'dimension': dimension,

@@ -74,7 +74,7 @@ def test_second_call_replaces_the_file_and_leaves_no_temp_file(planned, tmp_path
 
 
 def test_failed_save_keeps_the_old_file_and_removes_the_temp_file(planned, tmp_path,
-                                                                    monkeypatch):
+                                                                  monkeypatch):
     from matplotlib.figure import Figure
 
     scene, plan = planned['prostate-10']

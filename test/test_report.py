@@ -227,11 +227,12 @@ def record_bag(path, scene_topic=True, diagnostics=True, chunk_size=64 * 1024):
                          conv.positions_to_pose_array(targets[k], stamp)))
         if diagnostics and k % 25 == 0:
             # The replanner's deadline count grows to 2 (the tracker's key is not its own).
-            status = [DiagnosticStatus(name=name, values=[
-                KeyValue(key='replan_latency_s', value=repr(0.01 * (k // 25 + 1))),
-                KeyValue(key='deadline_misses',
-                         value=str(k // 25 // 5 + 5 * (name != 'replanner')))])
-                for name in ('replanner', 'ultrasound_tracker')]
+            status = []
+            for name in ('replanner', 'ultrasound_tracker'):
+                misses = k // 25 // 5 + 5 * (name != 'replanner')
+                status.append(DiagnosticStatus(name=name, values=[
+                    KeyValue(key='replan_latency_s', value=repr(0.01 * (k // 25 + 1))),
+                    KeyValue(key='deadline_misses', value=str(misses))]))
             messages.append(('/diagnostics', t_ns + 4, DiagnosticArray(status=status)))
     messages.sort(key=lambda m: m[1])
     with bagio.BagWriter(path, BAG_TOPICS, chunk_size=chunk_size) as writer:

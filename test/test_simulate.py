@@ -50,8 +50,8 @@ def fake_run(scene, strategy, seed, delta):
         scene=scene.name, strategy=strategy, seed=seed, delta=delta, stamps=stamps,
         true_tip=poses, measured_tip=poses, true_targets=targets, target_names=names,
         events=events, commands=[], applied=[],
-        kappa_estimate=np.column_stack([k_stamps, kappa_true + rng.normal(0, 0.5,
-                                                                        len(k_stamps))]),
+        kappa_estimate=np.column_stack(
+            [k_stamps, kappa_true + rng.normal(0, 0.5, len(k_stamps))]),
         kappa_true=np.column_stack([k_stamps, kappa_true]),
         replan_latency_s=rng.uniform(0.01, 0.05, len(k_stamps)),
         min_obstacle_clearance=float(rng.uniform(1e-3, 3e-3)),

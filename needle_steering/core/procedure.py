@@ -924,8 +924,8 @@ class ReplanningProcedure:
     def _predict_nest(self, estimate: np.ndarray, in_flight: IntervalCommand | None,
                       now: float) -> None:
         """X_nest: the estimate moved by the command in flight with the latest kappa_max."""
-        self._x_nest, self._depth_nest, self._roll_nest = (estimate, self._depth_now,
-                                                          self._roll_now)
+        self._x_nest, self._depth_nest, self._roll_nest = (
+            estimate, self._depth_now, self._roll_now)
         if self._run is not None and self._run.covers(now):
             self._shaft.record(self._depth_now, estimate, self._roll_now)
             self._branches[-1].append(estimate[:3, 3].copy())
@@ -1167,8 +1167,8 @@ class ReplanningProcedure:
         moving = a[:, 0] > 0.0
         if not moving.any():
             return bool(self._checker(strict).points_valid(start[None, :3, 3])[0])
-        return bool(self._checker(strict).arcs_valid(np.array(poses)[moving], a[moving, 0],
-                                               a[moving, 1], a[moving, 2]).all())
+        return bool(self._checker(strict).arcs_valid(
+            np.array(poses)[moving], a[moving, 0], a[moving, 1], a[moving, 2]).all())
 
     def _single(self, start: np.ndarray, goal: np.ndarray, kappa: float,
                 strict: bool = True) -> list | None:
@@ -1232,8 +1232,9 @@ class ReplanningProcedure:
         dist = np.linalg.norm(points - aim, axis=-1).ravel()
         order = np.argsort(dist, kind='stable')[:16]
         k, s = np.unravel_index(order, (kappas.size, lengths.size))
-        ok = self._checker(strict=False).arcs_valid(np.broadcast_to(start, (order.size, 4, 4)),
-                                        lengths[s], kappas[k], np.full(order.size, phi))
+        ok = self._checker(strict=False).arcs_valid(
+            np.broadcast_to(start, (order.size, 4, 4)), lengths[s], kappas[k],
+            np.full(order.size, phi))
         if not ok.any():
             return None, math.inf
         i = int(np.argmax(ok))

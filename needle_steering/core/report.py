@@ -103,7 +103,7 @@ def cut_length(positions: np.ndarray,
 
 
 def min_obstacle_clearance(obstacles: Sequence[Obstacle], stamps: np.ndarray,
-                       positions: np.ndarray) -> float | None:
+                           positions: np.ndarray) -> float | None:
     """
     Return the smallest signed distance of the tip to any obstacle surface over a run.
 
