@@ -34,7 +34,7 @@ setup(
             'ros-jazzy-common-interfaces',
             'ros-jazzy-rmw-fastrtps-cpp',
         ],
-        'test': ['pytest', 'pytest-timeout', 'hypothesis', 'flake8'],
+        'test': ['pytest', 'pytest-timeout', 'hypothesis', 'flake8', 'pydocstyle'],
     },
     zip_safe=True,
     maintainer='needle_steering maintainers',

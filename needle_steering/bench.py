@@ -243,7 +243,7 @@ def replan_pose(plan, rng: np.random.Generator,
 
 @functools.lru_cache(maxsize=64)
 def _replan_source(name: str, seed: int):
-    """The MT-RRT plan the replanning poses of a scene and seed are taken from."""
+    """Return the MT-RRT plan the replanning poses of a scene and seed are taken from."""
     return plan_scene(_scene(name), 'multi', None, seed)
 
 
@@ -397,7 +397,7 @@ def table4_3(runner: _Runner, config: BenchConfig) -> dict:
 
 
 def best_of_n(runner: _Runner, config: BenchConfig) -> dict:
-    """The forest the planner uses for a full insertion (PlannerConfig().rrt), for reference."""
+    """Time the forest the planner uses for a full insertion (PlannerConfig().rrt)."""
     n = config.count(100)
     rrt = default_config(_scene(TARGETS_2D[0][1])).rrt
     specs = [(f'best_of_n/{t}', s, 0.001, rrt, n) for t, s in TARGETS_2D]

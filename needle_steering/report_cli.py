@@ -105,7 +105,7 @@ def _latencies(contents: BagContents) -> np.ndarray | None:
 
 
 def _deadline_misses(contents: BagContents) -> int | None:
-    """The replanner's count of missed deadlines at its last status (None: not recorded)."""
+    """Return the replanner's count of missed deadlines (None: not recorded)."""
     values = [v for v in _replanner_values(contents, DEADLINE_MISSES_KEY) if math.isfinite(v)]
     return int(max(values)) if values else None
 

@@ -404,7 +404,7 @@ def _error_boxes(ax, results: Sequence[RunResult], names: Sequence[str], title: 
 
 
 def _curvature_per_target(ax, results: Sequence[RunResult], names: Sequence[str]) -> None:
-    """True and estimated natural curvature of the intervals steered to each target (5.5b)."""
+    """Draw the true and estimated curvature of the intervals steered to each target (5.5b)."""
     from matplotlib.patches import Patch
 
     from .plotting import PALETTE

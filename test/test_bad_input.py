@@ -237,7 +237,7 @@ def mutated_documents(draw):
 
 
 def _tiny_config(scene):
-    """The planner with a tiny budget, so every generated scene plans in well under 1 s."""
+    """Return a planner with a tiny budget: every generated scene plans in well under 1 s."""
     config = _default_config(scene)
     return multi_target.PlannerConfig(
         rrt=RRTConfig(trees=4, max_iterations=40, quorum=0.5, time_budget_s=0.3),
@@ -287,7 +287,7 @@ def test_mutated_scene_documents_load_or_are_refused(doc):
     (['replay', '{missing}'], 'no such bag'),
 ])
 def test_bad_options_of_other_modules_in_a_real_process(argv, expected, tmp_path):
-    """BadInput raised outside cli.py is one line too when run as `python -m ...cli`."""
+    """Check BadInput raised outside cli.py is one line too when run as `python -m ...cli`."""
     nonempty = tmp_path / 'full'
     nonempty.mkdir()
     (nonempty / 'keep').write_text('x')

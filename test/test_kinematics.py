@@ -102,7 +102,7 @@ def test_arc_points_lie_on_the_arc():
 
 
 def test_duty_cycle_curvature_round_trip():
-    """kappa = kappa0 (1 - alpha), section 3.4."""
+    """Check kappa = kappa0 (1 - alpha), section 3.4."""
     alpha = kin.duty_cycle_for_curvature(np.array([0.0, 5.0, 20.0, 30.0]), 20.0)
     assert np.allclose(alpha, [1.0, 0.75, 0.0, 0.0])
     assert np.allclose(kin.curvature_for_duty_cycle(alpha[:3], 20.0), [0.0, 5.0, 20.0])

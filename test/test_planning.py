@@ -119,7 +119,7 @@ def test_validator_catches_obstacle_and_workspace_violations():
 
 
 def _random_scene(rng, dimension):
-    """A valid random scene: targets spread ahead of the entry, a few obstacles off-axis."""
+    """Return a valid random scene: targets ahead of the entry, a few obstacles off-axis."""
     n = int(rng.integers(3, 7))
     if dimension == 2:
         targets = [{'name': f'T{i}', 'position': [float(rng.uniform(-0.015, 0.015)),

@@ -23,12 +23,12 @@ HAVE_CLOSED_LOOP = importlib.util.find_spec('needle_steering.core.closed_loop') 
 
 
 def fake_errors(seed, n):
-    """The targeting errors the fake run leaves, per target [m]."""
+    """Return the targeting errors the fake run leaves, per target [m]."""
     return np.random.default_rng([seed, 1]).uniform(1e-4, 5e-4, n)
 
 
 def fake_run(scene, strategy, seed, delta):
-    """A RunRecord-shaped run: the tip jumps next to each target in turn, 25 Hz for 6 s."""
+    """Return a RunRecord-shaped run: the tip jumps next to each target, 25 Hz for 6 s."""
     rng = np.random.default_rng(seed)
     names = scene.target_names()
     stamps = np.arange(0.0, 6.0 + 1e-9, 0.04)

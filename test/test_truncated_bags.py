@@ -291,7 +291,7 @@ def _reference_count(mcap_path: Path) -> int:
 @pytest.mark.timeout(2 * RUN_TIMEOUT_S)
 def test_orchestrator_killed_mid_run(tmp_path, ros_context, spin, wait_for, capsys):
     """
-    kill -9 of `needle-steering run` itself (the recorder): its nodes exit, the bag is read.
+    Kill -9 `needle-steering run` itself (the recorder): its nodes exit, the bag is read.
 
     The bag then has no metadata.yaml and an .mcap without summary or footer, cut wherever the
     writer was; report and replay recover every complete chunk of it.

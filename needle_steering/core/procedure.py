@@ -944,7 +944,7 @@ class ReplanningProcedure:
             self._x_nest = self._shaft.pose(self._depth_nest, self._roll_now)
 
     def _motion(self, cmd: IntervalCommand) -> np.ndarray:
-        """The whole duty-cycled motion of an insertion after its bevel rotation, (4, 4)."""
+        """Return the duty-cycled motion of an insertion after its bevel rotation, (4, 4)."""
         phases = [p for p in interval_profile(cmd.length, float(np.clip(cmd.alpha, 0.0, 1.0)),
                                               0.0, cmd.duration) if p.duration > 0.0]
         return interval_motion(phases, self._kappa, np.array([cmd.duration]))[0]
@@ -1172,7 +1172,7 @@ class ReplanningProcedure:
 
     def _single(self, start: np.ndarray, goal: np.ndarray, kappa: float,
                 strict: bool = True) -> list | None:
-        """The single arc from a pose to a point, if reachable at kappa and collision-free."""
+        """Return the single arc from a pose to a point, if reachable and collision-free."""
         arc = arc_to_point(start, goal, self._planar)
         if not (bool(reachable(arc, kappa, self._scene.max_turn)) and float(arc.length) > 0.0):
             return None
@@ -1181,12 +1181,12 @@ class ReplanningProcedure:
 
     def _turn_then_straight(self, start: np.ndarray, goal: np.ndarray,
                             kappa: float) -> list | None:
-        """The turn-then-straight path from a pose to a point, if it is collision-free."""
+        """Return the turn-then-straight path from a pose to a point, if collision-free."""
         arcs = turn_then_straight(start, goal, kappa, self._scene.max_turn, self._planar)
         return arcs if arcs is not None and self._chain_valid(start, arcs, kappa) else None
 
     def _repaired(self, goal: np.ndarray, kappa: float) -> list | None:
-        """The previous plan's rest from X_nest, its last arc re-solved to the new goal."""
+        """Return the previous plan's rest from X_nest, its last arc re-solved to the goal."""
         plan = self._plan
         if plan is None or not plan.arcs:
             return None
@@ -1452,7 +1452,7 @@ class ReplanningProcedure:
     def _final_approach(self, j: int, goal: np.ndarray, rest: float,
                         previous: _Plan | None = None) -> IntervalCommand:
         """
-        The last interval: the single arc that stops the tip at the target.
+        Return the last interval: the single arc that stops the tip at the target.
 
         This step cannot be corrected any more, so its duty cycle comes from the best
         estimate of kappa_max, not from the low one that makes the others over-steer. When

@@ -189,7 +189,7 @@ class ClockDriverNode(Node):
         return self._clock_pub.get_subscription_count()
 
     def matched_publishers(self) -> dict[str, int]:
-        """Publishers matched with each recording subscription."""
+        """Return the number of publishers matched with each recording subscription."""
         return {topic: sub.get_publisher_count() for topic, sub in self._recording.items()}
 
     def progress_ns(self, topic: str) -> int:

@@ -183,7 +183,7 @@ class ReplannerNode(Node):
 
     @property
     def procedure(self) -> ReplanningProcedure:
-        """The procedure (read its state; the node alone drives it)."""
+        """Return the procedure, to read its state: the node alone drives it."""
         return self._procedure
 
     @property
