@@ -5,7 +5,7 @@ A thin shell over core.needle_sim.NeedleInTissue. It executes each interval's co
 (`/needle/command`, a trajectory_msgs/JointTrajectory of the duty-cycled v/omega profile,
 conversions.interval_command_from_msg) on the simulated tissue, and publishes the truth:
 `/sim/tip_pose` and `/sim/targets` at every multiple of `publish_period` on the node clock
-(twice the tracker's rate by default), `/sim/scene` (the scene YAML, latched), its joint state
+(the tracking period by default), `/sim/scene` (the scene YAML, latched), its joint state
 (`/needle/joint_states`: insertion depth [m] and shaft rotation [rad], at every interval
 boundary) and `/diagnostics`.
 
@@ -14,9 +14,9 @@ publishes the truth there (the pose at the end of the previous interval), then p
 needle if an `entry_aim` event (on `/needle/events`, from the replanner) is due, then executes
 the command stamped at that boundary. A command is only ever executed at its own boundary: a
 late one (arriving after its interval began), one off the interval grid or of another length
-is refused and counted, and an interval without a command is a hold. Truth ticks missed by the
-timer (a clock step above the period) are caught up in order, so every stamp of the grid is
-published. The tissue's randomness comes from np.random.default_rng([seed, 0]), as in the
+is refused and counted, and an interval without a command is a hold. Truth ticks are caught up in
+order (a clock step above the period; on simulated time they run at every /clock step,
+clock_ticks), so every stamp of the grid is published. The tissue's randomness comes from np.random.default_rng([seed, 0]), as in the
 in-process loop (core.closed_loop).
 
 Safety. The hard limits (workspace, max_depth, max_speed) are NeedleInTissue's: a command it

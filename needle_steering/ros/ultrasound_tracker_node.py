@@ -9,7 +9,7 @@ at their positions at that time, each moved by one noise draw).
 
 Sampling. The tracker samples at the stamps k / rate_hz of the node clock (the scene's
 tracking rate). The sample at stamp g measures the newest truth stamped at or before g, and is
-taken as soon as truth stamped at or after g has arrived (on the device's 2x-rate grid, the
+taken as soon as truth stamped at or after g has arrived (on the device's grid, the
 truth stamped exactly g): every sample therefore measures the same truth whatever the
 message timing, and a recorded run replays exactly. Truth older than one tracker period at g
 is not measured (no stale truth is ever published as new); a silent truth source yields no
