@@ -14,10 +14,10 @@ publishes the truth there (the pose at the end of the previous interval), then p
 needle if an `entry_aim` event (on `/needle/events`, from the replanner) is due, then executes
 the command stamped at that boundary. A command is only ever executed at its own boundary: a
 late one (arriving after its interval began), one off the interval grid or of another length
-is refused and counted, and an interval without a command is a hold. Truth ticks are caught up in
-order (a clock step above the period; on simulated time they run at every /clock step,
-clock_ticks), so every stamp of the grid is published. The tissue's randomness comes from np.random.default_rng([seed, 0]), as in the
-in-process loop (core.closed_loop).
+is refused and counted, and an interval without a command is a hold. Truth ticks are caught
+up in order (a clock step above the period; on simulated time they run at every /clock step,
+clock_ticks), so every stamp of the grid is published. The tissue's randomness comes from
+np.random.default_rng([seed, 0]), as in the in-process loop (core.closed_loop).
 
 Safety. The hard limits (workspace, max_depth, max_speed) are NeedleInTissue's: a command it
 refuses or shortens is reported in diagnostics (WARN) with what was applied. Watchdog: after
