@@ -615,6 +615,10 @@ class ClosedLoopRun:
             'strategy': self.config.strategy,
             'delta': self.plan.delta_s,  # one interval for all, whatever the file says
         }
+        if self.config.gated:
+            # The clock waits for every command, so no wall budget: each update plans as in
+            # process (same seed, same run on any machine); deadlines are still checked.
+            values['budget_fraction'] = 0.0
         return values
 
     def missing(self, driver) -> list[str]:

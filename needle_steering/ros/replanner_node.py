@@ -101,7 +101,9 @@ class ReplannerNode(Node):
         budget_fraction = self.declare_parameter(
             'budget_fraction', 0.25, ParameterDescriptor(
                 description='ST-IRRT time budget of an insertion update, as a fraction of '
-                            'delta (wall time)', floating_point_range=float_range(0.0, 1.0))
+                            'delta (wall time); 0: none, the planners\' iteration limits bound '
+                            'it (as in process; the orchestrator\'s lockstep runs)',
+                floating_point_range=float_range(0.0, 1.0))
         ).value
         speed = self.declare_parameter(
             'speed', 0.005, ParameterDescriptor(
@@ -136,7 +138,7 @@ class ReplannerNode(Node):
                                  position_noise=self._scene.tracking.position_noise)
         self._procedure = ReplanningProcedure(
             self._scene, self._strategy, np.random.default_rng([self._seed, RNG_STREAM]),
-            delta, budget_fraction * delta, config)
+            delta, budget_fraction * delta if budget_fraction > 0.0 else math.inf, config)
         self._delta = delta
         self._delta_ns = round(delta * _NS_PER_S)
         self._fallback_ns = round(fallback_s * _NS_PER_S)
