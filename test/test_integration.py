@@ -144,6 +144,13 @@ def test_in_process_and_ros_runs_agree(bag_report):
             == {n for n, t in sim.items() if t['reached']})
     for name, target in sim.items():
         if target['reached']:
-            assert abs(ros[name]['error_m'] - target['error_m']) <= 3e-4, name
+            assert abs(ros[name]['error_m'] - target['error_m']) <= 3e-4, name  # issue 5
+            # In fact the same run: the same noise draws and commands, the truth apart only
+            # by the rounding of duty cycles through the command messages.
+            assert ros[name]['reach_time_s'] == target['reach_time_s'], name
+            assert ros[name]['error_m'] == pytest.approx(target['error_m'], abs=1e-9), name
+    assert bag_report['insertion_length_m'] == pytest.approx(simulated['insertion_length_m'],
+                                                             abs=1e-6)
+    assert bag_report['duration_s'] == simulated['duration_s']
     assert bag_report['scene'] == simulated['scene'] == 'short-3d-2'
     assert (bag_report['strategy'], bag_report['seed']) == ('multi', SEED)

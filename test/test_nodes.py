@@ -326,11 +326,11 @@ def test_tracker_samples_the_truth_at_25_hz(ros_context, spin, wait_for, scene_f
         t = t_ns / NS
         measured = core.measure_tip(truth_at(t_ns))
         np.testing.assert_allclose(conv.pose_from_msg(tip), measured, atol=1e-12)
-        np.testing.assert_array_equal(conv.positions_from_pose_array(targets),
-                                      core.measure_points(scene.target_positions(t)))
         obstacles = core.measure_obstacles(tuple(o.at(t) for o in scene.obstacles))
         np.testing.assert_array_equal(conv.markers_to_obstacles(markers)[0].center,
                                       obstacles[0].center)
+        np.testing.assert_array_equal(conv.positions_from_pose_array(targets),
+                                      core.measure_points(scene.target_positions(t)))
         errors.append(measured[:3, 3] - truth_at(t_ns)[:3, 3])
     std = float(np.std(errors))
     assert 0.5 * scene.tracking.position_noise < std < 1.5 * scene.tracking.position_noise

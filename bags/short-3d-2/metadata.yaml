@@ -7,7 +7,7 @@ rosbag2_bagfile_information:
     nanoseconds: 27000000000
   starting_time:
     nanoseconds_since_epoch: 0
-  message_count: 4311
+  message_count: 4310
   topics_with_message_count:
   - topic_metadata:
       name: /needle/tip_pose
@@ -206,7 +206,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 110
+    message_count: 109
   - topic_metadata:
       name: /needle/command
       type: trajectory_msgs/msg/JointTrajectory
@@ -325,6 +325,6 @@ rosbag2_bagfile_information:
       nanoseconds_since_epoch: 0
     duration:
       nanoseconds: 27000000000
-    message_count: 4311
+    message_count: 4310
   custom_data: {}
   ros_distro: jazzy

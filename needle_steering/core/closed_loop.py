@@ -19,7 +19,7 @@ Tracker orientation noise: the scenes give position noise only; tracked orientat
 `orientation_noise` (default 1 deg per rotation-vector axis, an ultrasound tracker infers the
 tip frame from the needle's shape), unless the scene's tracking sets orientation_noise_deg.
 Targets and obstacles are measured with the tracker's position noise at every sample, in this
-order: tip, targets, then one noise vector per obstacle (an obstacle moves as a whole).
+order: tip, then one noise vector per obstacle (an obstacle moves as a whole), then targets.
 
 The curvature estimator fits duty-cycle intervals of about one second (appendix B: 25 tracked
 positions). With Delta < 1 s, consecutive insertion intervals are grouped into one estimation

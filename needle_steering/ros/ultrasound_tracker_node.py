@@ -14,7 +14,7 @@ truth stamped exactly g): every sample therefore measures the same truth whateve
 message timing, and a recorded run replays exactly. Truth older than one tracker period at g
 is not measured (no stale truth is ever published as new); a silent truth source yields no
 samples, and the tracker publishes nothing until it has truth. The noise draws per sample are
-those of the in-process loop (core.closed_loop): tip, targets, then one vector per obstacle,
+those of the in-process loop (core.closed_loop): tip, one vector per obstacle, then targets,
 from np.random.default_rng([seed, 1]).
 
 Fault injection (all off by default; for the fault tests): `fault_gap_start` and
@@ -187,11 +187,11 @@ class UltrasoundTrackerNode(Node):
                         true_targets: np.ndarray) -> None:
         t = stamp_ns / _NS_PER_S
         stamp = nanoseconds_to_stamp(stamp_ns)
-        # Draw order of core.closed_loop: tip, targets, obstacles.
+        # Draw order of core.closed_loop: tip, obstacles, targets.
         measured = self._tracker.measure_tip(true_pose)
-        targets = self._tracker.measure_points(true_targets)
         obstacles = self._tracker.measure_obstacles(
             tuple(o.at(t) for o in self._scene.obstacles))
+        targets = self._tracker.measure_points(true_targets)
         if self._gap_start_ns <= stamp_ns < self._gap_end_ns:
             self._counts['fault_gap_samples'] += 1
             return
