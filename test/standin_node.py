@@ -97,6 +97,8 @@ class StandInNode(Node):
         t = tick_ns / 1e9
         if self._silent[0] <= t < self._silent[1]:
             return
+        if self.spec.name == 'replanner':
+            self._on_interval(t)  # its events before its command, as the real replanner
         stamp = conv.nanoseconds_to_stamp(tick_ns + self._ahead_ns)
         topic = self.spec.gate.topic
         msg = conv.message_type(TOPIC_TYPES[topic])()
@@ -108,8 +110,6 @@ class StandInNode(Node):
         if '/needle/joint_states' in self.pubs:
             joints = conv.joint_state_to_msg(1e-3 * t, 0.0, stamp)
             self.pubs['/needle/joint_states'].publish(joints)
-        if self.spec.name == 'replanner':
-            self._on_interval(t)
 
     def _on_interval(self, t: float) -> None:
         self._ticks += 1
