@@ -140,7 +140,7 @@ NODE_SPECS = (
              publishes=('/needle/command', '/needle/plan', '/needle/plan_markers', EVENTS_TOPIC,
                         DIAGNOSTICS_TOPIC),
              subscribes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
-                         '/needle/kappa_max'),
+                         '/needle/kappa_max', '/needle/joint_states'),
              gate=Gate('/needle/command', 'delta', ahead=True)),
 )
 

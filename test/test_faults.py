@@ -39,6 +39,7 @@ from needle_steering import orchestrator as orch  # noqa: E402, I100
 from needle_steering.bagio import read_bag  # noqa: E402
 from needle_steering.cli import main  # noqa: E402
 from needle_steering.core.scene import load_scene  # noqa: E402
+from needle_steering.report_cli import extract_run, report_from_bag  # noqa: E402
 from needle_steering.ros import conversions as conv  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -364,9 +365,9 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
         'fault_delay_s': DELAY_S, 'fault_delay_start': DELAY_FROM,
         'fault_delay_duration': DELAY_FOR}})
     proc = start(run_command(bag, params, '--free-run', '--speed', str(FREE_SPEED),
-                             '--timeout', '20'), tmp_path / 'out')
+                             '--timeout', '90'), tmp_path / 'out')
     code, stdout, stderr = finish(proc, tmp_path / 'out')
-    assert code == 1 and 'timed out at 20 s' in stderr, stderr  # (stopped early on purpose)
+    assert code == 0 and 'procedure done' in stderr, stderr
     assert 'the replanner missed' in stderr and 'Traceback' not in stderr + stdout
     contents = read_bag(bag)
     assert not contents.recovered
@@ -391,10 +392,18 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
         assert arrivals[t] <= t + step, (t, arrivals[t])
     refused = int(diagnostics_values(contents, 'insertion_device')['commands_late'])
     assert refused >= len([c for c in late if c.kind == 'insert'])
+    # The replanner saw from the joint state which motions were not executed, took them back
+    # and went on from where the needle was: every target reached, within 1 mm.
+    taken_back = int(diagnostics_values(contents, 'replanner')['commands_not_executed'])
+    assert 1 <= taken_back <= len([c for c in late if c.kind != 'hold'])
+    report = report_from_bag(extract_run(contents))
+    assert all(t['reached'] and t['error_m'] <= 1e-3 for t in report['targets']), report
     with capsys.disabled():
         print(f'\n{len(late)} commands late (up to '
               f'{max(a - c.stamp for a, c in sent):.2f} s after their interval began), '
-              f'{refused} refused as late by the device, which held in each')
+              f'{refused} refused as late by the device, which held in each; '
+              f'{taken_back} motions taken back by the replanner; errors '
+              f'{[round(t["error_m"] * 1e3, 3) for t in report["targets"]]} mm')
 
 
 # --- discovery ---------------------------------------------------------------------------------

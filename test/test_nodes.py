@@ -621,7 +621,7 @@ def test_controller_nodes_never_subscribe_to_the_truth(ros_context, spin, wait_f
     probe = Probe(ros_context)
     spin(estimator, replanner, probe.node)
     expected = {'curvature_estimator': ['/clock', COMMAND_TOPIC, '/needle/tip_pose'],
-                'replanner': ['/clock', KAPPA_TOPIC, '/needle/obstacles', '/needle/targets',
-                              '/needle/tip_pose']}
+                'replanner': ['/clock', '/needle/joint_states', KAPPA_TOPIC, '/needle/obstacles',
+                              '/needle/targets', '/needle/tip_pose']}
     assert wait_for(lambda: controller_subscriptions(probe.node) == expected,
                     timeout_s=DISCOVERY_S)

@@ -97,15 +97,27 @@ def test_bad_or_stale_data_gives_a_hold(bad):
     assert command.kind == 'insert' and command.seq == 3
 
 
-def _perfect_loop(scene, strategy='multi', delta=1.0, max_time=120.0):
-    """Drive the procedure with exact measurements of a noise-free needle."""
+def _perfect_loop(scene, strategy='multi', delta=1.0, max_time=120.0, refuse_every=0):
+    """
+    Drive the procedure with exact measurements of a noise-free needle.
+
+    With `refuse_every` n, the device refuses every n-th motion (it came late) and holds;
+    the procedure is told before its next update, as the replanner node does from the joint
+    state. Returns the refused commands too.
+    """
     procedure = ReplanningProcedure(scene, strategy, np.random.default_rng(5), delta,
                                     config=ProcedureConfig(warmup_s=0.0))
     sim = NeedleInTissue(scene, np.random.default_rng(6))
-    events, commands, in_flight, aim = [], [], None, None
-    k = 0
+    events, commands, in_flight, aim, refused = [], [], None, None, []
+    k = motions = 0
     while k * delta < max_time:
         t = k * delta
+        if in_flight is not None and in_flight.kind != 'hold':
+            motions += 1
+            if refuse_every and motions % refuse_every == 0:
+                refused.append(in_flight)
+                in_flight = procedure.not_executed(in_flight.stamp)
+                assert in_flight.kind == 'hold' and in_flight.stamp == refused[-1].stamp
         tip = TipMeasurement(t, sim.pose_at(t))
         command, step = procedure.update(t, tip, _anatomy(scene, t), scene.kappa0, in_flight)
         events += step
@@ -123,6 +135,8 @@ def _perfect_loop(scene, strategy='multi', delta=1.0, max_time=120.0):
         aim = next((np.array(e.extra['rotation']) for e in step if e.event == 'entry_aim'), None)
         in_flight = command
         k += 1
+    if refuse_every:
+        return procedure, sim, events, commands, refused
     return procedure, sim, events, commands
 
 
@@ -155,6 +169,21 @@ def test_multi_target_reaches_all_with_one_trunk_and_a_branch():
     assert len([e for e in events if e.event == 'entry_aim']) == 1
     assert sim.insertion_length < 0.045 + 0.03
     assert len(procedure.tree_segments()) == 2
+
+
+def test_motions_the_device_did_not_execute_are_taken_back():
+    scene = _scene(targets=((0.004, -0.003, 0.045), (0.0015, -0.001, 0.03)))
+    procedure, sim, events, commands, refused = _perfect_loop(scene, refuse_every=4)
+    assert len(refused) >= 3 and {c.kind for c in refused} >= {'insert'}
+    # Every target still reached, at the target, and the needle out at the end: the
+    # procedure's depth followed the needle's, not the commands'.
+    reached = [e for e in events if e.event == 'target_reached']
+    assert sorted(e.target for e in reached) == ['T1', 'T2']
+    assert all(e.extra['estimated_error_m'] < 1e-4 for e in reached)
+    assert procedure.done and sim.depth == 0.0
+    # Only a motion among the newest commands can be taken back.
+    assert procedure.not_executed(commands[-1].stamp) is None  # the final hold
+    assert procedure.not_executed(-5.0) is None
 
 
 def test_sequential_retracts_fully_between_targets():

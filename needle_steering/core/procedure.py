@@ -101,6 +101,7 @@ from .validity import ArcChecker
 
 _EPS_T = 1e-6   # [s] stamps closer than this are the same instant
 _EPS_D = 1e-7   # [m] depths closer than this are the same depth
+_TAKE_BACK = 16  # commands back that not_executed looks (a replanner late by many intervals)
 
 
 @dataclass(frozen=True)
@@ -751,6 +752,51 @@ class ReplanningProcedure:
                 self._obstacle_refs.add(float(measurement.stamp), refs)
                 if self._obstacle_refs.count > count:
                     self._obstacles, self._obstacle_ref_latest = obstacles, refs
+
+    def not_executed(self, stamp: float) -> IntervalCommand | None:
+        """
+        Take back the motion stamped `stamp`: the device did not execute it.
+
+        A device refuses a command that comes after its interval began (a missed deadline) and
+        holds instead; its joint state says so. From then on that interval counts as a hold:
+        the needle's depth and roll, and those after it of the commands issued since, are
+        what they are without it; a smoothing run it ended goes on; a final approach not yet
+        verified is made again (its target is unvisited again). Later commands were planned
+        from the wrong place: the next updates replan from the measured tip.
+
+        :returns: the hold that replaces it (pass it as `update`'s in-flight command when it
+            is that one), or None when no motion stamped `stamp` is among the last
+            `_TAKE_BACK` issued
+        """
+        newest = len(self._issued) - 1
+        index = next((i for i in range(newest, max(newest - _TAKE_BACK, -1), -1)
+                      if abs(self._issued[i].cmd.stamp - stamp) <= _EPS_T), None)
+        if index is None or self._issued[index].cmd.kind == 'hold':
+            return None
+        issued = self._issued[index]
+        before = self._issued[index - 1] if index > 0 else None
+        depth = before.depth_after if before else 0.0
+        roll = before.roll_after if before else 0.0
+        d_depth, d_roll = issued.depth_after - depth, issued.roll_after - roll
+        hold = IntervalCommand(issued.cmd.stamp, issued.cmd.duration, 'hold', seq=issued.cmd.seq)
+        self._issued[index] = _Issued(hold, depth, roll)
+        for later in self._issued[index + 1:]:
+            later.depth_after -= d_depth
+            later.roll_after -= d_roll
+        self._depth_issued -= d_depth
+        self._roll -= d_roll
+        if issued.cmd.kind == 'retract' and self._run is not None and \
+                self._run.end is not None and abs(self._run.end - stamp) <= _EPS_T:
+            self._run.end = None
+        if self._pending is not None and abs(self._pending[1] - (stamp + self._delta)) <= _EPS_T:
+            # Its final approach, not verified yet: approach the target again.
+            j = self._pending[0]
+            self._pending = None
+            self._unvisited.add(j)
+            if self._goal is not None and self._goal.target == j:
+                self._goal.final_issued = False
+                self._goal.arrival = None
+        return hold
 
     # -- the interval step --------------------------------------------------------------------
 

@@ -4,14 +4,17 @@ Replanner node: the multi-target replanning procedure of thesis 5.3-5.4 (MT-RRT_
 A thin shell over core.procedure.ReplanningProcedure. Controller side: it sees the needle and
 the anatomy only through the tracker (`/needle/tip_pose`, `/needle/targets`,
 `/needle/obstacles`) and the curvature estimator (`/needle/kappa_max`); it never subscribes to
-a simulation-truth topic.
+a simulation-truth topic. The device's joint state (`/needle/joint_states`, its encoders)
+tells it which motions were not executed (a late command, refused: the device held); those
+are taken back from the procedure (ReplanningProcedure.not_executed).
 
 Time. Intervals are [k delta, (k + 1) delta) on the node clock. At boundary t = k delta the
 procedure is updated with the newest measurements stamped at or before t and the command in
 flight, and returns the command for the interval after it, [t + delta, t + 2 delta): the
 device has a whole interval to receive it. The update runs as soon as the measurements of t
 are in (a tip pose and an anatomy sample stamped at or after t, and, after the first update,
-the kappa_max estimate of boundary t), so it sees exactly what the in-process loop
+the kappa_max estimate of boundary t, and with a motion in flight the device's joint state
+at t when a device publishes one), so it sees exactly what the in-process loop
 (core.closed_loop) gives the procedure; if they do not come, a timer runs it `fallback_s`
 after t with what there is, and the procedure holds on stale data. Every tracked pose and
 anatomy sample is also passed to the procedure in stamp order (its smoother and its motion
@@ -42,6 +45,7 @@ import numpy as np
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
+from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
@@ -52,7 +56,8 @@ from .conversions import (diagnostics_to_msg, event_to_msg, interval_command_to_
                           plan_tree_to_markers, pose_from_msg, positions_from_pose_array,
                           positions_to_path, stamp_to_nanoseconds)
 from .node_main import float_range, run_node
-from .qos import COMMAND_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC, recording_qos, TOPIC_QOS
+from .qos import (COMMAND_TOPIC, JOINT_STATES_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC,
+                  recording_qos, TOPIC_QOS)
 from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
 from ..core.procedure import ProcedureConfig, ReplanningProcedure
 from ..core.scene import load_scene, SceneError
@@ -66,6 +71,9 @@ _NS_PER_S = 10**9
 # Fallback updates are one per timer tick; a clock further ahead than this many intervals
 # (another time base) skips to its own interval instead.
 MAX_CATCH_UP = 10
+_JOINT_HISTORY = 16  # boundaries of joint state and commands sent kept
+_STILL = 1e-9  # [m/s] an insertion speed this small: the device did not move
+_OUT = 1e-6  # [m] an insertion depth this small: the needle is out
 
 
 class ReplannerNode(Node):
@@ -158,7 +166,11 @@ class ReplannerNode(Node):
         self._status_ns: int | None = None  # node clock time of the latest status
         self._counts = {'deadline_misses': 0, 'late_updates': 0, 'holds': 0,
                         'poses_received': 0, 'poses_rejected': 0, 'anatomy_received': 0,
-                        'anatomy_rejected': 0, 'kappa_received': 0, 'kappa_rejected': 0}
+                        'anatomy_rejected': 0, 'kappa_received': 0, 'kappa_rejected': 0,
+                        'commands_not_executed': 0}
+        # boundary [ns] -> (insertion depth there [m], insertion speed after it [m/s])
+        self._joints: dict[int, tuple[float, float]] = {}
+        self._sent: dict[int, IntervalCommand] = {}  # boundary [ns] -> the command sent for it
 
         self._command_pub = self.create_publisher(JointTrajectory, COMMAND_TOPIC,
                                                   TOPIC_QOS[COMMAND_TOPIC])
@@ -179,6 +191,10 @@ class ReplannerNode(Node):
             recording_qos(TOPIC_QOS['/needle/obstacles']))
         self._kappa_sub = self.create_subscription(
             Vector3Stamped, KAPPA_TOPIC, self._on_kappa, TOPIC_QOS[KAPPA_TOPIC])
+        # The device's joint state (its encoders, not the simulation truth) says whether it
+        # executed a command: one that came late it refused, and held.
+        self._joints_sub = self.create_subscription(
+            JointState, JOINT_STATES_TOPIC, self._on_joints, TOPIC_QOS[JOINT_STATES_TOPIC])
         self._fallback_ticks = create_ticks(self, 1.0 / self._scene.tracking.rate_hz,
                                             self._on_fallback)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_tick)
@@ -257,6 +273,49 @@ class ReplannerNode(Node):
         self._seen['kappa'] = max(self._seen['kappa'], stamp_to_nanoseconds(msg.header.stamp))
         self._advance()
 
+    def _on_joints(self, msg: JointState) -> None:
+        if len(msg.velocity) < 1 or len(msg.position) < 1 or not (
+                math.isfinite(msg.velocity[0]) and math.isfinite(msg.position[0])):
+            return
+        stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
+        self._joints[stamp_ns] = (float(msg.position[0]), float(msg.velocity[0]))
+        for old in sorted(self._joints)[:-_JOINT_HISTORY]:
+            del self._joints[old]
+        self._check_executed(stamp_ns)
+        self._advance()
+
+    def _check_executed(self, t_ns: int) -> None:
+        """
+        Take back the motion sent for boundary t_ns if the device's joint state shows it still.
+
+        The device refuses a command that came late and holds: the procedure then counts
+        that interval as a hold (ReplanningProcedure.not_executed). Without a joint state for
+        t_ns the command counts as executed. A retraction with the needle already out is not
+        taken back: the procedure's depth is then ahead of the device's, and it goes on
+        retracting to zero (and is done) as before.
+        """
+        command, joints = self._sent.get(t_ns), self._joints.get(t_ns)
+        if command is None or joints is None or command.kind == 'hold':
+            return
+        depth, speed = joints
+        if abs(speed) > _STILL or command.kind == 'retract' and depth <= _OUT:
+            return
+        hold = self._procedure.not_executed(t_ns / _NS_PER_S)
+        if hold is None:
+            return
+        self._sent[t_ns] = hold
+        self._counts['commands_not_executed'] += 1
+        self.get_logger().warning(f'the device did not execute the {command.kind} at '
+                                  f'{t_ns / _NS_PER_S:g} s (it came late: the device held); '
+                                  'replanning from there')
+        if command.kind == 'insert':
+            self._depth -= command.length
+            self._rotation -= command.phi
+        else:
+            self._depth += command.length
+        if self._in_flight is command:
+            self._in_flight = hold
+
     def _take(self, stamp_ns: int, measurement: object) -> None:
         """Observe a measurement now if it is not after the next update, else queue it."""
         if self._next_ns is None:
@@ -280,7 +339,13 @@ class ReplannerNode(Node):
     def _ready(self) -> bool:
         t = self._next_ns
         kappa_ok = self._updates == 0 or self._seen['kappa'] >= t
-        return self._seen['tip'] >= t and self._seen['anatomy'] >= t and kappa_ok
+        # Whether the motion in flight was executed: the device's joint state at t, when a
+        # device publishes one (a bag without it, or no device: taken as executed).
+        moving = self._in_flight is not None and self._in_flight.kind != 'hold'
+        joints_ok = (not moving or t in self._joints
+                     or self._joints_sub.get_publisher_count() == 0)
+        return (self._seen['tip'] >= t and self._seen['anatomy'] >= t and kappa_ok
+                and joints_ok)
 
     def _advance(self) -> None:
         if self._next_ns is None:
@@ -333,6 +398,10 @@ class ReplannerNode(Node):
         else:
             self._counts['holds'] += 1
         self._in_flight = command
+        self._sent[round(command.stamp * _NS_PER_S)] = command
+        for old in sorted(self._sent)[:-_JOINT_HISTORY]:
+            del self._sent[old]
+        self._check_executed(round(command.stamp * _NS_PER_S))  # a late one: held already
         self._updates += 1
         self._next_ns = t_ns + self._delta_ns
         wall_s = time.perf_counter() - wall0
