@@ -858,7 +858,12 @@ def _spin(executor, stop: threading.Event) -> None:
     from rclpy.executors import ExternalShutdownException
     with contextlib.suppress(ExternalShutdownException):
         while executor.context.ok() and not stop.is_set():
-            executor.spin_once(timeout_sec=0.1)
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except RuntimeError:
+                if stop.is_set() or not executor.context.ok():
+                    break  # a last event lost as the run stops (see ros/node_main.spin)
+                raise
 
 
 def _write_json(path: Path, data: object) -> None:

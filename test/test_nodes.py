@@ -625,3 +625,50 @@ def test_controller_nodes_never_subscribe_to_the_truth(ros_context, spin, wait_f
                               '/needle/targets', '/needle/tip_pose']}
     assert wait_for(lambda: controller_subscriptions(probe.node) == expected,
                     timeout_s=DISCOVERY_S)
+
+
+# --- spinning -----------------------------------------------------------------------------------
+
+class _Context:
+    def __init__(self) -> None:
+        self.up = True
+
+    def ok(self) -> bool:
+        return self.up
+
+
+class _FailingExecutor:
+    """An events executor whose spin_once fails as rclpy's now and then does at SIGINT."""
+
+    message = 'Unable to convert call argument'
+    shuts_down = True
+
+    def __init__(self, context) -> None:
+        self.context = context
+
+    def add_node(self, node) -> None:
+        pass
+
+    def spin_once(self, timeout_sec) -> None:
+        if self.shuts_down:
+            self.context.up = False
+        raise RuntimeError(self.message)
+
+    def shutdown(self) -> None:
+        pass
+
+
+def test_spin_ends_quietly_when_the_executor_fails_at_shutdown(monkeypatch):
+    from types import SimpleNamespace
+
+    from needle_steering.ros import node_main
+
+    monkeypatch.setattr(node_main, 'EventsExecutor', _FailingExecutor)
+    node_main.spin(SimpleNamespace(context=_Context()))  # the end of the spin, no error
+
+    class StillUp(_FailingExecutor):
+        message, shuts_down = 'a real error', False
+
+    monkeypatch.setattr(node_main, 'EventsExecutor', StillUp)
+    with pytest.raises(RuntimeError, match='a real error'):  # the context stayed up: raised
+        node_main.spin(SimpleNamespace(context=_Context()))

@@ -1,5 +1,7 @@
 """The jazzy-style main() shared by the four nodes, and their parameter helpers."""
 
+import time
+
 from rcl_interfaces.msg import FloatingPointRange
 import rclpy
 from rclpy.exceptions import ParameterException
@@ -36,9 +38,27 @@ def spin(node) -> None:
     executor.add_node(node)
     try:
         while node.context.ok():
-            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            try:
+                executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            except RuntimeError:
+                # Now and then, as SIGINT shuts the context down, the events executor fails
+                # to hand a last event to Python ("Unable to convert call argument"): that is
+                # the end of the spin, not an error of the node.
+                if _shutting_down(node.context):
+                    break
+                raise
     finally:
         executor.shutdown()
+
+
+def _shutting_down(context, grace_s: float = 0.5) -> bool:
+    """Return whether `context` is shut down, or is within `grace_s` [s] (signal handler)."""
+    deadline = time.monotonic() + grace_s
+    while context.ok():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def run_node(node_class, name: str, args=None) -> int:
