@@ -40,11 +40,10 @@ from trajectory_msgs.msg import JointTrajectory
 from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, interval_command_from_msg, kappa_to_msg,
                           nanoseconds_to_stamp, pose_from_msg, stamp_to_nanoseconds)
-from .node_main import float_range, run_node
+from .node_main import declare_delta, declare_scene, float_range, run_node
 from .qos import COMMAND_TOPIC, KAPPA_TOPIC, TOPIC_QOS
 from ..core.curvature_estimator import CurvatureEstimate, CurvatureEstimator
 from ..core.datatypes import IntervalCommand
-from ..core.scene import load_scene, SceneError
 
 NODE_NAME = 'curvature_estimator'
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -68,14 +67,11 @@ class CurvatureEstimatorNode(Node):
         :raises ParameterException: a parameter of the wrong type or out of range
         """
         super().__init__(NODE_NAME, **kwargs)
-        scene_file = self.declare_parameter(
-            'scene_file', '', ParameterDescriptor(
-                description='scene YAML (contracts/scene.md): needle.kappa0 is the prior '
-                            'kappa_max, tracking the tracker rate and noise')).value
-        delta = self.declare_parameter(
-            'delta', 1.0, ParameterDescriptor(
-                description='interval Delta [s]; boundaries at k Delta on the node clock',
-                floating_point_range=float_range(0.01, 60.0))).value
+        _, scene = declare_scene(
+            self, 'scene YAML (contracts/scene.md): needle.kappa0 is the prior '
+                  'kappa_max, tracking the tracker rate and noise')
+        delta = declare_delta(
+            self, 'interval Delta [s]; boundaries at k Delta on the node clock')
         estimation_interval = self.declare_parameter(
             'estimation_interval', 1.0, ParameterDescriptor(
                 description='length of one estimation interval [s] (appendix B: about 1 s, '
@@ -114,9 +110,6 @@ class CurvatureEstimatorNode(Node):
                 description='a silent tracker: close an interval this long after its end '
                             '[s] with the positions received',
                 floating_point_range=float_range(0.0, 10.0))).value
-        if not scene_file:
-            raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
-        scene = load_scene(scene_file)
         noise = position_noise or scene.tracking.position_noise or None
         self._estimator = CurvatureEstimator(
             scene.kappa0, prior_std=prior_rel_std * scene.kappa0,

@@ -45,11 +45,10 @@ from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, event_from_msg, event_to_msg,
                           interval_command_from_msg, joint_state_to_msg, nanoseconds_to_stamp,
                           pose_to_msg, positions_to_pose_array, stamp_to_nanoseconds)
-from .node_main import float_range, run_node
+from .node_main import declare_delta, declare_scene, declare_seed, float_range, run_node
 from .qos import COMMAND_TOPIC, JOINT_STATES_TOPIC, SCENE_TOPIC, TOPIC_QOS
 from ..core.datatypes import IntervalCommand
 from ..core.needle_sim import NeedleInTissue
-from ..core.scene import load_scene, SceneError
 
 NODE_NAME = 'insertion_device'
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -72,19 +71,14 @@ class InsertionDeviceNode(Node):
         :raises ParameterException: a parameter of the wrong type or out of range
         """
         super().__init__(NODE_NAME, **kwargs)
-        scene_file = self.declare_parameter(
-            'scene_file', '', ParameterDescriptor(
-                description='scene YAML (contracts/scene.md), including the tissue and the '
-                            'target and obstacle motions (the truth)')).value
-        seed = self.declare_parameter(
-            'seed', 0, ParameterDescriptor(
-                description='random seed; the tissue perturbations come from '
-                            'default_rng([seed, 0])',
-                integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)])).value
-        delta = self.declare_parameter(
-            'delta', 1.0, ParameterDescriptor(
-                description='interval Delta [s]; commands run at k Delta on the node clock',
-                floating_point_range=float_range(0.01, 60.0))).value
+        scene_file, self._scene = declare_scene(
+            self, 'scene YAML (contracts/scene.md), including the tissue and the '
+                  'target and obstacle motions (the truth)')
+        seed = declare_seed(
+            self, 'random seed; the tissue perturbations come from '
+                  'default_rng([seed, 0])')
+        delta = declare_delta(
+            self, 'interval Delta [s]; commands run at k Delta on the node clock')
         publish_period = self.declare_parameter(
             'publish_period', 0.0, ParameterDescriptor(
                 description='period of /sim/tip_pose and /sim/targets [s]; 0: the scene\'s '
@@ -105,9 +99,6 @@ class InsertionDeviceNode(Node):
                 description='intervals without a fresh command before the watchdog reports '
                             'the device stale (it holds meanwhile)',
                 integer_range=[IntegerRange(from_value=1, to_value=100, step=1)])).value
-        if not scene_file:
-            raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
-        self._scene = load_scene(scene_file)
         with open(scene_file, encoding='utf-8-sig') as stream:
             scene_text = stream.read()
         self._sim = NeedleInTissue(self._scene, np.random.default_rng([seed, RNG_STREAM]),

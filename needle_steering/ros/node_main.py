@@ -2,7 +2,7 @@
 
 import time
 
-from rcl_interfaces.msg import FloatingPointRange
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -12,7 +12,7 @@ try:
 except ImportError:  # an older Jazzy rclpy than the wheels' 7.1.6
     EventsExecutor = None
 
-from ..core.scene import SceneError
+from ..core.scene import load_scene, Scene, SceneError
 
 SPIN_TIMEOUT_S = 0.1  # how soon a spin notices shutdown (SIGINT, SIGTERM)
 
@@ -20,6 +20,34 @@ SPIN_TIMEOUT_S = 0.1  # how soon a spin notices shutdown (SIGINT, SIGTERM)
 def float_range(low: float, high: float) -> list[FloatingPointRange]:
     """Return a ParameterDescriptor's floating_point_range: [low, high], any step."""
     return [FloatingPointRange(from_value=low, to_value=high)]
+
+
+def declare_scene(node, description: str) -> tuple[str, Scene]:
+    """
+    Declare `scene_file` and load the scene it names.
+
+    :param description: what this node reads of the scene
+    :returns: the path and the scene
+    :raises SceneError: the parameter is not set, or the scene is malformed
+    """
+    path = node.declare_parameter('scene_file', '', ParameterDescriptor(
+        description=description)).value
+    if not path:
+        raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
+    return path, load_scene(path)
+
+
+def declare_seed(node, description: str) -> int:
+    """Declare `seed` (0 .. 2^31 - 1; `description` says which stream the node draws)."""
+    return node.declare_parameter('seed', 0, ParameterDescriptor(
+        description=description,
+        integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)])).value
+
+
+def declare_delta(node, description: str) -> float:
+    """Declare the interval `delta` [s] (0.01 .. 60 s, default 1 s)."""
+    return node.declare_parameter('delta', 1.0, ParameterDescriptor(
+        description=description, floating_point_range=float_range(0.01, 60.0))).value
 
 
 def spin(node) -> None:

@@ -42,7 +42,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped, Vector3Stamped
 from nav_msgs.msg import Path
 import numpy as np
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -55,12 +55,11 @@ from .conversions import (diagnostics_to_msg, event_to_msg, interval_command_to_
                           kappa_from_msg, markers_to_obstacles, nanoseconds_to_stamp,
                           plan_tree_to_markers, pose_from_msg, positions_from_pose_array,
                           positions_to_path, stamp_to_nanoseconds)
-from .node_main import float_range, run_node
+from .node_main import declare_delta, declare_scene, declare_seed, float_range, run_node
 from .qos import (COMMAND_TOPIC, JOINT_STATES_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC,
                   recording_qos, TOPIC_QOS)
 from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
 from ..core.procedure import ProcedureConfig, ReplanningProcedure
-from ..core.scene import load_scene, SceneError
 
 NODE_NAME = 'replanner'
 STRATEGIES = ('multi', 'sequential')
@@ -89,19 +88,15 @@ class ReplannerNode(Node):
             strategy
         """
         super().__init__(NODE_NAME, **kwargs)
-        scene_file = self.declare_parameter(
-            'scene_file', '', ParameterDescriptor(
-                description='scene YAML (contracts/scene.md); the procedure reads its '
-                            'geometry, entry, needle, target names and tracking spec, never '
-                            'the motions')).value
-        self._seed = self.declare_parameter(
-            'seed', 0, ParameterDescriptor(
-                description='random seed; the planners draw from default_rng([seed, 2])',
-                integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)])).value
-        delta = self.declare_parameter(
-            'delta', 1.0, ParameterDescriptor(
-                description='interval Delta [s]; one update at every k Delta of the node '
-                            'clock', floating_point_range=float_range(0.01, 60.0))).value
+        _, self._scene = declare_scene(
+            self, 'scene YAML (contracts/scene.md); the procedure reads its '
+                  'geometry, entry, needle, target names and tracking spec, never '
+                  'the motions')
+        self._seed = declare_seed(
+            self, 'random seed; the planners draw from default_rng([seed, 2])')
+        delta = declare_delta(
+            self, 'interval Delta [s]; one update at every k Delta of the node '
+                  'clock')
         self._strategy = self.declare_parameter(
             'strategy', 'multi', ParameterDescriptor(
                 description='multi: MT-RRT_3D multi-target tree; sequential: one insertion '
@@ -139,9 +134,6 @@ class ReplannerNode(Node):
         if self._strategy not in STRATEGIES:
             raise InvalidParameterValueException('strategy', self._strategy,
                                                  f'expected one of {", ".join(STRATEGIES)}')
-        if not scene_file:
-            raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
-        self._scene = load_scene(scene_file)
         config = ProcedureConfig(speed=speed,
                                  position_noise=self._scene.tracking.position_noise)
         self._procedure = ReplanningProcedure(

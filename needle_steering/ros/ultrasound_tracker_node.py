@@ -34,17 +34,16 @@ import sys
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
 from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_markers,
                           pose_from_msg, pose_to_msg, positions_from_pose_array,
                           positions_to_pose_array, stamp_to_nanoseconds)
-from .node_main import run_node
+from .node_main import declare_scene, declare_seed, run_node
 from .qos import recording_qos, TOPIC_QOS
 from ..core.closed_loop import DEFAULT_ORIENTATION_NOISE
-from ..core.scene import load_scene, SceneError
 from ..core.tracker import TrackerConfig, UltrasoundTracker
 
 NODE_NAME = 'ultrasound_tracker'
@@ -67,19 +66,13 @@ class UltrasoundTrackerNode(Node):
         :raises ParameterException: a parameter of the wrong type or out of range
         """
         super().__init__(NODE_NAME, **kwargs)
-        scene_file = self.declare_parameter(
-            'scene_file', '', ParameterDescriptor(
-                description='scene YAML (contracts/scene.md): tracking rate and noise, '
-                            'obstacles and their motion')).value
-        seed = self.declare_parameter(
-            'seed', 0, ParameterDescriptor(
-                description='random seed; the noise comes from default_rng([seed, 1])',
-                integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)])).value
+        _, self._scene = declare_scene(
+            self, 'scene YAML (contracts/scene.md): tracking rate and noise, '
+                  'obstacles and their motion')
+        seed = declare_seed(
+            self, 'random seed; the noise comes from default_rng([seed, 1])')
         self._declare_faults()
         self._fault_rng = np.random.default_rng([seed, FAULT_RNG_STREAM])
-        if not scene_file:
-            raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
-        self._scene = load_scene(scene_file)
         tracking = self._scene.tracking
         self._tracker = UltrasoundTracker(
             TrackerConfig(tracking.rate_hz, tracking.position_noise,
