@@ -30,6 +30,7 @@ import zlib
 
 import numpy as np
 
+from .cli import int_arg, positive_float
 from .core.kinematics import arc_transform
 from .core.multi_target import checker_for, default_config, entry_pose, plan_scene
 from .core.plan import write_json_atomic
@@ -923,36 +924,6 @@ def write_outputs(results: dict, out_dir: str | os.PathLike) -> list[Path]:
 
 # --- Command line ------------------------------------------------------------------------------
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'must be at least 1: {value}')
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f'must not be negative: {value}')
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not a number: {text!r}') from None
-    if not value > 0.0 or not np.isfinite(value):
-        raise argparse.ArgumentTypeError(f'must be a positive number: {text}')
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering bench` to `parser`."""
     parser.add_argument('--suite', choices=('2d', '3d', 'all'), default='all',
@@ -964,20 +935,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='divide the run counts by 10 (a smoke run, under a minute)')
     parser.add_argument('--out', default='out/bench', metavar='DIR',
                         help='directory of results.json, results.md and the figures')
-    parser.add_argument('--seed', type=_non_negative_int, default=0, help='base seed')
-    parser.add_argument('--jobs', type=_positive_int, default=min(2, os.cpu_count() or 1),
+    parser.add_argument('--seed', type=int_arg(0), default=0, help='base seed')
+    parser.add_argument('--jobs', type=int_arg(1), default=min(2, os.cpu_count() or 1),
                         help='worker processes (default: 2)')
-    parser.add_argument('--runs', type=_positive_int,
+    parser.add_argument('--runs', type=int_arg(1),
                         help="runs of every cell instead of the thesis' counts")
-    parser.add_argument('--table41-iterations', type=_positive_int, metavar='K',
+    parser.add_argument('--table41-iterations', type=int_arg(1), metavar='K',
                         help='K of Table 4.1 (default: 10000 as the thesis; 1000 with --quick)')
-    parser.add_argument('--iterations', type=_positive_int, default=1000, metavar='K',
+    parser.add_argument('--iterations', type=int_arg(1), default=1000, metavar='K',
                         help='K of the single trees of Tables 4.2 and 4.3 (default: 1000)')
-    parser.add_argument('--kappa18-runs', type=_positive_int, metavar='N',
+    parser.add_argument('--kappa18-runs', type=int_arg(1), metavar='N',
                         help='runs of the kappa_min = 18 1/m cells (default: as the others)')
-    parser.add_argument('--replan-poses', type=_positive_int, default=100, metavar='N',
+    parser.add_argument('--replan-poses', type=int_arg(1), default=100, metavar='N',
                         help='replanning poses per 3D scene (default: 100)')
-    parser.add_argument('--replan-budget', type=_positive_float, metavar='S',
+    parser.add_argument('--replan-budget', type=positive_float, metavar='S',
                         help='time budget of each replanning call [s] (default: none)')
 
 

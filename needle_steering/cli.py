@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
+import math
 import os
 from pathlib import Path
 import sys
@@ -35,6 +36,32 @@ def init_ros(context, domain_id: int) -> None:
         rclpy.init(context=context, domain_id=domain_id)
     except Exception as exc:  # noqa: BLE001 - rclpy's RCLError lives in a private module
         raise RunFailure(f'cannot start ROS 2: {" ".join(str(exc).split())}') from None
+
+
+def int_arg(low: int | None = None, high: int | None = None):
+    """Return an argparse type: an integer in [low, high] (None: unbounded on that side)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
+        if low is not None and value < low or high is not None and value > high:
+            bounds = f'at least {low}' if high is None else f'in {low}..{high}'
+            raise argparse.ArgumentTypeError(f'must be {bounds}, got {value}')
+        return value
+
+    return parse
+
+
+def positive_float(text: str) -> float:
+    """Argparse type: a positive, finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'not a number: {text!r}') from None
+    if not (value > 0.0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f'must be a positive number, got {text}')
+    return value
 
 
 class _Parser(argparse.ArgumentParser):

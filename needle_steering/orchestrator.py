@@ -53,7 +53,7 @@ from typing import IO
 
 import yaml
 
-from .cli import _check_output, BadInput, init_ros
+from .cli import _check_output, BadInput, init_ros, int_arg, positive_float
 
 NODE_NAMES = ('insertion_device', 'ultrasound_tracker', 'curvature_estimator', 'replanner')
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
@@ -875,42 +875,7 @@ def _write_json(path: Path, data: object) -> None:
 # --- Command line -------------------------------------------------------------------------------
 
 def _speed_arg(text: str) -> float | None:
-    if text == 'max':
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not a number: {text!r}') from None
-    if not (value > 0.0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f'must be positive, got {text}')
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = _speed_arg(text)
-    if value is None:
-        raise argparse.ArgumentTypeError(f'not a number: {text!r}')
-    return value
-
-
-def _seed_arg(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f'must not be negative, got {value}')
-    return value
-
-
-def _domain_arg(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
-    if not 0 <= value <= DOMAIN_ID_MAX:
-        raise argparse.ArgumentTypeError(f'must be in 0..{DOMAIN_ID_MAX}, got {value}')
-    return value
+    return None if text == 'max' else positive_float(text)
 
 
 def _node_arg(text: str) -> tuple[str, str]:
@@ -922,7 +887,7 @@ def _node_arg(text: str) -> tuple[str, str]:
 
 def add_network_arguments(parser: argparse.ArgumentParser) -> None:
     """Add --domain-id and --discovery-range (shared by `run` and `replay`)."""
-    parser.add_argument('--domain-id', type=_domain_arg, metavar='N',
+    parser.add_argument('--domain-id', type=int_arg(0, DOMAIN_ID_MAX), metavar='N',
                         help='ROS_DOMAIN_ID of the graph (default: a private one from the '
                         "process id, never the caller's)")
     parser.add_argument('--discovery-range', choices=DISCOVERY_RANGES, default='LOCALHOST',
@@ -939,7 +904,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('scene', help='scene YAML file (contracts/scene.md) or packaged name')
     parser.add_argument('--strategy', choices=['multi', 'sequential'], default='multi',
                         help='multi-target tree (MT-RRT) or one insertion per target')
-    parser.add_argument('--seed', type=_seed_arg, default=0,
+    parser.add_argument('--seed', type=int_arg(0), default=0,
                         help='random seed of every node (same seed, same run)')
     parser.add_argument('--record', metavar='BAG_DIR',
                         help='keep the rosbag2 MCAP bag (and node logs) in BAG_DIR, which must '
@@ -947,9 +912,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--speed', type=_speed_arg, default=None, metavar='X',
                         help='at most X simulated seconds per wall second (1: real time; '
                         'default "max": as fast as every node keeps up, exact)')
-    parser.add_argument('--delta', type=_positive_float, metavar='S',
+    parser.add_argument('--delta', type=positive_float, metavar='S',
                         help='replanning interval Delta [s] (default: the parameters file)')
-    parser.add_argument('--timeout', type=_positive_float, default=DEFAULT_TIMEOUT_S,
+    parser.add_argument('--timeout', type=positive_float, default=DEFAULT_TIMEOUT_S,
                         metavar='S', help='stop after S simulated seconds without '
                         f'procedure_done (default: {DEFAULT_TIMEOUT_S:g})')
     parser.add_argument('--params', metavar='FILE',
@@ -958,10 +923,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--free-run', action='store_true',
                         help='advance the clock at --speed without waiting for the nodes '
                         '(then a slow replanner misses deadlines; the run says so)')
-    parser.add_argument('--startup-timeout', type=_positive_float, default=STARTUP_TIMEOUT_S,
+    parser.add_argument('--startup-timeout', type=positive_float, default=STARTUP_TIMEOUT_S,
                         metavar='S', help='wall seconds for the node graph to connect '
                         f'(default: {STARTUP_TIMEOUT_S:g})')
-    parser.add_argument('--stall-timeout', type=_positive_float, default=GATE_TIMEOUT_S,
+    parser.add_argument('--stall-timeout', type=positive_float, default=GATE_TIMEOUT_S,
                         metavar='S', help='wall seconds a silent node may hold the clock before '
                         f'it goes on without it (default: {GATE_TIMEOUT_S:g})')
     parser.add_argument('--node', type=_node_arg, action='append', default=[],
