@@ -5,15 +5,15 @@ One node does three jobs because they share the hot path of a lockstep run (ever
 step waits for the nodes' answers, so each callback in this process is on the critical path):
 
 - it publishes simulated time on /clock when the stepping thread calls `publish_clock`;
-- it records every topic to a rosbag2 MCAP bag (bagio.BagWriter) from raw subscriptions,
-  stamping each message with the simulated time it has published last (what rosbag2 records
-  with `--use-sim-time`, without a /clock subscription of its own), and writes each /clock
+- it records every topic to a rosbag2 MCAP bag: it is a ros/recorder.py BagRecorderNode
+  whose log time is the simulated time it has published last (what rosbag2 records with
+  `--use-sim-time`, without a /clock subscription of its own), and it writes each /clock
   message it publishes straight into the bag;
 - it follows how far each timer-driven node has got (the newest header stamp on its topic,
   read from the CDR bytes without decoding), and decodes the procedure's events and the
   diagnostics' deadline-miss counts.
 
-Against ros/recorder.py's BagRecorderNode beside a separate clock node, this drops two /clock
+Against a BagRecorderNode beside a separate clock node, this drops two /clock
 subscriptions, their callbacks every step and the duplicate subscriptions of watched topics:
 measured 6.6x -> 8.8x on the stand-in loop (2 cores, loaded). Subscriptions and the publisher
 carry no QoS event handlers and the node no parameter services, so each executor wait
@@ -23,22 +23,20 @@ handles fewer entities. Waiting is on a condition that every callback notifies.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
-from functools import partial
 from pathlib import Path
 import struct
 import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.clock import Clock, ClockType
-from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.node import Node
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import String
 
 from .conversions import event_from_msg, message_type
-from .qos import ANY_QOS, CLOCK_QOS, qos_to_rosbag2, recording_qos, TOPIC_QOS
-from ..bagio import BagWriter, DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S
+from .qos import CLOCK_QOS
+from .recorder import BagRecorderNode
+from ..bagio import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S
 
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
@@ -72,7 +70,7 @@ def header_stamp_ns(data: bytes) -> int:
     return sec * _NS_PER_S + nanosec
 
 
-class ClockDriverNode(Node):
+class ClockDriverNode(BagRecorderNode):
     """Publish /clock on request, record every topic, follow progress, events and health."""
 
     def __init__(self, bag_path: Path | str, topics: Mapping[str, str],
@@ -92,45 +90,37 @@ class ClockDriverNode(Node):
         :param node_name: ROS node name
         :param kwargs: passed to Node (context=, ...)
         """
-        super().__init__(node_name, start_parameter_services=False, **kwargs)
+        topics = dict(topics)
+        watched = list(watched_topics)
+        unknown = sorted(set(watched) - set(topics))
+        if unknown:  # before the bag is opened: nothing half-written
+            raise ValueError(f'watched topic {unknown[0]} is not recorded')
+        super().__init__(bag_path, topics, flush_period_s=flush_period_s, chunk_size=chunk_size,
+                         self_written=[CLOCK_TOPIC], node_name=node_name,
+                         start_parameter_services=False, **kwargs)
         self._condition = threading.Condition()
         self._now_ns = 0
         self._clock_started = False
-        topics = dict(topics)
-        profiles = {topic: TOPIC_QOS.get(topic, ANY_QOS) for topic in topics}
-        self._writer = BagWriter(
-            bag_path, topics, chunk_size=chunk_size, flush_period_s=flush_period_s,
-            offered_qos={topic: [qos_to_rosbag2(p)] for topic, p in profiles.items()},
-            trim=False)  # raw subscription bytes are exact CDR payloads
         self._record_clock = CLOCK_TOPIC in topics
         self._clock_pub = self.create_publisher(
             message_type(CLOCK_TYPE), CLOCK_TOPIC, CLOCK_QOS,
             event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
-        self._progress = {topic: _NEVER for topic in watched_topics}
+        self._progress = {topic: _NEVER for topic in watched}
         self._arrivals = dict.fromkeys(self._progress, 0)
-        unknown = sorted(set(self._progress) - set(topics))
-        if unknown:
-            raise ValueError(f'watched topic {unknown[0]} is not recorded')
-        self._recording = {
-            topic: self.create_subscription(
-                message_type(msgtype), topic, partial(self._on_message, topic),
-                recording_qos(profiles[topic]), raw=True,
-                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
-            for topic, msgtype in topics.items() if topic != CLOCK_TOPIC
-        }
         self._events: list[dict] = []
         self._done = False
         self._deadline_misses: dict[str, int] = {}
-        self._flush_timer = self.create_timer(
-            flush_period_s, self._writer.flush_if_due,
-            clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     # --- Callbacks (executor thread) ----------------------------------------------------------
+
+    def _log_time_ns(self) -> int:
+        # The simulated time published last: no /clock subscription of its own.
+        return self._now_ns
 
     def _on_message(self, topic: str, data: bytes) -> None:
         if self._writer.closed:
             return
-        self._writer.write(topic, self._now_ns, data)
+        super()._on_message(topic, data)
         if topic in self._progress:
             stamp = header_stamp_ns(data)
             with self._condition:
@@ -188,10 +178,6 @@ class ClockDriverNode(Node):
         """Subscriptions matched with the /clock publisher."""
         return self._clock_pub.get_subscription_count()
 
-    def matched_publishers(self) -> dict[str, int]:
-        """Return the number of publishers matched with each recording subscription."""
-        return {topic: sub.get_publisher_count() for topic, sub in self._recording.items()}
-
     def progress_ns(self, topic: str) -> int:
         """Return the newest stamp seen on a watched topic [ns] (-1 before the first one)."""
         with self._condition:
@@ -220,16 +206,6 @@ class ClockDriverNode(Node):
         with self._condition:
             return dict(self._deadline_misses)
 
-    @property
-    def bag_path(self) -> Path:
-        """The bag directory."""
-        return self._writer.path
-
-    @property
-    def message_counts(self) -> dict[str, int]:
-        """Messages recorded per topic so far."""
-        return self._writer.message_counts
-
     def wait(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """
         Wait until `predicate()` holds, re-checking whenever a watched message arrives.
@@ -245,13 +221,3 @@ class ClockDriverNode(Node):
                     return bool(predicate())
                 self._condition.wait(remaining)
             return True
-
-    def close(self) -> None:
-        """Finish the bag (summary, footer, metadata.yaml); later messages are dropped."""
-        self.destroy_timer(self._flush_timer)
-        self._writer.close()
-
-    def destroy_node(self) -> None:
-        """Stop subscribing, then finish the bag."""
-        super().destroy_node()
-        self._writer.close()

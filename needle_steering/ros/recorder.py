@@ -12,6 +12,7 @@ from functools import partial
 from pathlib import Path
 
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
@@ -32,7 +33,7 @@ class BagRecorderNode(Node):
                  topics: Mapping[str, str] | Iterable[tuple[str, str]] | None = None, *,
                  qos: Mapping[str, QoSProfile] | None = None,
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
-                 chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, self_written: Iterable[str] = (),
                  node_name: str = 'bag_recorder', **kwargs) -> None:
         """
         Open the bag and subscribe.
@@ -45,6 +46,8 @@ class BagRecorderNode(Node):
         :param flush_period_s: longest time a received message waits in memory [s] (wall
             time, so the bound holds when simulated time stalls)
         :param chunk_size: MCAP chunk size [bytes]
+        :param self_written: topics of the bag the node writes itself (`_writer.write`), not
+            subscribed to
         :param kwargs: passed to Node (context=, parameter_overrides=, cli_args=, ...)
         """
         super().__init__(node_name, **kwargs)
@@ -61,11 +64,14 @@ class BagRecorderNode(Node):
             bag_path, resolved, chunk_size=chunk_size, flush_period_s=flush_period_s,
             offered_qos={name: [qos_to_rosbag2(profile)] for name, profile in profiles.items()},
             trim=False)  # wire bytes are exact CDR payloads
-        self._subscriptions_by_topic = {
+        # No QoS event handlers: fewer entities for the executor on every message.
+        skip = {self.resolve_topic_name(topic) for topic in self_written}
+        self._recording = {
             name: self.create_subscription(
                 message_type(msgtype), name, partial(self._on_message, name),
-                recording_qos(profiles[name]), raw=True)
-            for name, msgtype in resolved.items()
+                recording_qos(profiles[name]), raw=True,
+                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+            for name, msgtype in resolved.items() if name not in skip
         }
         self._flush_timer = self.create_timer(
             flush_period_s, self._writer.flush_if_due,
@@ -81,9 +87,17 @@ class BagRecorderNode(Node):
         """Messages recorded per (resolved) topic so far."""
         return self._writer.message_counts
 
+    def matched_publishers(self) -> dict[str, int]:
+        """Return the number of publishers matched with each recording subscription."""
+        return {topic: sub.get_publisher_count() for topic, sub in self._recording.items()}
+
+    def _log_time_ns(self) -> int:
+        """Return the log time of a message received now: the node clock [ns]."""
+        return self.get_clock().now().nanoseconds
+
     def _on_message(self, topic: str, data: bytes) -> None:
         if not self._writer.closed:
-            self._writer.write(topic, self.get_clock().now().nanoseconds, data)
+            self._writer.write(topic, self._log_time_ns(), data)
 
     def close(self) -> None:
         """Finish the bag (summary, footer, metadata.yaml); later messages are dropped."""
