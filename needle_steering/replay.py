@@ -195,14 +195,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering replay`; return the exit code."""
-    from .bagio import read_bag
+    from .report_cli import open_bag
     bag = Path(args.bag)
-    if not bag.exists():
-        raise BadInput(f'{bag}: no such bag')
-    try:
-        contents = read_bag(bag)
-    except (OSError, ValueError) as exc:
-        raise BadInput(f'{bag}: cannot read the bag: {" ".join(str(exc).split())}') from None
+    contents = open_bag(bag)
     items, types = replay_items(contents, args.topics, clock=not args.no_clock)
     if not items:
         raise BadInput(f'{bag}: nothing to replay')

@@ -163,6 +163,21 @@ def extract_run(contents: BagContents, scene: Scene | None = None) -> BagRun:
                   latencies, _deadline_misses(contents), notes)
 
 
+def open_bag(path: str | Path) -> BagContents:
+    """
+    Read the bag a command was given (bagio.read_bag, recovering a truncated one).
+
+    :raises BadInput: no such bag, or one that cannot be read
+    """
+    bag = Path(path)
+    if not bag.exists():
+        raise BadInput(f'{bag}: no such bag')
+    try:
+        return read_bag(bag)
+    except (OSError, ValueError) as exc:
+        raise BadInput(f'{bag}: cannot read the bag: {" ".join(str(exc).split())}') from None
+
+
 def _started(events: list[dict]) -> dict | None:
     return next((e for e in events if e['event'] == 'procedure_started'), None)
 
@@ -239,13 +254,7 @@ def run(args: argparse.Namespace) -> int:
     _check_output(args.json, '--json')
     _check_output(args.plot, '--plot')
     scene = load_scene(args.scene) if args.scene else None
-    bag = Path(args.bag)
-    if not bag.exists():
-        raise BadInput(f'{bag}: no such bag')
-    try:
-        contents = read_bag(bag)
-    except (OSError, ValueError) as exc:
-        raise BadInput(f'{bag}: cannot read the bag: {" ".join(str(exc).split())}') from None
+    contents = open_bag(args.bag)
     if contents.recovered:
         print(_loss_line(contents), flush=True)
     bag_run = extract_run(contents, scene)
