@@ -51,6 +51,7 @@ DELTA = 1.0                  # [s] the parameters file's interval
 TRACKER_PERIOD = 0.04        # [s] 25 Hz
 MAX_AGE = 3 * TRACKER_PERIOD  # [s] the procedure's newest-pose age limit (3 samples)
 KILL_DEPTH = 0.006           # [m] kill once the needle is this deep: mid-insertion
+KILL_SPEED = 4.0             # simulated s per wall s of the runs whose nodes are killed
 RUN_TIMEOUT_S = 240          # wall [s] for one run
 NS = 10**9
 
@@ -196,7 +197,9 @@ def test_kill_9_mid_run(victim, tmp_path, ros_context, spin, wait_for, capsys):
     spin(probe.node)
     bag = tmp_path / 'bag'
     params = write_params(tmp_path / 'params.yaml', {})
-    proc = start(run_command(bag, params), tmp_path / 'out')
+    # At most 4x real time (still lockstep, exact): at full speed the needle reaches the kill
+    # depth within a wall second of the start, before the probe may have discovered the device.
+    proc = start(run_command(bag, params, '--speed', str(KILL_SPEED)), tmp_path / 'out')
     try:
         assert wait_for(lambda: probe.state()[1] >= KILL_DEPTH or proc.poll() is not None,
                         timeout_s=RUN_TIMEOUT_S), 'the needle never got inserted'

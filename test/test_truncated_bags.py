@@ -310,8 +310,10 @@ def test_orchestrator_killed_mid_run(tmp_path, ros_context, spin, wait_for, caps
     bag = tmp_path / 'bag'
     with (tmp_path / 'run.log').open('w') as log:
         proc = subprocess.Popen(
+            # At most 4x (lockstep, exact): at full speed the needle is 8 mm deep within a
+            # wall second, maybe before this probe has discovered the device.
             [sys.executable, '-m', 'needle_steering.cli', 'run', str(SCENE_FILE), '--record',
-             str(bag), '--domain-id', os.environ['ROS_DOMAIN_ID']],
+             str(bag), '--domain-id', os.environ['ROS_DOMAIN_ID'], '--speed', '4'],
             cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
         try:
             assert wait_for(lambda: depth[0] >= 0.008 or proc.poll() is not None,
