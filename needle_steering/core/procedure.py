@@ -40,39 +40,15 @@ straight spins miss), so that the tip stops at the target at the interval's end;
 moment `target_reached` is declared if the estimated tip is within `reach_fraction` of the
 target radius of the estimated target, else the target is missed and tried again later.
 
-Curvature. kappa_max estimates lag the tissue by several intervals and miss by 15 % at depth
-band changes (biopsy-3d-7-moving), and an under-steered turn cannot always be made up while
-an over-steered one can. So duty cycles come from kappa_low, a low quantile of the recent
-estimates (the softer band just left); plans use kappa_plan = kappa_low (1 - r), the reserve
-r twice the relative spread of the recent estimates within `reserve_bounds` (3 % in the
-homogeneous scene, up to 20 % in the banded one), and new branches count on 10 % less per
-earlier miss of their target; corrections may use up to `kappa_reserve` of the estimate,
-and the final interval's duty cycle comes from the estimate itself (nothing corrects it).
+The parts it is made of, one responsibility each:
 
-The tip pose estimate. One tracked pose has 0.2 mm noise per axis (0.35 mm in 3D), as much
-as the targeting error allowed, so the estimate is a smoother over the last
-`smoothing_window_s` of the current insertion run: every tracked pose is carried to now
-through the commanded motion (duty-cycled at the latest kappa_max; the spinning turns the
-measured bevel) and averaged, rotations first (chordal mean),
-then positions with that rotation, together with the previous estimate carried the same
-way as a prior. 25 poses give 0.04 mm per axis; carrying them over 5 mm with a 10 % kappa
-error moves them by l^2 dkappa / 2 = 0.02 mm. Poses far (`jump`) from the robust median of
-the carried ones are dropped; when the newest tracked pose is missing, NaN, old or such a
-jump, no command is issued on it: the next interval is a hold.
-
-Target motion. Each target's (and obstacle's) tracked position is fitted over the last
-`history_s` with a constant velocity plus a sinusoid whose period is searched (breathing),
-chosen over the line by BIC once two periods have been seen; a line after 10 s, before that
-the latest position. Mean (p95) error of the position predicted 2 s ahead, 0.2 mm tracker
-noise at 25 Hz, all targets, 5 seeds, from 15 s to 60 s:
-
-    scene                      hold latest       line             sinusoid + line (this)
-    biopsy-3d-7-moving         3.71 (5.79) mm    2.12 (3.30) mm   0.038 (0.076) mm
-    homogeneous-3d-5-moving    0.151 (0.257) mm  0.029 (0.056) mm 0.029 (0.056) mm
-
-1 s and 5 s ahead: 0.037 and 0.042 mm (biopsy). Before the 5 s breathing is identified
-(about 10 s) the latest position is held: 3.7 mm mean error 2 s ahead; extrapolating a line
-or a sinusoid fitted to part of a cycle did worse (up to 7 mm).
+- `tip_estimation`: the commands issued, the shaft model and the smoother of tracked tip
+  poses (the tip state the controller knows), with the controller's motion model of an
+  interval;
+- `target_motion`: the targets' and obstacles' motion predicted from their tracked history;
+- `steering_law`: how far kappa_max is trusted (kappa_low, the reserve) and the
+  turn-then-straight path each interval replans;
+- this module: the MT-RRT_3D script (5.4) and the goals, plans and commands it drives.
 
 Messages in, messages out: tracked poses and anatomy go in through `observe_tip`,
 `observe_anatomy` (any rate) and `update` (once per interval, with the clock's time), which
@@ -83,7 +59,7 @@ told where to point the needle before an insertion from the entry by an 'entry_a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 import math
 import time
 
@@ -91,12 +67,14 @@ import numpy as np
 
 from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasurement
 from .kinematics import (arc_local_position, arc_points, arc_to_point, arc_transform,
-                         duty_cycle_for_curvature, interval_profile, make_pose,
-                         planar_rotation, reachable, rot_z)
+                         duty_cycle_for_curvature, interval_profile, make_pose, reachable)
 from .multi_target import entry_pose, retraction_states
-from .needle_sim import interval_motion
 from .rrt import PathArc, Problem, RRTConfig, single_arcs, st_rrt
-from .scene import Obstacle, ObstacleSet
+from .scene import ObstacleSet
+from .steering_law import CurvatureBudget, turn_then_straight
+from .target_motion import MotionPredictor, reference_point, translated
+from .tip_estimation import (command_motion, Issued, planarize, Run, TipEstimator, turn,
+                             wrap_angle)
 from .validity import ArcChecker
 
 _EPS_T = 1e-6   # [s] stamps closer than this are the same instant
@@ -197,321 +175,7 @@ class ProcedureConfig:
     plan_clearance: float = 2.5e-4
 
 
-# --- Motion of tracked points -----------------------------------------------------------------
-
-class MotionPredictor:
-    """
-    Predict tracked points (targets, obstacle centres) from their measurement history.
-
-    Least squares over bins of `bin_s` of the last `history_s`: per point a line c + v t plus,
-    when it pays (BIC) and `cycles` periods are in the data, a sinusoid a sin(w t) +
-    b cos(w t) whose w is searched on a grid of periods from `min_period_s` to the span / 1.2
-    and refined; the search is redone when the span has grown by a quarter or every 5 s. The
-    line is used after `line_after_s` of data, before that the latest position; a trend is
-    not extrapolated further ahead than the data reach back (a short history's slope is
-    mostly the curve of a motion not yet seen whole).
-    """
-
-    def __init__(self, model: str = 'auto', history_s: float = 30.0, bin_s: float = 0.2,
-                 min_period_s: float = 1.0, line_after_s: float = 10.0,
-                 cycles: float = 2.0) -> None:
-        """
-        Create an empty predictor.
-
-        :param model: 'auto', 'linear' or 'constant'
-        """
-        if model not in ('auto', 'linear', 'constant'):
-            raise ValueError(f'unknown motion model {model!r}')
-        self._model = model
-        self._history = float(history_s)
-        self._bin = float(bin_s)
-        self._min_period = float(min_period_s)
-        self._line_after = float(line_after_s)
-        self._cycles = float(cycles)
-        self._t: list[float] = []
-        self._p: list[np.ndarray] = []
-        self._fit: tuple | None = None
-        self._fitted_at = -math.inf
-        self._cache: dict[float, np.ndarray] = {}
-        self._omega: np.ndarray | None = None
-        self._searched_at = -math.inf
-        self._searched_span = 0.0
-
-    @property
-    def count(self) -> int:
-        """Number of measurements kept."""
-        return len(self._t)
-
-    @property
-    def latest_stamp(self) -> float:
-        """Stamp of the newest measurement [s] (-inf when none)."""
-        return self._t[-1] if self._t else -math.inf
-
-    @property
-    def span(self) -> float:
-        """Time covered by the measurements kept [s]."""
-        return self._t[-1] - self._t[0] if self._t else 0.0
-
-    def add(self, stamp: float, points: np.ndarray) -> None:
-        """Add one measurement of all points, (n, 3) [m]; older or non-finite ones are dropped."""
-        points = np.asarray(points, dtype=float)
-        if not (math.isfinite(stamp) and np.all(np.isfinite(points))):
-            return
-        if self._t and (stamp <= self._t[-1] or points.shape != self._p[-1].shape):
-            return
-        self._t.append(float(stamp))
-        self._p.append(points.reshape(-1, 3).copy())
-        while self._t[0] < stamp - self._history - self._bin:
-            self._t.pop(0)
-            self._p.pop(0)
-        # Refit once per bin: a fit on data a fraction of a bin old predicts the same.
-        if self._fit is None or stamp >= self._fitted_at + self._bin:
-            self._fit = None
-            self._cache = {}
-
-    def predict(self, t: float) -> np.ndarray:
-        """Return the points predicted at time t [s], (n, 3) [m]."""
-        if not self._t:
-            raise ValueError('no measurements')
-        t = float(t)
-        if t not in self._cache:
-            self._cache[t] = self._predict(t)
-        return self._cache[t].copy()
-
-    def _predict(self, t: float) -> np.ndarray:
-        if self._fit is None:
-            self._fit = self._fit_history()
-            self._fitted_at = self._t[-1]
-        t_ref, latest, line, sinusoid, use, span = self._fit
-        if line is None or span < self._line_after and not np.any(use):
-            return latest.copy()
-        tau = t - t_ref
-        # Trends are not extrapolated further ahead than the data reach back.
-        drift = min(tau, span)
-        out = line[0] + line[1] * drift if span >= self._line_after else latest.copy()
-        if sinusoid is not None and np.any(use):
-            omega, coef = sinusoid
-            basis = np.stack([np.ones_like(omega), np.full_like(omega, drift),
-                              np.sin(omega * tau), np.cos(omega * tau)], axis=1)
-            fitted = np.einsum('nk,nkd->nd', basis, coef)
-            out = np.where(use[:, None], fitted, out)
-        return out
-
-    def _bins(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        t = np.array(self._t)
-        p = np.array(self._p)
-        index = np.floor((t - t[0]) / self._bin).astype(np.int64)
-        starts = np.flatnonzero(np.r_[True, np.diff(index) > 0])
-        counts = np.diff(np.r_[starts, t.size]).astype(float)
-        tb = np.add.reduceat(t, starts) / counts
-        pb = np.add.reduceat(p.reshape(t.size, -1), starts, axis=0) / counts[:, None]
-        return tb, pb.reshape(tb.size, -1, 3), counts
-
-    def _fit_history(self) -> tuple:
-        tb, pb, w = self._bins()
-        t_ref = tb[-1]
-        tau = tb - t_ref
-        span = float(tb[-1] - tb[0])
-        recent = tau >= -self._bin
-        latest = np.einsum('b,bnd->nd', w[recent], pb[recent]) / w[recent].sum()
-        n = pb.shape[1]
-        if tb.size < 4 or self._model == 'constant':
-            return t_ref, latest, None, None, np.zeros(n, bool), span
-        pts = pb.transpose(1, 0, 2)                                 # (n, B, 3)
-        lin = np.stack([np.ones_like(tau), tau], axis=1)            # (B, 2)
-        line, rss_line = _weighted_lsq(lin, pts, w)
-        line = line.transpose(1, 0, 2)                              # (2, n, 3)
-        if self._model == 'linear' or span < 1.5 * self._min_period:
-            return t_ref, latest, line, None, np.zeros(n, bool), span
-        if (self._omega is None or tb[-1] - self._searched_at
-                >= min(5.0, 0.25 * self._searched_span)):
-            self._omega = self._search_omega(lin, tau, pts, w, span)
-            self._searched_at, self._searched_span = tb[-1], span
-        omega = self._omega
-        design = np.concatenate([np.broadcast_to(lin, (n,) + lin.shape),
-                                 np.sin(omega[:, None] * tau)[..., None],
-                                 np.cos(omega[:, None] * tau)[..., None]], axis=-1)
-        coef, rss = _weighted_lsq(design, pts, w)
-        m = 3 * tb.size
-        with np.errstate(divide='ignore'):
-            bic_line = m * np.log(np.maximum(rss_line, 1e-300) / m) + 6 * np.log(m)
-            bic_sine = m * np.log(np.maximum(rss, 1e-300) / m) + 13 * np.log(m)
-        use = (bic_sine < bic_line) & (self._cycles * 2.0 * np.pi / omega <= span)
-        return t_ref, latest, line, (omega, coef), use, span
-
-    def _search_omega(self, lin: np.ndarray, tau: np.ndarray, pts: np.ndarray, w: np.ndarray,
-                      span: float) -> np.ndarray:
-        """
-        Return the best angular frequency per point [rad/s]: a grid, then two finer ones.
-
-        A frequency off by 0.5 % drifts the phase of a 5 s period by a tenth of a radian over
-        a 30 s history, a third of a millimetre at the amplitudes of breathing.
-        """
-        omega = 2.0 * np.pi / np.geomspace(self._min_period, span / 1.2, 48)
-        design = np.concatenate([np.broadcast_to(lin, (omega.size,) + lin.shape),
-                                 np.sin(omega[:, None] * tau)[..., None],
-                                 np.cos(omega[:, None] * tau)[..., None]], axis=-1)
-        _, rss = _weighted_lsq(design[:, None], pts[None], w)          # (G, n)
-        best = np.argmin(rss, axis=0)
-        lo = omega[np.minimum(best + 1, omega.size - 1)]
-        hi = omega[np.maximum(best - 1, 0)]
-        rows = np.arange(pts.shape[0])
-        for _ in range(2):
-            fine = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, 17)   # (n, F)
-            design = np.concatenate([np.broadcast_to(lin, fine.shape + lin.shape),
-                                     np.sin(fine[..., None] * tau)[..., None],
-                                     np.cos(fine[..., None] * tau)[..., None]], axis=-1)
-            _, rss = _weighted_lsq(design, pts[:, None], w)            # (n, F)
-            best = np.argmin(rss, axis=1)
-            step = (hi - lo) / 16.0
-            lo, hi = fine[rows, best] - step, fine[rows, best] + step
-        return fine[rows, best]
-
-
-def _weighted_lsq(design: np.ndarray, y: np.ndarray, w: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """
-    Solve weighted least squares, batched.
-
-    :param design: (..., B, k)
-    :param y: (..., B, 3), broadcast against design's leading axes
-    :param w: (B,) weights
-    :returns: coefficients (..., k, 3) and the weighted residual sum of squares (...)
-    """
-    weighted = design * w[:, None]
-    normal = np.swapaxes(weighted, -1, -2) @ design
-    # A whisker of ridge keeps aliased designs (a period sampled at its own rate) solvable.
-    k = normal.shape[-1]
-    ridge = 1e-12 * np.trace(normal, axis1=-2, axis2=-1)[..., None, None] / k
-    coef = np.linalg.solve(normal + ridge * np.eye(k), np.swapaxes(weighted, -1, -2) @ y)
-    residual = y - design @ coef
-    return coef, np.einsum('b,...bd->...', w, residual * residual)
-
-
-# --- Geometry helpers -------------------------------------------------------------------------
-
-def _project_rotations(m: np.ndarray) -> np.ndarray:
-    """Return the rotations nearest to matrices (..., 3, 3) (polar decomposition)."""
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    u[..., :, -1] *= d[..., None]
-    return u @ vt
-
-
-def _inverse(pose: np.ndarray) -> np.ndarray:
-    """Return inverses of rigid transforms (..., 4, 4)."""
-    r = np.swapaxes(pose[..., :3, :3], -1, -2)
-    return make_pose(r, -np.einsum('...ij,...j->...i', r, pose[..., :3, 3]))
-
-
-def _turn(angle: np.ndarray | float) -> np.ndarray:
-    """Return rigid transforms (..., 4, 4) turning about the tip's z axis by `angle` [rad]."""
-    angle = np.asarray(angle, dtype=float)
-    return make_pose(rot_z(angle), np.zeros(angle.shape + (3,)))
-
-
-def _wrap(angle: float) -> float:
-    return float(math.atan2(math.sin(angle), math.cos(angle)))
-
-
-def _reference_point(obstacle: Obstacle) -> np.ndarray:
-    """Return the point tracked for an obstacle's motion (centre), (3,) [m]."""
-    if obstacle.kind == 'sphere':
-        return np.array(obstacle.center, dtype=float)
-    if obstacle.kind == 'box':
-        lo, hi = np.asarray(obstacle.box_min), np.asarray(obstacle.box_max)
-        finite = np.isfinite(lo) & np.isfinite(hi)
-        return np.where(finite, 0.5 * (np.where(finite, lo, 0.0) + np.where(finite, hi, 0.0)),
-                        0.0)
-    vertices = np.asarray(obstacle.vertices)
-    return np.concatenate([[0.0], vertices.mean(axis=0)])
-
-
-def _translated(obstacle: Obstacle, delta: np.ndarray) -> Obstacle:
-    """Return the obstacle moved by delta (3,) [m], as a static snapshot."""
-    return Obstacle(
-        obstacle.name, obstacle.kind,
-        box_min=None if obstacle.box_min is None else obstacle.box_min + delta,
-        box_max=None if obstacle.box_max is None else obstacle.box_max + delta,
-        center=None if obstacle.center is None else obstacle.center + delta,
-        radius=obstacle.radius,
-        vertices=None if obstacle.vertices is None else obstacle.vertices + delta[1:])
-
-
-def turn_then_straight(start: np.ndarray, goal: np.ndarray, kappa: float,
-                       max_turn: float = 0.5 * np.pi, planar: bool = False) -> list | None:
-    """
-    Return the shortest path from a tip pose to a point: an arc of curvature kappa, then straight.
-
-    It reaches exactly the points a single arc of curvature <= kappa reaches (those outside
-    the turning circle, eq. 5.1) and is the shortest way there. In the bending plane (lateral
-    a toward the point, forward b) the circle's centre is (R, 0), R = 1 / kappa; after
-    turning by psi the tangent (sin psi, cos psi) points at the goal when
-    (a - R) cos psi - b sin psi + R = 0.
-
-    :param start: tip pose (4, 4)
-    :param goal: point (3,) [m]
-    :param kappa: curvature of the turn [1/m], > 0
-    :param max_turn: largest turn [rad]
-    :param planar: 2D scene (plane x = 0, phi in {0, pi})
-    :returns: [(length [m], curvature [1/m], phi [rad]), ...] (the turn, then the straight
-        part, either omitted when empty), or None when the goal is inside the turning circle,
-        needs more than `max_turn` or is the start itself
-    """
-    local = start[:3, :3].T @ (np.asarray(goal, dtype=float) - start[:3, 3])
-    if planar:
-        a, phi = abs(local[1]), (math.pi if local[1] > 0.0 else 0.0)
-    else:
-        a, phi = math.hypot(local[0], local[1]), math.atan2(local[0], -local[1])
-    b = float(local[2])
-    radius = 1.0 / kappa
-    if (a - radius) ** 2 + b * b < radius * radius:
-        return None
-    p, q = a - radius, -b
-    base = math.atan2(q, p)
-    spread = math.acos(max(-1.0, min(1.0, -radius / math.hypot(p, q))))
-    best = None
-    for psi in ((base + spread) % (2.0 * math.pi), (base - spread) % (2.0 * math.pi)):
-        if psi > 2.0 * math.pi - 1e-9:
-            psi = 0.0
-        straight = ((a - radius * (1.0 - math.cos(psi))) * math.sin(psi)
-                    + (b - radius * math.sin(psi)) * math.cos(psi))
-        if straight >= -1e-9 and (best is None or psi < best[0]):
-            best = (psi, max(straight, 0.0))
-    if best is None or best[0] > max_turn + 1e-9:
-        return None
-    psi, straight = best
-    arcs = [(radius * psi, kappa, phi)] if psi * radius > _EPS_D else []
-    if straight > _EPS_D:
-        arcs.append((straight, 0.0, 0.0 if arcs else phi))
-    return arcs or None
-
-
 # --- Internal records -------------------------------------------------------------------------
-
-@dataclass
-class _Issued:
-    """A command this procedure issued, with its nominal effect."""
-
-    cmd: IntervalCommand
-    depth_after: float     # nominal insertion depth at its end [m]
-    roll_after: float      # sum of commanded bevel rotations at its end [rad]
-    phases: list = field(default_factory=list)   # duty-cycle profile (insert)
-
-
-@dataclass
-class _Run:
-    """A run of insertions (and holds) without retraction: where smoothing applies."""
-
-    start: float           # stamp of its first command [s]
-    root: np.ndarray       # tip pose there, before that command (4, 4)
-    depth: float           # insertion depth there [m]
-    end: float | None = None   # stamp of the retraction that ends it [s]
-
-    def covers(self, t: float) -> bool:
-        """Whether tracked poses up to t belong to the run (after its start, until its end)."""
-        return t > self.start + _EPS_T and (self.end is None or t <= self.end + _EPS_T)
-
 
 @dataclass
 class _Plan:
@@ -534,68 +198,6 @@ class _Goal:
     started: bool = False
     final_issued: bool = False
     arrival: float | None = None       # start of the final interval, once fixed [s]
-
-
-class _Shaft:
-    """
-    The procedure's model of the needle in the tissue: estimated tip frames by depth.
-
-    Frames are stored with the commanded roll at the time; the frame at depth d now is the
-    stored one turned about its tangent by the roll commanded since (torsionally stiff).
-    """
-
-    def __init__(self) -> None:
-        self.depths: list[float] = []
-        self.frames: list[np.ndarray] = []
-        self.rolls: list[float] = []
-        self.provisional: tuple[float, np.ndarray, float] | None = None
-
-    def reset(self, frame: np.ndarray, roll: float) -> None:
-        """Start over with the needle out of the tissue, pointed as `frame`."""
-        self.depths, self.frames, self.rolls = [0.0], [frame], [roll]
-        self.provisional = None
-
-    def truncate(self, depth: float) -> None:
-        """Forget the frames deeper than `depth` [m] (a new branch starts there)."""
-        while self.depths and self.depths[-1] > depth + _EPS_D:
-            self.depths.pop()
-            self.frames.pop()
-            self.rolls.pop()
-
-    def record(self, depth: float, frame: np.ndarray, roll: float) -> None:
-        """Store the frame estimated at `depth` [m], replacing any at or beyond it."""
-        while self.depths and self.depths[-1] >= depth - _EPS_D:
-            self.depths.pop()
-            self.frames.pop()
-            self.rolls.pop()
-        self.depths.append(depth)
-        self.frames.append(frame)
-        self.rolls.append(roll)
-
-    def pose(self, depth: float, roll_now: float) -> np.ndarray:
-        """
-        Return the frame at `depth` [m] now, with the shaft turned to `roll_now` [rad].
-
-        Between two stored frames: the arc from the shallower one through the deeper one's
-        position (the duty-cycled path between them is within micrometres of it).
-        """
-        entries = list(zip(self.depths, self.frames, self.rolls))
-        if self.provisional is not None and (not entries
-                                             or self.provisional[0] > entries[-1][0] + _EPS_D):
-            entries.append(self.provisional)
-        depths = np.array([e[0] for e in entries])
-        i = int(np.argmin(np.abs(depths - depth)))
-        if abs(depths[i] - depth) <= 1e-6 or i == len(entries) - 1 and depth > depths[i]:
-            d, frame, roll = entries[i]
-            return frame @ _turn(roll_now - roll)
-        # Between two estimates: the arc through the deeper one's position.
-        i = int(np.searchsorted(depths, depth) - 1)
-        i = min(max(i, 0), len(entries) - 2)
-        (da, fa, ra), (db, fb, _) = entries[i], entries[i + 1]
-        arc = arc_to_point(fa, fb[:3, 3])
-        f = (depth - da) / max(db - da, _EPS_D)
-        pose = fa @ arc_transform(float(arc.length) * f, float(arc.curvature), float(arc.phi))
-        return pose @ _turn(-float(arc.phi)) @ _turn(roll_now - ra)
 
 
 # --- The procedure ----------------------------------------------------------------------------
@@ -639,8 +241,6 @@ class ReplanningProcedure:
         noise = cfg.position_noise
         if noise is None:
             noise = scene.tracking.position_noise
-        self._sigma_p = max(float(noise), 1e-5)
-        self._sigma_o = max(float(cfg.orientation_noise), 1e-4)
         self._max_age = (cfg.max_age_s if cfg.max_age_s is not None
                          else 3.0 / scene.tracking.rate_hz + _EPS_T)
         self._planar = scene.planar
@@ -652,21 +252,16 @@ class ReplanningProcedure:
         self._targets = MotionPredictor(cfg.motion_model, cfg.history_s)
         self._obstacle_refs = MotionPredictor(cfg.motion_model, cfg.history_s)
         self._obstacles: tuple = tuple(o.at(0.0) for o in scene.obstacles)
-        self._obstacle_ref_latest = np.array([_reference_point(o) for o in self._obstacles]
+        self._obstacle_ref_latest = np.array([reference_point(o) for o in self._obstacles]
                                              ).reshape(-1, 3)
-        self._tips: list[tuple[float, np.ndarray]] = []
-        self._last_tip_stamp = -math.inf
-        self._kappa = scene.kappa0
-        self._kappa_history: list[float] = []
-        self._kappa_stamps: list[float] = []
-        self._issued: list[_Issued] = []
+        self._est = TipEstimator(entry_pose(scene), cfg, max(float(noise), 1e-5),
+                                 max(float(cfg.orientation_noise), 1e-4), self._max_age,
+                                 self._retract_step, self._planar)
+        self._curv = CurvatureBudget(scene.kappa0, cfg.kappa_memory_s, cfg.kappa_quantile,
+                                     cfg.reserve_bounds, cfg.reserve_gain, cfg.kappa_reserve)
         self._seq = 0
         self._roll = 0.0
         self._depth_issued = 0.0
-        self._run: _Run | None = None
-        self._estimate: tuple[float, np.ndarray] | None = None
-        self._shaft = _Shaft()
-        self._shaft.reset(entry_pose(scene), 0.0)
         self._plan: _Plan | None = None
         self._display: tuple[np.ndarray, list] | None = None
         self._branches: list[list[np.ndarray]] = []
@@ -728,13 +323,7 @@ class ReplanningProcedure:
         """Take one tracked tip pose (any rate); old or malformed ones are ignored."""
         if measurement is None:
             return
-        pose = np.asarray(measurement.pose, dtype=float)
-        stamp = float(measurement.stamp)
-        if pose.shape != (4, 4) or not math.isfinite(stamp) or stamp <= self._last_tip_stamp:
-            return
-        self._last_tip_stamp = stamp
-        if np.all(np.isfinite(pose)):
-            self._tips.append((stamp, pose))
+        self._est.observe(float(measurement.stamp), np.asarray(measurement.pose, dtype=float))
 
     def observe_anatomy(self, measurement: AnatomyMeasurement) -> None:
         """Take one tracked anatomy measurement (targets in scene order, obstacles)."""
@@ -746,7 +335,7 @@ class ReplanningProcedure:
         self._targets.add(float(measurement.stamp), targets)
         obstacles = tuple(measurement.obstacles)
         if len(obstacles) == len(self._obstacles) and obstacles:
-            refs = np.array([_reference_point(o) for o in obstacles])
+            refs = np.array([reference_point(o) for o in obstacles])
             if np.all(np.isfinite(refs)):
                 count = self._obstacle_refs.count
                 self._obstacle_refs.add(float(measurement.stamp), refs)
@@ -768,26 +357,26 @@ class ReplanningProcedure:
             is that one), or None when no motion stamped `stamp` is among the last
             `_TAKE_BACK` issued
         """
-        newest = len(self._issued) - 1
+        newest = len(self._est.issued) - 1
         index = next((i for i in range(newest, max(newest - _TAKE_BACK, -1), -1)
-                      if abs(self._issued[i].cmd.stamp - stamp) <= _EPS_T), None)
-        if index is None or self._issued[index].cmd.kind == 'hold':
+                      if abs(self._est.issued[i].cmd.stamp - stamp) <= _EPS_T), None)
+        if index is None or self._est.issued[index].cmd.kind == 'hold':
             return None
-        issued = self._issued[index]
-        before = self._issued[index - 1] if index > 0 else None
+        issued = self._est.issued[index]
+        before = self._est.issued[index - 1] if index > 0 else None
         depth = before.depth_after if before else 0.0
         roll = before.roll_after if before else 0.0
         d_depth, d_roll = issued.depth_after - depth, issued.roll_after - roll
         hold = IntervalCommand(issued.cmd.stamp, issued.cmd.duration, 'hold', seq=issued.cmd.seq)
-        self._issued[index] = _Issued(hold, depth, roll)
-        for later in self._issued[index + 1:]:
+        self._est.issued[index] = Issued(hold, depth, roll)
+        for later in self._est.issued[index + 1:]:
             later.depth_after -= d_depth
             later.roll_after -= d_roll
         self._depth_issued -= d_depth
         self._roll -= d_roll
-        if issued.cmd.kind == 'retract' and self._run is not None and \
-                self._run.end is not None and abs(self._run.end - stamp) <= _EPS_T:
-            self._run.end = None
+        if issued.cmd.kind == 'retract' and self._est.run is not None and \
+                self._est.run.end is not None and abs(self._est.run.end - stamp) <= _EPS_T:
+            self._est.run.end = None
         if self._pending is not None and abs(self._pending[1] - (stamp + self._delta)) <= _EPS_T:
             # Its final approach, not verified yet: approach the target again.
             j = self._pending[0]
@@ -818,18 +407,11 @@ class ReplanningProcedure:
         self._events = []
         self.observe_tip(tip)
         self.observe_anatomy(anatomy)
-        if kappa_max is not None and math.isfinite(kappa_max) and kappa_max > 0.0:
-            self._kappa = float(kappa_max)
-        self._kappa_history.append(self._kappa)
-        self._kappa_stamps.append(now)
-        while self._kappa_stamps[0] < now - self._cfg.kappa_memory_s:
-            self._kappa_stamps.pop(0)
-            self._kappa_history.pop(0)
+        self._curv.observe(now, kappa_max)
         self._checker_cache = None
         self._t_next = now + self._delta
-        self._tips = [s for s in self._tips
-                      if s[0] >= now - 3.0 * max(self._cfg.smoothing_window_s, self._delta)]
-        estimate, latest_ok = self._estimate_tip(now, tip)
+        self._est.forget_before(now - 3.0 * max(self._cfg.smoothing_window_s, self._delta))
+        estimate, latest_ok = self._est.update(now, tip, self._curv.kappa)
         self._verify_reach(now, estimate)
         if self._done:
             command = self._issue_hold()
@@ -846,122 +428,6 @@ class ReplanningProcedure:
 
     # -- estimation ---------------------------------------------------------------------------
 
-    def _ended(self, now: float) -> _Issued | None:
-        """Return the newest issued command that has ended by `now`."""
-        for issued in reversed(self._issued):
-            if issued.cmd.stamp + issued.cmd.duration <= now + _EPS_T:
-                return issued
-        return None
-
-    def _estimate_tip(self, now: float, tip: TipMeasurement | None
-                      ) -> tuple[np.ndarray, bool]:
-        """Return the tip pose estimated at `now` and whether the newest tracked pose is good."""
-        ended = self._ended(now)
-        depth = ended.depth_after if ended else 0.0
-        roll = ended.roll_after if ended else 0.0
-        self._depth_now, self._roll_now = depth, roll
-        nominal = self._shaft.pose(depth, roll)
-        fresh = (tip is not None and math.isfinite(float(tip.stamp))
-                 and float(tip.stamp) >= now - self._max_age
-                 and np.all(np.isfinite(np.asarray(tip.pose, dtype=float))))
-        run = self._run
-        if run is None or not run.covers(now) or self._estimate is None:
-            if fresh:
-                # Outside a run the needle moves at most one retraction step per interval.
-                allowed = self._cfg.jump + self._retract_step
-                fresh = bool(np.linalg.norm(np.asarray(tip.pose)[:3, 3] - nominal[:3, 3])
-                             <= allowed)
-            return nominal, fresh
-        t_prev, prior_anchor = self._estimate
-        tau = max(run.start, min(now - self._cfg.smoothing_window_s, t_prev))
-        commands = []
-        for issued in reversed(self._issued):
-            if issued.cmd.stamp + issued.cmd.duration <= tau + _EPS_T or \
-                    issued.cmd.stamp < run.start - _EPS_T:
-                break
-            if issued.cmd.stamp < now - _EPS_T:
-                commands.append(issued)
-        commands.reverse()
-        samples = [(s, p) for s, p in self._tips if max(tau, run.start) + _EPS_T < s
-                   <= now + _EPS_T]
-        stamps = np.array([now, t_prev] + [s for s, _ in samples])
-        nominal_poses = self._nominal(commands, stamps)
-        x_now, x_prev = nominal_poses[0], nominal_poses[1]
-        prior = prior_anchor @ _inverse(x_prev) @ x_now
-        if not samples:
-            estimate = prior
-            bad_latest = False
-        else:
-            stamps = stamps[2:]
-            measured = np.array([p for _, p in samples])
-            carry = _inverse(nominal_poses[2:]) @ x_now   # sample -> now
-            estimate, kept = self._combine(prior, measured, carry)
-            bad_latest = tip is not None and not kept[np.argmax(stamps)] and \
-                abs(stamps.max() - float(tip.stamp)) <= _EPS_T
-        if self._planar:
-            estimate = self._planarize(estimate)
-        self._estimate = (now, estimate)
-        return estimate, fresh and not bad_latest
-
-    def _combine(self, prior: np.ndarray, measured: np.ndarray, carry: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """Average carried measurements with the prior; return the pose and the kept mask."""
-        offset = np.einsum('nji,nj->ni', carry[:, :3, :3], carry[:, :3, 3])  # R_T^T p_T
-        position = measured[:, :3, 3] + np.einsum('ij,nj->ni', prior[:3, :3], offset)
-        centre = np.median(position, axis=0)
-        rotations = measured[:, :3, :3] @ carry[:, :3, :3]
-        # Gate rotations around their own robust mean, not the prior: the prior may be off.
-        mean = _project_rotations(np.median(rotations, axis=0))
-        cos = (np.einsum('nij,ij->n', rotations, mean) - 1.0) / 2.0
-        kept = (np.linalg.norm(position - centre, axis=1) <= self._cfg.jump) & (
-            cos > math.cos(self._cfg.max_rotation_jump))
-        if not kept.any():
-            return prior, kept
-        w_o = 1.0 / self._sigma_o ** 2
-        w_r = 1.0 / self._cfg.prior_orientation_std ** 2
-        rotation = _project_rotations(w_o * rotations[kept].sum(axis=0) + w_r * prior[:3, :3])
-        position = measured[kept, :3, 3] + np.einsum('ij,nj->ni', rotation, offset[kept])
-        w_p = 1.0 / self._sigma_p ** 2
-        w_q = 1.0 / self._cfg.prior_position_std ** 2
-        mean = (w_p * position.sum(axis=0) + w_q * prior[:3, 3]) / (w_p * kept.sum() + w_q)
-        return make_pose(rotation, mean), kept
-
-    def _nominal(self, commands: list[_Issued], stamps: np.ndarray) -> np.ndarray:
-        """
-        Return the commanded motion's poses at stamps relative to the first command's start.
-
-        Insertions are the duty-cycled motion at kappa_max after the bevel rotation (spinning
-        turns the tip frame); holds do not move. A stamp at a command's start is the pose
-        before it (the previous interval's end).
-        """
-        out = np.broadcast_to(np.eye(4), stamps.shape + (4, 4)).copy()
-        if not commands:
-            return out
-        cumulative = np.eye(4)
-        first = commands[0].cmd.stamp
-        for issued in commands:
-            cmd = issued.cmd
-            end = cmd.stamp + cmd.duration
-            inside = (stamps > cmd.stamp + _EPS_T) & (stamps <= end + _EPS_T)
-            if cmd.kind == 'insert':
-                turned = cumulative @ _turn(cmd.phi)
-                motion = interval_motion(issued.phases, self._kappa,
-                                         np.append(stamps[inside] - cmd.stamp, cmd.duration))
-                out[inside] = turned @ motion[:-1]
-                cumulative = turned @ motion[-1]
-            elif inside.any():
-                out[inside] = cumulative
-            out[stamps > end + _EPS_T] = cumulative
-        out[stamps <= first + _EPS_T] = np.eye(4)
-        return out
-
-    @staticmethod
-    def _planarize(pose: np.ndarray) -> np.ndarray:
-        """Return the pose projected on the plane x = 0 (2D scenes)."""
-        tangent = pose[:3, 2]
-        heading = math.atan2(tangent[1], tangent[2])
-        return make_pose(planar_rotation(heading), np.array([0.0, pose[1, 3], pose[2, 3]]))
-
     def _anatomy_ok(self, now: float, anatomy: AnatomyMeasurement | None) -> bool:
         if anatomy is None or not float(anatomy.stamp) >= now - self._max_age:
             return False
@@ -971,29 +437,24 @@ class ReplanningProcedure:
                       now: float) -> None:
         """X_nest: the estimate moved by the command in flight with the latest kappa_max."""
         self._x_nest, self._depth_nest, self._roll_nest = (
-            estimate, self._depth_now, self._roll_now)
-        if self._run is not None and self._run.covers(now):
-            self._shaft.record(self._depth_now, estimate, self._roll_now)
+            estimate, self._est.depth_now, self._est.roll_now)
+        if self._est.run is not None and self._est.run.covers(now):
+            self._est.shaft.record(self._est.depth_now, estimate, self._est.roll_now)
             self._branches[-1].append(estimate[:3, 3].copy())
-        self._shaft.provisional = None
+        self._est.shaft.provisional = None
         if in_flight is None or in_flight.kind == 'hold':
             return
         if in_flight.kind == 'insert':
-            self._x_nest = estimate @ _turn(in_flight.phi) @ self._motion(in_flight)
+            self._x_nest = (estimate @ turn(in_flight.phi)
+                            @ command_motion(in_flight, self._curv.kappa))
             if self._planar:
-                self._x_nest = self._planarize(self._x_nest)
-            self._depth_nest = self._depth_now + in_flight.length
-            self._roll_nest = self._roll_now + in_flight.phi
-            self._shaft.provisional = (self._depth_nest, self._x_nest, self._roll_nest)
+                self._x_nest = planarize(self._x_nest)
+            self._depth_nest = self._est.depth_now + in_flight.length
+            self._roll_nest = self._est.roll_now + in_flight.phi
+            self._est.shaft.provisional = (self._depth_nest, self._x_nest, self._roll_nest)
         elif in_flight.kind == 'retract':
-            self._depth_nest = max(self._depth_now - in_flight.length, 0.0)
-            self._x_nest = self._shaft.pose(self._depth_nest, self._roll_now)
-
-    def _motion(self, cmd: IntervalCommand) -> np.ndarray:
-        """Return the duty-cycled motion of an insertion after its bevel rotation, (4, 4)."""
-        phases = [p for p in interval_profile(cmd.length, float(np.clip(cmd.alpha, 0.0, 1.0)),
-                                              0.0, cmd.duration) if p.duration > 0.0]
-        return interval_motion(phases, self._kappa, np.array([cmd.duration]))[0]
+            self._depth_nest = max(self._est.depth_now - in_flight.length, 0.0)
+            self._x_nest = self._est.shaft.pose(self._depth_nest, self._est.roll_now)
 
     def _verify_reach(self, now: float, estimate: np.ndarray) -> None:
         """At the end of a final approach: declare the target reached, or missed."""
@@ -1015,41 +476,41 @@ class ReplanningProcedure:
     def _issue(self, kind: str, length: float = 0.0, phi: float = 0.0,
                alpha: float = 0.0) -> IntervalCommand:
         self._seq += 1
-        cmd = IntervalCommand(self._t_next, self._delta, kind, float(length), _wrap(phi),
+        cmd = IntervalCommand(self._t_next, self._delta, kind, float(length), wrap_angle(phi),
                               float(alpha), self._seq)
         phases = []
         if kind == 'insert':
             self._issued_insert = True
-            if self._run is None or self._run.end is not None:
+            if self._est.run is None or self._est.run.end is not None:
                 # A new branch from here: the shaft beyond is gone, its root is known.
-                self._shaft.truncate(self._depth_nest)
-                self._shaft.record(self._depth_nest, self._x_nest.copy(), self._roll_nest)
-                self._run = _Run(self._t_next, self._x_nest.copy(), self._depth_nest)
-                self._estimate = (self._t_next, self._x_nest.copy())
+                self._est.shaft.truncate(self._depth_nest)
+                self._est.shaft.record(self._depth_nest, self._x_nest.copy(), self._roll_nest)
+                self._est.run = Run(self._t_next, self._x_nest.copy(), self._depth_nest)
+                self._est.estimate = (self._t_next, self._x_nest.copy())
                 self._branches.append([self._x_nest[:3, 3].copy()])
             self._depth_issued = self._depth_nest + cmd.length
             self._roll = self._roll_nest + cmd.phi
             phases = [p for p in interval_profile(cmd.length, cmd.alpha, 0.0, cmd.duration)
                       if p.duration > 0.0]
         elif kind == 'retract':
-            if self._run is not None and self._run.end is None:
-                self._run.end = cmd.stamp
+            if self._est.run is not None and self._est.run.end is None:
+                self._est.run.end = cmd.stamp
             self._depth_issued = self._depth_nest - cmd.length
             self._roll = self._roll_nest
         else:
             self._depth_issued, self._roll = self._depth_nest, self._roll_nest
-        self._issued.append(_Issued(cmd, self._depth_issued, self._roll, phases))
-        if len(self._issued) > 4096:
-            self._issued = self._issued[-2048:]
+        self._est.issued.append(Issued(cmd, self._depth_issued, self._roll, phases))
+        if len(self._est.issued) > 4096:
+            self._est.issued = self._est.issued[-2048:]
         return cmd
 
     def _issue_hold(self) -> IntervalCommand:
-        ended = self._issued[-1] if self._issued else None
+        ended = self._est.issued[-1] if self._est.issued else None
         self._seq += 1
         cmd = IntervalCommand(self._t_next, self._delta, 'hold', seq=self._seq)
         depth = ended.depth_after if ended else 0.0
         roll = ended.roll_after if ended else 0.0
-        self._issued.append(_Issued(cmd, depth, roll))
+        self._est.issued.append(Issued(cmd, depth, roll))
         return cmd
 
     def _next_command(self, in_flight: IntervalCommand | None) -> IntervalCommand:
@@ -1132,7 +593,7 @@ class ReplanningProcedure:
             obstacles = self._obstacles
             if obstacles and self._obstacle_refs.count:
                 refs = self._obstacle_refs.predict(self._t_next)
-                obstacles = tuple(_translated(o, r - m) for o, r, m in
+                obstacles = tuple(translated(o, r - m) for o, r, m in
                                   zip(obstacles, refs, self._obstacle_ref_latest))
             obstacles = ObstacleSet(obstacles)
             margin = self._scene.safety_margin
@@ -1141,46 +602,9 @@ class ReplanningProcedure:
                 for m in (margin + self._cfg.plan_clearance, margin))
         return self._checker_cache[0 if strict else 1]
 
-    def _kappa_low(self) -> float:
-        """
-        Return the curvature the tissue can be counted on for: duty cycles come from it.
-
-        A low quantile of the recent kappa_max estimates: the tissue ahead may be the softer
-        band just left, and an under-steered turn cannot always be made up while an
-        over-steered one can (the plan straightens it out).
-        """
-        recent = np.quantile(self._kappa_history, self._cfg.kappa_quantile) \
-            if self._kappa_history else self._kappa
-        return min(self._kappa, float(recent))
-
-    def _kappa_duty(self) -> float:
-        return self._kappa_low()
-
-    def _reserve(self) -> float:
-        """
-        Return the fraction of the curvature plans keep back for corrections.
-
-        It grows with the spread of the recent estimates (twice their relative standard
-        deviation, within `reserve_bounds`): a homogeneous tissue whose estimates agree keeps
-        little back for reaching targets, a banded one more, so that a branch begun at the
-        edge of what it can reach can still be steered when the tissue turns out softer.
-        """
-        history = np.array(self._kappa_history or [self._kappa])
-        spread = float(np.std(history) / max(np.mean(history), 1e-12))
-        lo, hi = self._cfg.reserve_bounds
-        return min(max(self._cfg.reserve_gain * spread, lo), hi)
-
-    def _kappa_plan(self) -> float:
-        return self._kappa_low() * (1.0 - self._reserve())
-
     def _kappa_reach(self, j: int | None = None) -> float:
         """Curvature a new branch to target j may count on: each miss keeps 10 % more back."""
-        attempts = 0 if j is None else int(self._attempts[j])
-        return self._kappa_plan() * 0.9 ** attempts
-
-    def _kappa_hi(self) -> float:
-        # Corrections may use the whole of the low estimate, and up to the estimate's reserve.
-        return max(self._kappa_low(), self._cfg.kappa_reserve * self._kappa)
+        return self._curv.reach(0 if j is None else int(self._attempts[j]))
 
     def _intervals_for(self, length: float) -> int:
         """Intervals needed to insert `length` [m], the last up to final_stretch v Delta."""
@@ -1297,7 +721,7 @@ class ReplanningProcedure:
         start = entry_pose(self._scene) if free else self._x_nest
         distance = float(np.linalg.norm(self._targets.predict(self._t_next)[j] - start[:3, 3]))
         target = self._goal_at(j, 1.05 * distance)
-        problem = self._problem(start, target, self._kappa_plan(), free)
+        problem = self._problem(start, target, self._curv.plan(), free)
         # A trunk's forest is large (its shape decides the branches); a branch's is the
         # interval's, next to its single arc and turn-then-straight path.
         forest = self._cfg.entry_rrt if goal.from_entry else self._cfg.rrt
@@ -1309,8 +733,8 @@ class ReplanningProcedure:
         paths = sorted(result.tree_paths, key=lambda p: sum(a.length for a in p)) \
             if result.ok else []
         if not free:
-            for arcs in (self._single(start, target, self._kappa_plan()),
-                         self._turn_then_straight(start, target, self._kappa_plan())):
+            for arcs in (self._single(start, target, self._curv.plan()),
+                         self._turn_then_straight(start, target, self._curv.plan())):
                 if arcs is not None:
                     paths.append(self._path_arcs(start, arcs))
         if not paths:
@@ -1326,7 +750,7 @@ class ReplanningProcedure:
             aim = make_pose(rotation, self._scene.entry_position)
             self._events.append(Event('entry_aim', self._t_next, None,
                                       {'rotation': rotation.tolist()}))
-            self._shaft.reset(aim, self._roll_nest)
+            self._est.shaft.reset(aim, self._roll_nest)
             self._x_nest = aim
         self._plan = _Plan(j, trunk, self._x_nest, arcs)
         rest = self._length(arcs)
@@ -1434,7 +858,7 @@ class ReplanningProcedure:
             # Nothing reaches the target: go on bending toward it only while that still ends
             # within half the accepted error, else give this approach up (it would cut tissue
             # for a miss).
-            kappa_hi = self._kappa_hi()
+            kappa_hi = self._curv.high()
             _, miss = self._closest_arc(self._x_nest, target, kappa_hi, 1.2 * rest)
             arcs, _ = self._closest_arc(self._x_nest, target, kappa_hi, self._step)
             if miss > 0.5 * self._cfg.reach_fraction * self._scene.target_radius or \
@@ -1446,7 +870,7 @@ class ReplanningProcedure:
     def _keep_previous(self, previous: _Plan, target: np.ndarray, rest: float) -> bool:
         """Whether the previous plan, re-anchored at X_nest, is clear and still good enough."""
         if not previous.arcs or not self._chain_valid(self._x_nest, previous.arcs,
-                                                      self._kappa_hi(), strict=False):
+                                                      self._curv.high(), strict=False):
             return False
         if rest <= self._cfg.final_zone:
             return True
@@ -1466,7 +890,7 @@ class ReplanningProcedure:
         obstacles block it: the previous plan re-anchored, the single arc and ST-IRRT, the
         shortest of them; then the same with the curvature reserve.
         """
-        kappa_plan = self._kappa_plan()
+        kappa_plan = self._curv.plan()
         if previous is not None and previous.trunk and rest > self._cfg.approach_length:
             repaired = self._repaired(target, kappa_plan)
             if repaired is not None:
@@ -1488,7 +912,7 @@ class ReplanningProcedure:
             else:
                 self._rrt_failed_at = self._t_next
         if not candidates:
-            kappa_hi = self._kappa_hi()
+            kappa_hi = self._curv.high()
             candidates = [arcs for arcs in (self._repaired(target, kappa_hi),
                                             self._turn_then_straight(self._x_nest, target,
                                                                      kappa_hi))
@@ -1505,7 +929,7 @@ class ReplanningProcedure:
         the new estimate leaves no such arc, the arc to where the previous plan ended, then
         the arc that ends nearest the target (best effort).
         """
-        kappa = self._cfg.kappa_reserve * self._kappa
+        kappa = self._curv.final()
         longest = 1.2 * max(rest, self._cfg.final_stretch * self._step)
         arcs = self._single(self._x_nest, goal, kappa, strict=False)
         exact = arcs is not None and arcs[0][0] <= longest
@@ -1521,20 +945,20 @@ class ReplanningProcedure:
         if arcs is None:
             arcs = [(0.0, 0.0, 0.0)]
         length, curvature, phi = arcs[0]
-        alpha = float(duty_cycle_for_curvature(curvature, self._kappa))
+        alpha = float(duty_cycle_for_curvature(curvature, self._curv.kappa))
         if exact:
             # The duty cycle's straight spins lag the equivalent arc (by up to a few hundredths
             # of a millimetre): aim off by what the duty-cycled motion would miss.
             aim = goal
             for _ in range(2):
                 probe = IntervalCommand(self._t_next, self._delta, 'insert', length, phi, alpha)
-                end = self._x_nest @ _turn(phi) @ self._motion(probe)
+                end = self._x_nest @ turn(phi) @ command_motion(probe, self._curv.kappa)
                 aim = aim + (goal - end[:3, 3])
                 better = self._single(self._x_nest, aim, kappa, strict=False)
                 if better is None:
                     break
                 length, curvature, phi = better[0]
-                alpha = float(duty_cycle_for_curvature(curvature, self._kappa))
+                alpha = float(duty_cycle_for_curvature(curvature, self._curv.kappa))
         self._display = (self._x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
@@ -1568,7 +992,7 @@ class ReplanningProcedure:
             curvature *= length / step
         length = step
         plan.start, plan.arcs = pose, arcs
-        alpha = float(duty_cycle_for_curvature(curvature, self._kappa_duty()))
+        alpha = float(duty_cycle_for_curvature(curvature, self._curv.low()))
         return self._issue('insert', length, phi, alpha)
 
     # -- the procedure scripts ----------------------------------------------------------------
