@@ -137,3 +137,14 @@ def test_targeting_error_is_true_tip_to_true_target_at_the_reach_stamp():
         assert errors[event.target] == pytest.approx(expected)
         # The procedure's own estimate of it is close to the truth.
         assert abs(event.extra['estimated_error_m'] - errors[event.target]) < 3e-4
+
+
+def test_2d_closed_loop_reaches_every_target_of_prostate_10():
+    """The 2D loop keeps the bevel side between replans (it zig-zagged when it lost it)."""
+    scene = _load('prostate-10')
+    record = run_closed_loop(scene, 'multi', seed=2)
+    errors = _check_record(record, scene)
+    assert sorted(errors) == sorted(scene.target_names())
+    assert max(errors.values()) <= scene.target_radius
+    # The tip stays in the plane of the scene.
+    assert np.abs(record.true_tip[:, 0, 3]).max() <= 1e-9

@@ -283,3 +283,16 @@ def test_config_rejects_unknown_strategy_and_delta():
     with pytest.raises(ValueError):
         ReplanningProcedure(scene, delta=0.0)
     assert ProcedureConfig().speed == 0.005
+
+
+def test_planarize_keeps_the_bevel_side():
+    """A tip turned by pi about its tangent stays turned when projected on the plane x = 0."""
+    from needle_steering.core.kinematics import make_pose, planar_rotation, rot_z
+    from needle_steering.core.tip_estimation import planarize
+
+    flipped = make_pose(planar_rotation(0.3) @ rot_z(np.pi), np.array([1e-5, 0.01, 0.02]))
+    out = planarize(flipped)
+    np.testing.assert_allclose(out[:3, :3], flipped[:3, :3], atol=1e-12)
+    assert out[0, 3] == 0.0
+    upright = make_pose(planar_rotation(-0.2), np.zeros(3))
+    np.testing.assert_allclose(planarize(upright)[:3, :3], upright[:3, :3], atol=1e-12)

@@ -126,10 +126,19 @@ def command_motion(cmd: IntervalCommand, kappa: float) -> np.ndarray:
 
 
 def planarize(pose: np.ndarray) -> np.ndarray:
-    """Return the pose projected on the plane x = 0 (2D scenes)."""
+    """
+    Return the pose projected on the plane x = 0 (2D scenes).
+
+    The bevel side is kept: a tip whose x axis points along -x (bevel turned by pi) stays
+    turned, else every replan would ask for the same half turn again and the needle would
+    zig-zag instead of bending.
+    """
     tangent = pose[:3, 2]
     heading = math.atan2(tangent[1], tangent[2])
-    return make_pose(planar_rotation(heading), np.array([0.0, pose[1, 3], pose[2, 3]]))
+    rotation = planar_rotation(heading)
+    if pose[0, 0] < 0.0:
+        rotation = rotation @ rot_z(math.pi)
+    return make_pose(rotation, np.array([0.0, pose[1, 3], pose[2, 3]]))
 
 
 @dataclass
