@@ -238,7 +238,7 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
     while t < max_time - _EPS_T:
         kappa = estimator.estimate.kappa
         command, step_events = procedure.update(t, latest_tip, latest_anatomy, kappa,
-                                                in_flight)
+                                                in_flight, estimator.duty_model)
         events.extend(step_events)
         commands.append(command)
         if procedure.done:

@@ -55,6 +55,8 @@ import math
 from filterpy.kalman import predict, update
 import numpy as np
 
+from .duty_cycle import DutyCycleLearner, DutyCycleModel
+
 _MAD_TO_STD = 1.4826  # std of a normal distribution per median absolute deviation
 # [m]: far below an ultrasound tracker's noise, above the chain model's own misfit (the spins
 # of a duty cycle leave ~3 um), so exact data do not trip the residual gate.
@@ -418,7 +420,8 @@ class CurvatureEstimator:
                  min_points: int = 5, window_intervals: int = 6, min_window: int = 3,
                  tissue_rel_std: float = 0.05, position_noise: float | None = None,
                  residual_gate: float = 2.0, min_bend: float = 0.05,
-                 recover_after: int = 3, interval: float = 1.0) -> None:
+                 recover_after: int = 3, interval: float = 1.0,
+                 learn_duty_cycle: bool = True) -> None:
         """
         Create the estimator.
 
@@ -440,6 +443,8 @@ class CurvatureEstimator:
             the next one with its variance widened by the innovation: overlapping windows
             that keep disagreeing mean the tissue changed, not that the tracker glitched
         :param interval: duration [s] of a first interval given as bare points
+        :param learn_duty_cycle: learn the power of the duty-cycle relation online
+            (`duty_cycle.DutyCycleLearner`); False keeps the thesis' kappa0 (1 - alpha)
         """
         if not (kappa0_prior > 0.0 and math.isfinite(kappa0_prior)):
             raise ValueError('kappa0_prior must be positive')
@@ -458,6 +463,7 @@ class CurvatureEstimator:
         self._min_bend = float(min_bend)
         self._recover_after = int(recover_after)
         self._interval = float(interval)
+        self._duty = DutyCycleLearner() if learn_duty_cycle else None
         self.reset()
 
     def reset(self, kappa0_prior: float | None = None, prior_std: float | None = None) -> None:
@@ -482,6 +488,15 @@ class CurvatureEstimator:
     def estimate(self) -> CurvatureEstimate:
         """The latest estimate."""
         return self._estimate
+
+    @property
+    def duty_model(self) -> DutyCycleModel:
+        """The duty-cycle relation learnt so far (kappa_max is its value at alpha = 0)."""
+        return self._duty.model if self._duty is not None else DutyCycleModel()
+
+    def _bend(self, alpha: float) -> float:
+        """Return the fraction of kappa_max that duty cycle alpha bends at."""
+        return float(self.duty_model.bend(alpha))
 
     def add_position(self, stamp: float, position: np.ndarray) -> None:
         """
@@ -586,7 +601,7 @@ class CurvatureEstimator:
         if not self._residual_ok(per_axis, per_axis):
             return self._reject(stamp, 'residual')
         self._noise_history.append(per_axis)
-        factor = 1.0 - interval.alpha
+        factor = self._bend(interval.alpha)
         if factor < self._min_bend:
             return self._reject(stamp, 'straight')
         return self._update(stamp, fit.curvature / factor, fit.variance / factor ** 2, 1)
@@ -598,7 +613,8 @@ class CurvatureEstimator:
             fit = fit_arc_chain(
                 [w.points for w in window], [w.stamps for w in window],
                 np.array([window[0].start] + [w.end for w in window]),
-                np.array([w.alpha for w in window]), np.array([w.phi for w in window]))
+                np.array([1.0 - self._bend(w.alpha) for w in window]),
+                np.array([w.phi for w in window]))
         except (ValueError, np.linalg.LinAlgError):
             self._drop_newest()
             return self._reject(stamp, 'fit failed')
@@ -606,12 +622,17 @@ class CurvatureEstimator:
             self._drop_newest()
             return self._reject(stamp, 'residual')
         self._noise_history.append(fit.rms)
-        if 1.0 - window[-1].alpha < self._min_bend:
+        if self._bend(window[-1].alpha) < self._min_bend:
             return self._reject(stamp, 'straight')
         with_points = sum(1 for w in window if w.points.shape[0])
         if with_points < self._min_window:
             return self._reject(stamp, 'window filling')
-        return self._update(stamp, fit.curvature, fit.variance, with_points)
+        estimate = self._update(stamp, fit.curvature, fit.variance, with_points)
+        if estimate.accepted and self._duty is not None:
+            alphas = np.array([w.alpha for w in window])
+            self._duty.add(alphas, np.array([self._bend(a) for a in alphas]), fit.curvature,
+                           fit.variance * with_points)
+        return estimate
 
     def _residual_ok(self, rms: float, fallback_noise: float) -> bool:
         """Compare an RMS residual with the tracker noise (configured, learnt, or robust)."""

@@ -66,8 +66,9 @@ import time
 import numpy as np
 
 from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasurement
+from .duty_cycle import DutyCycleModel
 from .kinematics import (arc_local_position, arc_points, arc_to_point, arc_transform,
-                         duty_cycle_for_curvature, interval_profile, make_pose, reachable)
+                         interval_profile, make_pose, reachable)
 from .multi_target import entry_pose, retraction_states
 from .rrt import PathArc, Problem, RRTConfig, single_arcs, st_rrt
 from .scene import ObstacleSet
@@ -390,8 +391,8 @@ class ReplanningProcedure:
     # -- the interval step --------------------------------------------------------------------
 
     def update(self, now: float, tip: TipMeasurement | None, anatomy: AnatomyMeasurement | None,
-               kappa_max: float, in_flight: IntervalCommand | None
-               ) -> tuple[IntervalCommand, list[Event]]:
+               kappa_max: float, in_flight: IntervalCommand | None,
+               duty: DutyCycleModel | None = None) -> tuple[IntervalCommand, list[Event]]:
         """
         Plan the interval after the one in flight and return its command.
 
@@ -400,6 +401,8 @@ class ReplanningProcedure:
         :param anatomy: the newest tracked anatomy
         :param kappa_max: the curvature estimator's kappa_max [1/m]
         :param in_flight: the command being executed in [now, now + Delta), None if none
+        :param duty: the duty-cycle relation the estimator learnt (None: the last one given,
+            at first the thesis' linear one)
         :returns: the command for [now + Delta, now + 2 Delta) and the events of this step
         """
         t0 = time.perf_counter()
@@ -407,11 +410,11 @@ class ReplanningProcedure:
         self._events = []
         self.observe_tip(tip)
         self.observe_anatomy(anatomy)
-        self._curv.observe(now, kappa_max)
+        self._curv.observe(now, kappa_max, duty)
         self._checker_cache = None
         self._t_next = now + self._delta
         self._est.forget_before(now - 3.0 * max(self._cfg.smoothing_window_s, self._delta))
-        estimate, latest_ok = self._est.update(now, tip, self._curv.kappa)
+        estimate, latest_ok = self._est.update(now, tip, self._curv.still)
         self._verify_reach(now, estimate)
         if self._done:
             command = self._issue_hold()
@@ -446,7 +449,7 @@ class ReplanningProcedure:
             return
         if in_flight.kind == 'insert':
             self._x_nest = (estimate @ turn(in_flight.phi)
-                            @ command_motion(in_flight, self._curv.kappa))
+                            @ command_motion(in_flight, self._curv.still))
             if self._planar:
                 self._x_nest = planarize(self._x_nest)
             self._depth_nest = self._est.depth_now + in_flight.length
@@ -945,20 +948,20 @@ class ReplanningProcedure:
         if arcs is None:
             arcs = [(0.0, 0.0, 0.0)]
         length, curvature, phi = arcs[0]
-        alpha = float(duty_cycle_for_curvature(curvature, self._curv.kappa))
+        alpha = self._curv.alpha_for(curvature)
         if exact:
             # The duty cycle's straight spins lag the equivalent arc (by up to a few hundredths
             # of a millimetre): aim off by what the duty-cycled motion would miss.
             aim = goal
             for _ in range(2):
                 probe = IntervalCommand(self._t_next, self._delta, 'insert', length, phi, alpha)
-                end = self._x_nest @ turn(phi) @ command_motion(probe, self._curv.kappa)
+                end = self._x_nest @ turn(phi) @ command_motion(probe, self._curv.still)
                 aim = aim + (goal - end[:3, 3])
                 better = self._single(self._x_nest, aim, kappa, strict=False)
                 if better is None:
                     break
                 length, curvature, phi = better[0]
-                alpha = float(duty_cycle_for_curvature(curvature, self._curv.kappa))
+                alpha = self._curv.alpha_for(curvature)
         self._display = (self._x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
@@ -992,7 +995,7 @@ class ReplanningProcedure:
             curvature *= length / step
         length = step
         plan.start, plan.arcs = pose, arcs
-        alpha = float(duty_cycle_for_curvature(curvature, self._curv.low()))
+        alpha = self._curv.alpha_for(curvature, self._curv.low())
         return self._issue('insert', length, phi, alpha)
 
     # -- the procedure scripts ----------------------------------------------------------------

@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from .duty_cycle import DutyCycleModel
+
 _EPS_D = 1e-7   # [m] lengths below this are no motion
 
 
@@ -49,9 +51,17 @@ class CurvatureBudget:
         self._kappa_reserve = float(kappa_reserve)
         self._history: list[float] = []
         self._stamps: list[float] = []
+        self.duty = DutyCycleModel()
 
-    def observe(self, now: float, kappa_max: float | None) -> None:
-        """Take the estimator's kappa_max [1/m] at `now` [s] (ignored when not positive)."""
+    def observe(self, now: float, kappa_max: float | None,
+                duty: DutyCycleModel | None = None) -> None:
+        """
+        Take the estimator's kappa_max [1/m] at `now` [s] (ignored when not positive).
+
+        :param duty: the duty-cycle relation the estimator has learnt (None: keep the last)
+        """
+        if duty is not None and math.isfinite(duty.power) and duty.power > 0.0:
+            self.duty = duty
         if kappa_max is not None and math.isfinite(kappa_max) and kappa_max > 0.0:
             self.kappa = float(kappa_max)
         self._history.append(self.kappa)
@@ -96,6 +106,15 @@ class CurvatureBudget:
     def high(self) -> float:
         """Return the curvature corrections may use: kappa_low, up to the estimate's reserve."""
         return max(self.low(), self._kappa_reserve * self.kappa)
+
+    def alpha_for(self, curvature: float, kappa_max: float | None = None) -> float:
+        """Return the duty cycle that bends at `curvature` [1/m] (default: at the estimate)."""
+        return float(self.duty.alpha_for(curvature, self.kappa if kappa_max is None
+                                         else kappa_max))
+
+    def still(self, alpha: float) -> float:
+        """Return the still phases' curvature at duty cycle alpha, at the estimate [1/m]."""
+        return self.duty.still_curvature(alpha, self.kappa)
 
     def final(self) -> float:
         """Return the curvature a final approach may use (nothing corrects it afterwards)."""

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
+from typing import Callable
 
 import numpy as np
 
@@ -118,11 +119,17 @@ def interval_motion(phases: list[Phase], curvature: float, t: np.ndarray) -> np.
     return out
 
 
-def command_motion(cmd: IntervalCommand, kappa: float) -> np.ndarray:
-    """Return the duty-cycled motion of an insertion after its bevel rotation, (4, 4)."""
-    phases = [p for p in interval_profile(cmd.length, float(np.clip(cmd.alpha, 0.0, 1.0)),
-                                          0.0, cmd.duration) if p.duration > 0.0]
-    return interval_motion(phases, kappa, np.array([cmd.duration]))[0]
+def command_motion(cmd: IntervalCommand, still: Callable[[float], float]) -> np.ndarray:
+    """
+    Return the duty-cycled motion of an insertion after its bevel rotation, (4, 4).
+
+    :param still: the curvature of the still phases at a duty cycle [1/m]
+        (`DutyCycleModel.still_curvature` at the current kappa_max)
+    """
+    alpha = float(np.clip(cmd.alpha, 0.0, 1.0))
+    phases = [p for p in interval_profile(cmd.length, alpha, 0.0, cmd.duration)
+              if p.duration > 0.0]
+    return interval_motion(phases, still(alpha), np.array([cmd.duration]))[0]
 
 
 def planarize(pose: np.ndarray) -> np.ndarray:
@@ -283,12 +290,14 @@ class TipEstimator:
                 return issued
         return None
 
-    def update(self, now: float, tip, kappa: float) -> tuple[np.ndarray, bool]:
+    def update(self, now: float, tip, still: Callable[[float], float]
+               ) -> tuple[np.ndarray, bool]:
         """
         Return the tip pose estimated at `now` and whether the newest tracked pose is good.
 
         :param tip: the newest TipMeasurement (or None)
-        :param kappa: kappa_max the commanded motion is carried with [1/m]
+        :param still: the still phases' curvature at a duty cycle [1/m], which the
+            commanded motion is carried with
         """
         ended = self._ended(now)
         depth = ended.depth_after if ended else 0.0
@@ -319,7 +328,7 @@ class TipEstimator:
         samples = [(s, p) for s, p in self.tips if max(tau, run.start) + _EPS_T < s
                    <= now + _EPS_T]
         stamps = np.array([now, t_prev] + [s for s, _ in samples])
-        nominal_poses = self._nominal(commands, stamps, kappa)
+        nominal_poses = self._nominal(commands, stamps, still)
         x_now, x_prev = nominal_poses[0], nominal_poses[1]
         prior = prior_anchor @ inverse_pose(x_prev) @ x_now
         if not samples:
@@ -360,7 +369,8 @@ class TipEstimator:
         mean = (w_p * position.sum(axis=0) + w_q * prior[:3, 3]) / (w_p * kept.sum() + w_q)
         return make_pose(rotation, mean), kept
 
-    def _nominal(self, commands: list[Issued], stamps: np.ndarray, kappa: float) -> np.ndarray:
+    def _nominal(self, commands: list[Issued], stamps: np.ndarray,
+                 still: Callable[[float], float]) -> np.ndarray:
         """
         Return the commanded motion's poses at stamps relative to the first command's start.
 
@@ -379,7 +389,7 @@ class TipEstimator:
             inside = (stamps > cmd.stamp + _EPS_T) & (stamps <= end + _EPS_T)
             if cmd.kind == 'insert':
                 turned = cumulative @ turn(cmd.phi)
-                motion = interval_motion(issued.phases, kappa,
+                motion = interval_motion(issued.phases, still(cmd.alpha),
                                          np.append(stamps[inside] - cmd.stamp, cmd.duration))
                 out[inside] = turned @ motion[:-1]
                 cumulative = turned @ motion[-1]
