@@ -448,12 +448,14 @@ class ReplanningProcedure:
         if in_flight is None or in_flight.kind == 'hold':
             return
         if in_flight.kind == 'insert':
-            self._x_nest = (estimate @ turn(in_flight.phi)
+            issued = self._est.issued_for(in_flight)
+            tip_phi = in_flight.phi if issued is None else issued.turn
+            self._x_nest = (estimate @ turn(tip_phi)
                             @ command_motion(in_flight, self._curv.still))
             if self._planar:
                 self._x_nest = planarize(self._x_nest)
             self._depth_nest = self._est.depth_now + in_flight.length
-            self._roll_nest = self._est.roll_now + in_flight.phi
+            self._roll_nest = self._est.roll_now + tip_phi
             self._est.shaft.provisional = (self._depth_nest, self._x_nest, self._roll_nest)
         elif in_flight.kind == 'retract':
             self._depth_nest = max(self._est.depth_now - in_flight.length, 0.0)
@@ -482,7 +484,15 @@ class ReplanningProcedure:
         cmd = IntervalCommand(self._t_next, self._delta, kind, float(length), wrap_angle(phi),
                               float(alpha), self._seq)
         phases = []
+        tip_phi, sigma = cmd.phi, 0.0
+        torsion = self._est.torsion
         if kind == 'insert':
+            # Plans are made for the tip; the base turns so that the tip turns so.
+            spinning = cmd.alpha >= 1e-3 and cmd.length > 0.0
+            base = torsion.base_rotation(cmd.phi, spinning, self._depth_nest)
+            sigma = torsion.sigma
+            torsion.depth_changed(self._depth_nest, self._depth_nest + cmd.length)
+            cmd = replace(cmd, phi=base)
             self._issued_insert = True
             if self._est.run is None or self._est.run.end is not None:
                 # A new branch from here: the shaft beyond is gone, its root is known.
@@ -492,17 +502,19 @@ class ReplanningProcedure:
                 self._est.estimate = (self._t_next, self._x_nest.copy())
                 self._branches.append([self._x_nest[:3, 3].copy()])
             self._depth_issued = self._depth_nest + cmd.length
-            self._roll = self._roll_nest + cmd.phi
+            self._roll = self._roll_nest + tip_phi
             phases = [p for p in interval_profile(cmd.length, cmd.alpha, 0.0, cmd.duration)
                       if p.duration > 0.0]
         elif kind == 'retract':
             if self._est.run is not None and self._est.run.end is None:
                 self._est.run.end = cmd.stamp
             self._depth_issued = self._depth_nest - cmd.length
+            torsion.depth_changed(self._depth_nest, max(self._depth_issued, 0.0))
             self._roll = self._roll_nest
         else:
             self._depth_issued, self._roll = self._depth_nest, self._roll_nest
-        self._est.issued.append(Issued(cmd, self._depth_issued, self._roll, phases))
+        self._est.issued.append(Issued(cmd, self._depth_issued, self._roll, phases, tip_phi,
+                                       self._depth_nest, sigma))
         if len(self._est.issued) > 4096:
             self._est.issued = self._est.issued[-2048:]
         return cmd

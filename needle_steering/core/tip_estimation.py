@@ -28,6 +28,7 @@ import numpy as np
 from .datatypes import IntervalCommand
 from .kinematics import (arc_to_point, arc_transform, interval_profile, make_pose, Phase,
                          planar_rotation, rot_z)
+from .torsion import bending_roll_error, TorsionObserver
 
 _EPS_T = 1e-6   # [s] stamps closer than this are the same instant
 _EPS_D = 1e-7   # [m] depths closer than this are the same depth
@@ -119,6 +120,44 @@ def interval_motion(phases: list[Phase], curvature: float, t: np.ndarray) -> np.
     return out
 
 
+def minimal_rotation(axes: np.ndarray) -> np.ndarray:
+    """
+    Return the rotations taking world +z onto unit axes (..., 3) by the shortest way.
+
+    This is what a 5-DOF tracker (position and axis, no roll) reports as an orientation.
+    """
+    a = np.asarray(axes, dtype=float)
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    x, y, z = a[..., 0], a[..., 1], a[..., 2]
+    k = 1.0 / np.maximum(1.0 + z, 1e-12)
+    out = np.empty(a.shape[:-1] + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = 1.0 - k * x * x, -k * x * y, x
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = -k * x * y, 1.0 - k * y * y, y
+    out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = -x, -y, z
+    return out
+
+
+def axis_only(rotations: np.ndarray, tol: float = 1e-7) -> np.ndarray:
+    """Return which tracked orientations (..., 3, 3) carry no roll (5-DOF: minimal rotations)."""
+    r = np.asarray(rotations, dtype=float)
+    return np.all(np.abs(minimal_rotation(r[..., :, 2]) - r) <= tol, axis=(-2, -1))
+
+
+def aligned(rotations: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Return the rotations (..., 3, 3) turned the shortest way so that their z is `axes`."""
+    r = np.asarray(rotations, dtype=float)
+    a = np.asarray(axes, dtype=float)
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    z = r[..., :, 2]
+    v = np.cross(z, a)
+    c = np.einsum('...i,...i->...', z, a)
+    vx = np.zeros(v.shape[:-1] + (3, 3))
+    vx[..., 0, 1], vx[..., 0, 2], vx[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    vx = vx - np.swapaxes(vx, -1, -2)
+    k = (1.0 / np.maximum(1.0 + c, 1e-12))[..., None, None]
+    return (np.eye(3) + vx + vx @ vx * k) @ r
+
+
 def command_motion(cmd: IntervalCommand, still: Callable[[float], float]) -> np.ndarray:
     """
     Return the duty-cycled motion of an insertion after its bevel rotation, (4, 4).
@@ -154,8 +193,17 @@ class Issued:
 
     cmd: IntervalCommand
     depth_after: float     # nominal insertion depth at its end [m]
-    roll_after: float      # sum of commanded bevel rotations at its end [rad]
+    roll_after: float      # modelled tip roll at its end (sum of tip rotations) [rad]
     phases: list = field(default_factory=list)   # duty-cycle profile (insert)
+    tip_phi: float | None = None   # the tip's rotation the base rotation cmd.phi gives [rad]
+    depth_before: float = 0.0      # insertion depth at its start [m]
+    sigma: float = 0.0             # the torsion model's normalized lag while it bends
+    observed: bool = False         # its bending direction was given to the torsion observer
+
+    @property
+    def turn(self) -> float:
+        """The tip's rotation at the start of the interval [rad]."""
+        return self.cmd.phi if self.tip_phi is None else self.tip_phi
 
 
 @dataclass
@@ -270,6 +318,9 @@ class TipEstimator:
         self.shaft.reset(entry, 0.0)
         self.depth_now = 0.0
         self.roll_now = 0.0
+        self.torsion = TorsionObserver()
+        self.axis_only = False              # the newest tracked poses carry no roll (5-DOF)
+        self._history: dict[float, np.ndarray] = {}   # estimates at interval starts
 
     def observe(self, stamp: float, pose: np.ndarray) -> None:
         """Take one tracked tip pose; old or malformed ones are ignored."""
@@ -278,6 +329,15 @@ class TipEstimator:
         self.last_tip_stamp = stamp
         if np.all(np.isfinite(pose)):
             self.tips.append((stamp, pose))
+
+    def issued_for(self, cmd: IntervalCommand | None) -> Issued | None:
+        """Return the record of an issued command (by its seq), None if not found."""
+        if cmd is None:
+            return None
+        for issued in reversed(self.issued[-64:]):
+            if issued.cmd.seq == cmd.seq and abs(issued.cmd.stamp - cmd.stamp) <= _EPS_T:
+                return issued
+        return None
 
     def forget_before(self, t: float) -> None:
         """Drop tracked poses older than t [s]."""
@@ -344,7 +404,50 @@ class TipEstimator:
         if self._planar:
             estimate = planarize(estimate)
         self.estimate = (now, estimate)
+        estimate = self._observe_bending(now)
         return estimate, fresh and not bad_latest
+
+    def _observe_bending(self, now: float) -> np.ndarray:
+        """
+        Give the bending directions of the insertions that ended to the torsion observer.
+
+        Only axis-only (5-DOF) tracking needs it: a 6-DOF tracker's roll is fused directly.
+        A correction of the modelled tip roll turns the estimate and every later roll.
+        """
+        estimate = self.estimate[1]
+        self._history[round(now, 6)] = estimate.copy()
+        for key in [k for k in self._history if k < now - 8.0]:
+            del self._history[key]
+        for issued in self.issued[-8:]:
+            cmd = issued.cmd
+            end = cmd.stamp + cmd.duration
+            if issued.observed or cmd.kind != 'insert' or end > now + _EPS_T:
+                continue
+            if self.last_tip_stamp < end - 0.1 and now < end + cmd.duration - _EPS_T:
+                continue          # its last samples are still on their way (latency)
+            issued.observed = True
+            start = self._history.get(round(cmd.stamp, 6))
+            samples = [(s, p) for s, p in self.tips if cmd.stamp + _EPS_T < s <= end + _EPS_T]
+            if start is None or len(samples) < 5 or not self.axis_only:
+                continue
+            before = self.torsion.offset(self.depth_now)
+            frame = start[:3, :3] @ rot_z(issued.turn)
+            stamps = np.array([s for s, _ in samples])
+            axes = np.array([p[:3, 2] for _, p in samples])
+            error, variance, bend = bending_roll_error(
+                axes, cmd.length * (stamps - cmd.stamp) / cmd.duration, frame, self._sigma_o)
+            if bend < self.torsion.config.min_bend:
+                continue
+            self.torsion.observe(error, variance, issued.depth_before, issued.sigma)
+            correction = self.torsion.offset(self.depth_now) - before
+            if abs(correction) > 0.0:
+                estimate = estimate @ turn(correction)
+                self.estimate = (now, estimate)
+                self._history[round(now, 6)] = estimate.copy()
+                for later in self.issued:
+                    later.roll_after += correction
+                self.roll_now += correction
+        return estimate
 
     def _combine(self, prior: np.ndarray, measured: np.ndarray, carry: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -352,7 +455,15 @@ class TipEstimator:
         offset = np.einsum('nji,nj->ni', carry[:, :3, :3], carry[:, :3, 3])  # R_T^T p_T
         position = measured[:, :3, 3] + np.einsum('ij,nj->ni', prior[:3, :3], offset)
         centre = np.median(position, axis=0)
-        rotations = measured[:, :3, :3] @ carry[:, :3, :3]
+        measured_r = measured[:, :3, :3]
+        roll_free = axis_only(measured_r)
+        self.axis_only = bool(roll_free[-1])
+        if roll_free.any():
+            # No roll in these: take their axis, and the roll of the prior carried back.
+            back = prior[:3, :3] @ np.swapaxes(carry[roll_free, :3, :3], -1, -2)
+            measured_r = measured_r.copy()
+            measured_r[roll_free] = aligned(back, measured_r[roll_free, :, 2])
+        rotations = measured_r @ carry[:, :3, :3]
         # Gate rotations around their own robust mean, not the prior: the prior may be off.
         mean = project_rotations(np.median(rotations, axis=0))
         cos = (np.einsum('nij,ij->n', rotations, mean) - 1.0) / 2.0
@@ -388,7 +499,7 @@ class TipEstimator:
             end = cmd.stamp + cmd.duration
             inside = (stamps > cmd.stamp + _EPS_T) & (stamps <= end + _EPS_T)
             if cmd.kind == 'insert':
-                turned = cumulative @ turn(cmd.phi)
+                turned = cumulative @ turn(issued.turn)
                 motion = interval_motion(issued.phases, still(cmd.alpha),
                                          np.append(stamps[inside] - cmd.stamp, cmd.duration))
                 out[inside] = turned @ motion[:-1]
