@@ -432,7 +432,7 @@ class ReplanningProcedure:
     # -- estimation ---------------------------------------------------------------------------
 
     def _anatomy_ok(self, now: float, anatomy: AnatomyMeasurement | None) -> bool:
-        if anatomy is None or not float(anatomy.stamp) >= now - self._max_age:
+        if anatomy is None or not float(anatomy.stamp) >= now - self._est.max_age(now):
             return False
         return bool(np.all(np.isfinite(np.asarray(anatomy.targets, dtype=float))))
 
@@ -584,6 +584,7 @@ class ReplanningProcedure:
         from the entry; it is given up only when `max_entry_failures` of those failed.
         """
         self._attempts[j] += 1
+        self._events.append(Event('target_missed', stamp, self._names[j], {'reason': reason}))
         if from_entry:
             self._entry_failures[j] += 1
             if self._entry_failures[j] >= self._cfg.max_entry_failures:

@@ -307,6 +307,7 @@ class TipEstimator:
         self._sigma_p = sigma_p
         self._sigma_o = sigma_o
         self._max_age = max_age
+        self._ages: list[float] = []
         self._retract_step = retract_step
         self._planar = planar
         self.tips: list[tuple[float, np.ndarray]] = []
@@ -339,6 +340,21 @@ class TipEstimator:
                 return issued
         return None
 
+    def max_age(self, now: float, tip=None) -> float:
+        """
+        Return how old the newest tracked data may be at `now` [s].
+
+        The configured age (a few sample periods) plus the tracker's latency as measured:
+        the median age of the newest pose over the recent updates, up to 0.5 s. Samples
+        keep their acquisition stamps, so a late sample is used where it was taken and
+        carried to now by the commanded motion.
+        """
+        if tip is not None and math.isfinite(float(tip.stamp)):
+            self._ages.append(max(now - float(tip.stamp), 0.0))
+            del self._ages[:-25]
+        latency = float(np.median(self._ages)) if self._ages else 0.0
+        return self._max_age + min(latency, 0.5)
+
     def forget_before(self, t: float) -> None:
         """Drop tracked poses older than t [s]."""
         self.tips = [s for s in self.tips if s[0] >= t]
@@ -365,7 +381,7 @@ class TipEstimator:
         self.depth_now, self.roll_now = depth, roll
         nominal = self.shaft.pose(depth, roll)
         fresh = (tip is not None and math.isfinite(float(tip.stamp))
-                 and float(tip.stamp) >= now - self._max_age
+                 and float(tip.stamp) >= now - self.max_age(now, tip)
                  and np.all(np.isfinite(np.asarray(tip.pose, dtype=float))))
         run = self.run
         if run is None or not run.covers(now) or self.estimate is None:
