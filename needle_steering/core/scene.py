@@ -14,14 +14,18 @@ the planners' hot loops test many points against every obstacle in a few numpy c
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 import numbers
 import os
 import re
+from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
+
+if TYPE_CHECKING:
+    from .world import World
 
 TWO_PI = 2.0 * np.pi
 MOTION_KINDS = ('linear', 'sinusoid')
@@ -394,6 +398,10 @@ class Scene:
     tracking: Tracking = field(default_factory=Tracking)
     has_tissue: bool = False            # whether the file gave `tissue`
     has_tracking: bool = False          # whether the file gave `tracking`
+    # The simulated truth (core.world); None only in a preoperative scene. A scene built
+    # without one gets the ideal world of its tissue, motions and tracking.
+    world: World | None = None
+    is_preoperative: bool = False       # made by preoperative(): what the controllers get
     _obstacles_t0: ObstacleSet = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -406,6 +414,29 @@ class Scene:
             object.__setattr__(self, 'entry_direction', direction)
         object.__setattr__(self, '_obstacles_t0',
                            ObstacleSet([o.at(0.0) for o in self.obstacles]))
+        if self.is_preoperative:
+            object.__setattr__(self, 'world', None)
+        elif self.world is None:
+            from .world import parse_world
+            object.__setattr__(self, 'world', parse_world(
+                None, kappa0=self.kappa0, tissue=self.tissue, tracking=self.tracking,
+                targets=self.targets, obstacles=self.obstacles))
+
+    def preoperative(self) -> Scene:
+        """
+        Return what the controllers get: the scene without its world (docs/world.md).
+
+        Targets and obstacles are at their t = 0 positions without motion, there is no
+        tissue, `tracking` holds the datasheet values, and `world` is None.
+        """
+        if self.is_preoperative:
+            return self
+        targets = tuple(Target(t.name, t.position_at(0.0)) for t in self.targets)
+        obstacles = tuple(replace(o.at(0.0), motion=None) for o in self.obstacles)
+        return replace(self, targets=targets, obstacles=obstacles, tissue=Tissue(),
+                       tracking=Tracking(self.tracking.rate_hz, self.tracking.position_noise,
+                                         self.tracking.orientation_noise),
+                       has_tissue=False, world=None, is_preoperative=True)
 
     @property
     def planar(self) -> bool:
@@ -536,10 +567,11 @@ def _yaml_message(exc: yaml.YAMLError) -> str:
     return f'YAML error: {exc}'
 
 
-def load_scene(path: str | os.PathLike) -> Scene:
+def load_scene(path: str | os.PathLike, world: str | None = None) -> Scene:
     """
     Read, validate and return the scene in a YAML file.
 
+    :param world: a world preset overriding the file's `world.preset` (the CLI's --world)
     :raises SceneError: for a file that cannot be read or a scene that breaks a rule
     """
     source = os.fsdecode(os.fspath(path))
@@ -563,13 +595,13 @@ def load_scene(path: str | os.PathLike) -> Scene:
         raise SceneError(source, _yaml_message(exc)) from None
     except RecursionError:
         raise SceneError(source, 'YAML nesting too deep') from None
-    return parse_scene(doc, source)
+    return parse_scene(doc, source, world)
 
 
 # --- Validation -------------------------------------------------------------------------------
 
 _TOP_REQUIRED = ('name', 'dimension', 'workspace', 'entry', 'needle', 'targets')
-_TOP_OPTIONAL = ('target_radius', 'safety_margin', 'obstacles', 'tissue', 'tracking')
+_TOP_OPTIONAL = ('target_radius', 'safety_margin', 'obstacles', 'tissue', 'tracking', 'world')
 
 
 def _mapping(value: object, path: str, required: tuple[str, ...] = (),
@@ -764,14 +796,19 @@ def _parse_tracking(value: object) -> Tracking:
             spec.get('orientation_noise_deg', 0.0), 'tracking.orientation_noise_deg')))
 
 
-def parse_scene(doc: object, source: str = '<scene>') -> Scene:
+def parse_scene(doc: object, source: str = '<scene>', world: str | None = None) -> Scene:
     """
     Validate a loaded YAML document and return the scene.
 
     :param doc: the document (nested dicts and lists, as yaml.safe_load returns)
     :param source: name used as the key path of document-level problems (the file path)
+    :param world: a world preset (core.world.PRESET_NAMES) overriding the document's
+        `world.preset`; None: the document's (ideal without a `world` key)
     :raises SceneError: naming the key path of the first broken rule
     """
+    from .world import check_preset, parse_world
+    if world is not None:
+        check_preset(world)
     if doc is None:
         raise SceneError(source, 'empty scene file')
     if not isinstance(doc, Mapping):
@@ -837,15 +874,18 @@ def parse_scene(doc: object, source: str = '<scene>') -> Scene:
         obstacle_index[obstacle.name] = i
         obstacles.append(obstacle)
 
+    tissue = _parse_tissue(spec['tissue']) if 'tissue' in spec else Tissue()
+    tracking = _parse_tracking(spec['tracking']) if 'tracking' in spec else Tracking()
+    resolved = parse_world(spec.get('world'), kappa0=kappa0, tissue=tissue, tracking=tracking,
+                           targets=tuple(targets), obstacles=tuple(obstacles), preset=world)
     scene = Scene(
         name=name, dimension=dimension,
         workspace=Workspace(_lift(low, dimension, -math.inf), _lift(high, dimension, math.inf)),
         entry_position=_lift(entry_position, dimension), entry_direction=entry_direction,
         kappa0=kappa0, max_turn=math.radians(max_turn_deg), target_radius=target_radius,
         safety_margin=safety_margin, targets=tuple(targets), obstacles=tuple(obstacles),
-        tissue=_parse_tissue(spec['tissue']) if 'tissue' in spec else Tissue(),
-        tracking=_parse_tracking(spec['tracking']) if 'tracking' in spec else Tracking(),
-        has_tissue='tissue' in spec, has_tracking='tracking' in spec)
+        tissue=tissue, tracking=tracking, has_tissue='tissue' in spec,
+        has_tracking='tracking' in spec, world=resolved)
     inside = scene.obstacles_at(0.0).distances(scene.entry_position) < 0.0
     if inside.any():
         hit = scene.obstacles[int(np.argmax(inside))].name
