@@ -56,11 +56,13 @@ def test_true_curvature_follows_the_depth_band_and_is_drawn_once_per_interval():
     tissue = {'kappa_layers': [{'z_min': 0.0, 'z_max': 0.004, 'scale': 1.0},
                                {'z_min': 0.004, 'z_max': 0.1, 'scale': 0.5}]}
     sim = NeedleInTissue(_scene(tissue), np.random.default_rng(0))
-    _insert(sim, 1, 0.005)       # starts in the first band: kappa 20
+    _insert(sim, 1, 0.005)       # starts in the first band: kappa 20, then 10 from z = 4 mm
     _insert(sim, 2, 0.005)       # starts at z ~ 5 mm: kappa 10
     history = sim.true_kappa_history
     np.testing.assert_allclose(history, [[0.0, 20.0], [1.0, 10.0]])
-    first = arc_transform(0.005, 20.0, 0.0)
+    # The curvature is the band's at each instant: the first arc ends where z = 4 mm.
+    s_cross = math.asin(0.004 * 20.0) / 20.0
+    first = arc_transform(s_cross, 20.0, 0.0) @ arc_transform(0.005 - s_cross, 10.0, 0.0)
     expected = first @ arc_transform(0.005, 10.0, 0.0)   # alpha = 0: no spinning, exact arcs
     np.testing.assert_allclose(sim.tip_pose, expected, atol=1e-12)
 

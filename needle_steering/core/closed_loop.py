@@ -13,7 +13,15 @@ the samples of (k Delta, (k + 1) Delta] are taken during interval k (the one at 
 the pose before the next interval's bevel rotation). The curvature estimator closes an
 estimation interval with the duty cycle and bevel rotation the device reports having applied.
 Nothing sleeps: time is the loop's counter. Every random source is a generator derived from
-the seed (np.random.default_rng([seed, k])), so a seed gives the same run.
+the seed (np.random.default_rng([seed, k]), streams in core.world), so a seed gives the same run.
+
+The two sides (docs/world.md). The truth objects (NeedleInTissue, its Anatomy, the tracker) get
+the whole scene and its world; the controllers (ReplanningProcedure, CurvatureEstimator) get
+`scene.preoperative()` only: no motion, no tissue, the tracker's datasheet noise, no world.
+Tracker samples reach the controllers at their delivery time (acquisition stamp + the world's
+latency, stamps kept) and dropped samples never: at a boundary t the procedure has observed
+every sample delivered by t, and the estimator closes an interval with the positions of it
+delivered by its end (a later one is late for it, as in the estimator node).
 
 Tracker orientation noise: the scenes give position noise only; tracked orientations get
 `orientation_noise` (default 1 deg per rotation-vector axis, an ultrasound tracker infers the
@@ -30,17 +38,19 @@ ends the chain of arcs the estimator fits: it restarts its window from its curre
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 import math
 
 import numpy as np
 
+from .anatomy import Anatomy
 from .curvature_estimator import CurvatureEstimator
 from .datatypes import AnatomyMeasurement, AppliedInterval, Event, IntervalCommand, TipMeasurement
 from .needle_sim import NeedleInTissue
 from .procedure import ProcedureConfig, ReplanningProcedure
 from .scene import ObstacleSet
-from .tracker import TrackerConfig, UltrasoundTracker
+from .tracker import TrackerConfig, TrackerSample, UltrasoundTracker
+from .world import DROPOUT_STREAM, PLANNER_STREAM, TISSUE_STREAM, TRACKER_STREAM
 
 DEFAULT_ORIENTATION_NOISE = math.radians(1.0)   # [rad], see the module docstring
 _EPS_T = 1e-9
@@ -73,6 +83,8 @@ class RunRecord:
         polyline, polylines separated by a row of NaN
     :ivar retraction_states: (m, 3) true tip positions where a retraction ended and a
         reinsertion began [m]
+    :ivar dropped: (T,) whether each tracker sample was dropped (never delivered)
+    :ivar world: the world preset of the run (core.world)
     """
 
     scene: str
@@ -95,6 +107,13 @@ class RunRecord:
     duration_s: float
     path_points: np.ndarray
     retraction_states: np.ndarray
+    dropped: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    world: str = 'ideal'
+
+    @property
+    def retries(self) -> int:
+        """Return the number of target_missed events (approaches that ended off target)."""
+        return sum(1 for event in self.events if event.event == 'target_missed')
 
 
 def targeting_errors(record: RunRecord) -> dict[str, float]:
@@ -118,28 +137,21 @@ def targeting_errors(record: RunRecord) -> dict[str, float]:
     return out
 
 
-def _target_positions(scene, stamps: np.ndarray) -> np.ndarray:
-    """Return the true target positions at stamps, (T, n, 3) [m]."""
-    out = np.empty((stamps.size, len(scene.targets), 3))
-    for j, target in enumerate(scene.targets):
-        out[:, j] = target.position if target.motion is None else \
-            target.position + target.motion.offset(stamps)
-    return out
-
-
 class _Clearance:
     """Smallest signed distance of tip positions to the moving true obstacles."""
 
-    def __init__(self, scene) -> None:
-        self._sets = [(ObstacleSet([o.at(0.0)]), o.motion) for o in scene.obstacles]
+    def __init__(self, world, anatomy: Anatomy) -> None:
+        self._sets = [(ObstacleSet([o.at(0.0)]), o.motion is not None) for o in world.obstacles]
+        self._anatomy = anatomy
+        self._at_zero = anatomy.obstacle_offsets(np.zeros(1))[0]
         self.value = math.inf
 
     def add(self, stamps: np.ndarray, points: np.ndarray) -> None:
         """Take tip positions (n, 3) [m] at stamps (n,) [s] into the minimum."""
-        for obstacles, motion in self._sets:
+        offsets = self._anatomy.obstacle_offsets(stamps) if self._sets else None
+        for j, (obstacles, moving) in enumerate(self._sets):
             # Distance to an obstacle moved by m(t) is the distance of p - m(t) to it at 0.
-            shifted = points if motion is None else points - (motion.offset(stamps)
-                                                              - motion.offset(0.0))
+            shifted = points if not moving else points - (offsets[:, j] - self._at_zero[j])
             self.value = min(self.value, float(obstacles.distance(shifted).min()))
 
 
@@ -151,7 +163,8 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
     """
     Run one closed-loop procedure on simulated time and record it.
 
-    :param scene: a core.scene.Scene
+    :param scene: a core.scene.Scene, whole (the truth gets its world, the controllers
+        scene.preoperative())
     :param strategy: 'multi' or 'sequential'
     :param seed: the run's seed (tissue, tracker and planner generators derive from it)
     :param delta: interval Delta [s]
@@ -161,31 +174,46 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
         iteration limits bound the work, so that a seed gives the same run on any machine
         (the latencies recorded show whether it would keep a real-time deadline); a budget
         emulates the deadline and makes the run depend on the machine's speed
-    :param orientation_noise: tracked orientation noise [rad]; None: the scene's, or 1 deg
+    :param orientation_noise: the tracker's actual orientation noise [rad]; None: the
+        scene's, or 1 deg
     :param estimator_interval_s: length of a curvature-estimation interval [s]
     :param max_depth: the device's largest insertion depth [m]; None: no limit
     :param max_speed: the device's largest speed [m/s]
     :param estimator_options: keyword arguments of the CurvatureEstimator (window, noises)
     """
     max_time = 600.0 if max_time is None else float(max_time)
-    tracking = scene.tracking
-    if orientation_noise is None:
-        orientation_noise = tracking.orientation_noise or DEFAULT_ORIENTATION_NOISE
+    world = scene.world
+    if world is None:
+        raise ValueError('run_closed_loop needs the whole scene, not its preoperative part')
+    # The controllers' side: the preoperative scene and the datasheet.
+    preoperative = scene.preoperative()
+    datasheet = preoperative.tracking
     cfg = ProcedureConfig() if config is None else config
     if cfg.position_noise is None:
-        cfg = replace(cfg, position_noise=tracking.position_noise)
-    sim = NeedleInTissue(scene, np.random.default_rng([seed, 0]), max_depth, max_speed)
-    tracker = UltrasoundTracker(TrackerConfig(tracking.rate_hz, tracking.position_noise,
-                                              orientation_noise),
-                                np.random.default_rng([seed, 1]))
-    procedure = ReplanningProcedure(scene, strategy, np.random.default_rng([seed, 2]), delta,
+        cfg = replace(cfg, position_noise=datasheet.position_noise)
+    procedure = ReplanningProcedure(preoperative, strategy,
+                                    np.random.default_rng([seed, PLANNER_STREAM]), delta,
                                     math.inf if budget_s is None else budget_s, cfg)
-    estimator = CurvatureEstimator(scene.kappa0, position_noise=tracking.position_noise or None,
+    estimator = CurvatureEstimator(preoperative.kappa0,
+                                   position_noise=datasheet.position_noise or None,
                                    interval=estimator_interval_s, **(estimator_options or {}))
+    # The truth's side: the world.
+    truth = world.tracker
+    if orientation_noise is None:
+        orientation_noise = truth.orientation_noise or DEFAULT_ORIENTATION_NOISE
+    anatomy = Anatomy(world, seed)
+    sim = NeedleInTissue(scene, np.random.default_rng([seed, TISSUE_STREAM]), max_depth,
+                         max_speed, anatomy)
+    tracker = UltrasoundTracker(
+        TrackerConfig(truth.rate_hz, truth.position_noise, orientation_noise, dof=truth.dof,
+                      latency_s=truth.latency_s, dropout_rate=truth.dropout_rate),
+        np.random.default_rng([seed, TRACKER_STREAM]),
+        np.random.default_rng([seed, DROPOUT_STREAM]))
     group = max(1, int(round(estimator_interval_s / delta)))
 
-    stamps, true_tip, measured_tip, true_targets = [], [], [], []
-    clearance = _Clearance(scene)
+    stamps, true_tip, measured_tip, true_targets, dropped = [], [], [], [], []
+    inbox: list[TrackerSample] = []         # measured, not yet delivered, in delivery order
+    clearance = _Clearance(world, anatomy)
     events: list[Event] = []
     commands: list[IntervalCommand] = []
     applied: list[AppliedInterval] = []
@@ -194,30 +222,61 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
     latest_anatomy: AnatomyMeasurement | None = None
     pending: list[AppliedInterval] = []     # insertion intervals of the open estimation group
     chain_broken = False
+    # The interval that ended at the next boundary: (start, its delivered positions, what the
+    # device did, end).
+    estimator_due: tuple[float, list, AppliedInterval, float] | None = None
 
-    def sample(t_values: np.ndarray) -> list[tuple[float, np.ndarray]]:
-        """Track the truth at the stamps; return the tracked (stamp, position) pairs."""
-        nonlocal latest_tip, latest_anatomy
+    def sample(t_values: np.ndarray) -> None:
+        """Track the truth at the stamps; queue the samples that will be delivered."""
         if t_values.size == 0:
-            return []
+            return
         poses = sim.pose_at(t_values)
         clearance.add(t_values, poses[:, :3, 3])
-        all_targets = _target_positions(scene, t_values)
+        all_targets = sim.targets_at(t_values)
         for t, pose, targets in zip(t_values, poses, all_targets):
             t = float(t)
-            measured = tracker.measure_tip(pose)
-            obstacles = tracker.measure_obstacles(tuple(o.at(t) for o in scene.obstacles))
-            anatomy = AnatomyMeasurement(t, tracker.measure_points(targets), obstacles)
-            latest_tip = TipMeasurement(t, measured)
-            latest_anatomy = anatomy
-            procedure.observe_tip(latest_tip)
-            procedure.observe_anatomy(anatomy)
+            measured = tracker.sample(t, pose, anatomy.obstacles_at(t), targets)
+            if not measured.dropped:
+                inbox.append(measured)
             stamps.append(t)
             true_tip.append(pose)
-            measured_tip.append(measured)
+            measured_tip.append(measured.tip)
             true_targets.append(targets)
-        return [(s, p[:3, 3]) for s, p in zip(stamps[-t_values.size:],
-                                              measured_tip[-t_values.size:])]
+            dropped.append(measured.dropped)
+
+    def deliver(now: float) -> list[TrackerSample]:
+        """Hand the procedure every sample delivered by `now`, in order; return them."""
+        nonlocal latest_tip, latest_anatomy
+        count = 0
+        while count < len(inbox) and inbox[count].delivery <= now + _EPS_T:
+            count += 1
+        arrived = inbox[:count]
+        del inbox[:count]
+        for measured in arrived:
+            latest_tip = TipMeasurement(measured.stamp, measured.tip)
+            latest_anatomy = AnatomyMeasurement(measured.stamp, measured.targets,
+                                                measured.obstacles)
+            procedure.observe_tip(latest_tip)
+            procedure.observe_anatomy(latest_anatomy)
+        return arrived
+
+    def close_interval(start: float, positions: list, result: AppliedInterval,
+                       end: float) -> None:
+        """Curvature estimation over insertion intervals only (a chain of arcs)."""
+        nonlocal chain_broken
+        if result.kind == 'insert':
+            if chain_broken:
+                estimate = estimator.estimate
+                estimator.reset(estimate.kappa, math.sqrt(estimate.variance))
+                chain_broken = False
+            for s, position in positions:
+                estimator.add_position(s, position)
+            pending.append(result)
+            if len(pending) >= group:
+                close_group(end)
+        else:
+            close_group(start)
+            chain_broken = True
 
     def close_group(end: float) -> None:
         """End an estimation interval: the group's mean duty cycle, its summed rotations."""
@@ -236,6 +295,13 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
     k = 0
     t = 0.0
     while t < max_time - _EPS_T:
+        for measured in deliver(t):
+            # The estimator's positions of the interval that ended at t came with it.
+            if estimator_due is not None and estimator_due[0] < measured.stamp <= t + _EPS_T:
+                estimator_due[1].append((measured.stamp, measured.tip[:3, 3]))
+        if estimator_due is not None:
+            close_interval(*estimator_due)
+            estimator_due = None
         kappa = estimator.estimate.kappa
         command, step_events = procedure.update(t, latest_tip, latest_anatomy, kappa,
                                                 in_flight)
@@ -258,22 +324,10 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
             kappa_estimate.append((t, kappa))
             kappa_true.append((t, float(sim.true_kappa_history[-1, 1])))
         t_end = (k + 1) * delta
-        every = tracker.sample_times(t, t_end + 0.5 / tracking.rate_hz)
-        positions = sample(every[(every > t + _EPS_T) & (every <= t_end + _EPS_T)])
-        # Curvature estimation over insertion intervals only (a chain of arcs).
-        if result.kind == 'insert':
-            if chain_broken:
-                estimate = estimator.estimate
-                estimator.reset(estimate.kappa, math.sqrt(estimate.variance))
-                chain_broken = False
-            for s, position in positions:
-                estimator.add_position(s, position)
-            pending.append(result)
-            if len(pending) >= group:
-                close_group(t_end)
-        else:
-            close_group(t)
-            chain_broken = True
+        every = tracker.sample_times(t, t_end + 0.5 / truth.rate_hz)
+        sample(every[(every > t + _EPS_T) & (every <= t_end + _EPS_T)])
+        # The interval's positions are those delivered by its end: closed at the next boundary.
+        estimator_due = (t, [], result, t_end)
         previous_kind = result.kind if result.kind != 'hold' else previous_kind
         for event in step_events:
             if event.event == 'entry_aim':
@@ -292,4 +346,5 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
         replan_latency_s=np.array(procedure.replan_latencies),
         min_obstacle_clearance=clearance.value, insertion_length=sim.insertion_length,
         duration_s=float(t), path_points=sim.path_points(),
-        retraction_states=np.array(retraction_states, dtype=float).reshape(-1, 3))
+        retraction_states=np.array(retraction_states, dtype=float).reshape(-1, 3),
+        dropped=np.array(dropped, dtype=bool), world=world.preset)

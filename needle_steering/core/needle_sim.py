@@ -1,19 +1,38 @@
 """
 The needle in tissue: the simulation truth of the closed loop (thesis Fig. 5.1, 5.3).
 
-Per interval the insertion device turns the bevel by phi, then inserts with duty-cycled
-spinning (section 3.4.2, eqs. 3.15-3.16, `kinematics.interval_profile`): spinning phases go
-straight (the omega >> v limit of eq. 3.16, one full turn each so the bevel comes back), the
-still phases bend at the tissue's true natural curvature. That curvature is
-kappa0 * tissue.scale_at(tip z) * (1 + N(0, kappa_noise)), drawn once per interval, and the
-bevel rotation gets N(0, phi_noise): the thesis' "randomly manipulated kappa_model and
-phi_model" (5.3, Fig. 5.4). Retraction pulls the tip back along the very path it cut (4.3.1).
+Per interval the insertion device turns the base of the needle by phi, then inserts with
+duty-cycled spinning (section 3.4.2, eqs. 3.15-3.16): the truth integrates the v/omega profile
+of `kinematics.interval_profile` itself, phase by phase. Spinning phases go straight (the
+omega >> v limit of eq. 3.16, one full turn of the base each); still phases bend at the true
+curvature
 
-The needle is torsionally stiff: a bevel rotation turns every frame of the shaft about its own
-tangent and leaves the shape alone. The shaft is kept as pieces (straight or circular, eq. 5.5)
-whose frames were stored with the shaft roll at their creation; the frame at depth d is the
-stored one turned by the roll applied since, so retracting and reinserting needs no
-re-integration.
+    kappa0 (1 + kappa0_error) * tissue.scale_at(z) * (1 + N(0, kappa_noise)) * (1 - alpha)^(p - 1)
+
+with z the tip's depth at each instant (a still phase that crosses a layer boundary is split
+there) and p the world's duty_cycle_power: over an interval, whose still phases are the
+fraction 1 - alpha of it, the path bends on average at kappa (1 - alpha)^p (docs/world.md; the
+short still phases of a fast duty cycle do not develop the full curvature). The noise factor
+is drawn once per insertion interval and the base rotation gets N(0, phi_noise), the thesis'
+"randomly manipulated kappa_model and phi_model" (5.3, Fig. 5.4), in that order: phi, kappa.
+Retraction pulls the tip back along the very path it cut (4.3.1).
+
+Torsion (`world.torsion_backlash_deg_per_cm`, Reed, Okamura and Cowan). The tip's roll follows
+the base's with backlash b = backlash x inserted depth: kept as the lag = base - tip roll, a
+base rotation adds to the lag and the lag is then held within [-b, b]; while the base turns
+at omega the lag is clip(lag0 + omega tau, -b(tau), b(tau)), which is exact for every
+motion the device makes (spinning while inserting, a still base while retracting). So a
+duty-cycle spin leaves the tip b behind the base, a retraction pulls the lag in, and the needle
+out of the tissue has no lag. The base's rotations (the device's encoder) are the commanded
+phi; the per-interval phi noise is a drift of the drive the tip follows. Without backlash the
+tip roll is the drive's, as before.
+
+The shaft is kept as pieces (straight or circular, eq. 5.5) whose frames were stored with the
+tip roll at their creation; the frame at depth d is the stored one turned by the tip roll
+applied since, so retracting and reinserting needs no re-integration.
+
+`interval_motion` and `spin_angle` below are the controller's model of the same motion
+(core.procedure imports them); the truth does not use them.
 
 Nothing but the tracker may read this object: it is the truth.
 """
@@ -25,6 +44,7 @@ import math
 import numpy as np
 
 from .datatypes import AppliedInterval, IntervalCommand
+from .anatomy import Anatomy
 from .kinematics import arc_transform, interval_profile, make_pose, Phase, rot_z
 from .multi_target import entry_pose
 
@@ -112,23 +132,33 @@ class NeedleInTissue:
     """
 
     def __init__(self, scene, rng: np.random.Generator, max_depth: float | None = None,
-                 max_speed: float = 0.02) -> None:
+                 max_speed: float = 0.02, anatomy: Anatomy | None = None) -> None:
         """
         Create the needle at the scene's entry, out of the tissue.
 
-        :param scene: a core.scene.Scene
+        :param scene: a core.scene.Scene with its world (not a preoperative scene)
         :param rng: the source of the tissue's perturbations
         :param max_depth: largest insertion depth along the needle [m]; None: no limit
             beyond the workspace
         :param max_speed: largest insertion or retraction speed [m/s]
+        :param anatomy: the run's true anatomy; None: Anatomy(scene.world, 0)
+        :raises ValueError: for a scene without its world
         """
+        if scene.world is None:
+            raise ValueError('NeedleInTissue needs the whole scene, not its preoperative part')
         self._scene = scene
+        self._world = scene.world
+        self._tissue = scene.world.tissue
+        self._anatomy = Anatomy(scene.world) if anatomy is None else anatomy
         self._rng = rng
+        self._backlash = self._world.backlash_per_m   # [rad/m]
         self._max_depth = math.inf if max_depth is None else float(max_depth)
         self._max_speed = float(max_speed)
         self._base = entry_pose(scene)     # entry frame, stored at roll 0
         self._base_roll = 0.0
-        self._roll = 0.0                   # total shaft roll applied so far [rad]
+        self._roll = 0.0                   # the tip's roll so far [rad]
+        self._drive = 0.0                  # the roll the tip follows: encoder + drift [rad]
+        self._lag = 0.0                    # drive - tip roll [rad], within the backlash
         # Shaft pieces from the entry: start depth, length, curvature, start frame, roll then.
         self._s0 = np.zeros(0)
         self._len = np.zeros(0)
@@ -142,15 +172,26 @@ class NeedleInTissue:
         self._paths: list[list[np.ndarray]] = []
         self._extend_path = False
         # The interval being executed: start, duration, start depth, signed speed, motion end
-        # time, duty-cycle profile (spin angles).
+        # time, and its roll segments (start time, duration, omega, lag at start, depth at
+        # start, speed) for the tip roll within it.
         self._t0 = -math.inf
         self._duration = 0.0
         self._d0 = 0.0
         self._speed = 0.0
         self._t_stop = -math.inf
-        self._phases: list[Phase] = []
+        self._segments: list[tuple[float, float, float, float, float, float]] = []
 
     # -- state ----------------------------------------------------------------------------------
+
+    @property
+    def world(self):
+        """The world this needle lives in (core.world.World)."""
+        return self._world
+
+    @property
+    def anatomy(self) -> Anatomy:
+        """The run's true anatomy."""
+        return self._anatomy
 
     @property
     def depth(self) -> float:
@@ -163,6 +204,11 @@ class NeedleInTissue:
         return self._pose_at_depth(np.array([self._depth]))[0]
 
     @property
+    def tip_lag(self) -> float:
+        """How far the tip roll trails the drive after the latest interval [rad]."""
+        return self._lag
+
+    @property
     def insertion_length(self) -> float:
         """True forward length cut so far [m] (insertions only)."""
         return self._insertion_length
@@ -172,13 +218,20 @@ class NeedleInTissue:
         """Return (K, 2) rows [interval start stamp [s], true natural curvature [1/m]]."""
         return np.array(self._kappa_history, dtype=float).reshape(-1, 2)
 
-    def targets_at(self, t: float) -> np.ndarray:
-        """Return the true target positions at time t [s], (n, 3) [m], scene order."""
-        return self._scene.target_positions(t)
+    def targets_at(self, t: float | np.ndarray) -> np.ndarray:
+        """
+        Return the true target positions at time(s) t [s], pushed by the needle.
+
+        :param t: scalar or (T,), each >= the latest interval's start
+        :returns: (n, 3) or (T, n, 3) [m], scene order
+        """
+        if self._world.deformation.target_push <= 0.0:
+            return self._anatomy.target_positions(t)
+        return self._anatomy.target_positions(t, self.pose_at(t), self._depths_at(t) > 0.0)
 
     def obstacles_at(self, t: float):
         """Return the true obstacles at time t [s] (a core.scene.ObstacleSet)."""
-        return self._scene.obstacles_at(t)
+        return self._anatomy.obstacle_set(t)
 
     def path_points(self) -> np.ndarray:
         """
@@ -231,7 +284,7 @@ class NeedleInTissue:
                    or not (math.isfinite(command.phi) and math.isfinite(command.alpha))
                    or (self._last_seq is not None and command.seq <= self._last_seq))
         self._t0, self._duration = float(command.stamp), max(duration, 0.0)
-        self._d0, self._speed, self._t_stop, self._phases = self._depth, 0.0, self._t0, []
+        self._d0, self._speed, self._t_stop, self._segments = (self._depth, 0.0, self._t0, [])
         if refused or command.kind == 'hold':
             if not refused:
                 self._last_seq = command.seq
@@ -245,8 +298,11 @@ class NeedleInTissue:
                 length = self._depth   # fully out: no sliver of depth from rounding
             self._speed = -length / duration
             self._t_stop = self._t0 + duration
+            self._segments = [(self._t0, duration, 0.0, self._lag, self._depth, self._speed)]
             self._depth = max(self._depth - length, 0.0)
             self._extend_path = False
+            if self._backlash > 0.0:
+                self._set_lag(self._lag_at(self._t_stop))
             return AppliedInterval(command.stamp, command.duration, 'retract', length, 0.0, 0.0,
                                    self._depth, command.seq)
         alpha = float(np.clip(command.alpha, 0.0, 1.0))
@@ -255,48 +311,123 @@ class NeedleInTissue:
         return AppliedInterval(command.stamp, command.duration, 'insert', executed,
                                float(command.phi), alpha, self._depth, command.seq)
 
+    def _set_lag(self, lag: float) -> None:
+        """Set the tip's lag behind the drive, and the tip roll with it."""
+        self._lag = float(lag)
+        self._roll = self._drive - self._lag
+
     def _insert(self, length: float, alpha: float, phi: float, duration: float) -> float:
         """Cut the interval's pieces, stopping at the workspace boundary; return the length."""
         self._truncate(self._depth)
         tip = self._pose_at_depth(np.array([self._depth]))[0]
         # Thesis 5.3: the bevel rotation and the curvature of each interval are perturbed.
-        phi_true = phi + self._rng.normal(0.0, self._scene.tissue.phi_noise)
-        scale = self._scene.tissue.scale_at(float(tip[2, 3]))
-        kappa_true = self._scene.kappa0 * scale * (
-            1.0 + self._rng.normal(0.0, self._scene.tissue.kappa_noise))
-        kappa_true = max(kappa_true, 0.0)
+        phi_true = phi + self._rng.normal(0.0, self._tissue.phi_noise)
+        scale = self._tissue.scale_at(float(tip[2, 3]))
+        noise = 1.0 + self._rng.normal(0.0, self._tissue.kappa_noise)
+        kappa_true = max(self._world.kappa0 * scale * noise, 0.0)
         self._kappa_history.append((self._t0, kappa_true))
-        self._roll += phi_true
-        self._phases = [p for p in interval_profile(max(length, 0.0), alpha, 0.0, duration)
-                        if p.duration > 0.0]
+        # Still phases bend at kappa (1 - alpha)^(p - 1): on average kappa (1 - alpha)^p.
+        duty = 1.0 if self._world.duty_cycle_power == 1.0 else \
+            (1.0 - alpha) ** (self._world.duty_cycle_power - 1.0)
+
+        def curvature(layer_scale: float) -> float:
+            return max(self._world.kappa0 * layer_scale * noise, 0.0) * duty
+
+        lag_before = self._lag
+        self._drive += phi_true
+        b0 = self._backlash * self._depth
+        self._set_lag(_clip_lag(self._lag + phi_true, b0))
+        # The tip turns with the drive, less what the backlash takes up.
+        tip_turn = phi_true if self._lag == lag_before else phi_true - (self._lag - lag_before)
+        phases = [p for p in interval_profile(max(length, 0.0), alpha, 0.0, duration)
+                  if p.duration > 0.0]
         self._speed = length / duration
         self._t_stop = self._t0 + duration
+        # The tip's roll through the interval, phase by phase.
+        t, depth, lag = self._t0, self._depth, self._lag
+        lags = []
+        for phase in phases:
+            omega = phase.omega if phase.spinning else 0.0
+            self._segments.append((t, phase.duration, omega, lag, depth, phase.v))
+            lags.append(lag)
+            depth += phase.v * phase.duration
+            t += phase.duration
+            if omega != 0.0:
+                lag = _clip_lag(lag + omega * phase.duration, self._backlash * depth)
         if length <= 0.0:
+            self._set_lag(lag)
             return 0.0
-        frame = tip @ _turn(phi_true)
+        frame = tip @ _turn(tip_turn)
         depth = self._depth
         pieces = []
-        for phase in self._phases:
+        for phase, lag_start, next_lag in zip(phases, lags, lags[1:] + [lag]):
             piece = phase.v * phase.duration
             if piece <= 0.0:
                 continue
-            curvature = 0.0 if phase.spinning else kappa_true
-            pieces.append((depth, piece, curvature, frame))
-            frame = frame @ arc_transform(piece, curvature, 0.0)
+            roll = self._drive - lag_start
+            if phase.spinning:
+                pieces.append((depth, piece, 0.0, frame, roll))
+                frame = frame @ arc_transform(piece, 0.0, 0.0)
+            else:
+                for s0, part, kappa, start in self._still_pieces(depth, piece, curvature,
+                                                                 frame):
+                    pieces.append((s0, part, kappa, start, roll))
+                    frame = start @ arc_transform(part, kappa, 0.0)
             depth += piece
+            if next_lag != lag_start:
+                frame = frame @ _turn(lag_start - next_lag)  # the tip trails the spin
         executed = self._clip_to_workspace(pieces)
         if executed < length:
             self._t_stop = self._t0 + executed / self._speed
+            lag = self._lag_at(self._t_stop)
+        self._set_lag(lag)
         self._depth += executed
         self._insertion_length += executed
         self._record_path(pieces, executed)
         return executed
 
+    def _still_pieces(self, s0: float, length: float, curvature_in,
+                      frame: np.ndarray) -> list:
+        """
+        Return a still phase's arcs, split where the tip enters another tissue layer.
+
+        :param curvature_in: the phase's curvature [1/m] as a function of the layer scale
+        :returns: (start depth, length, curvature, start frame) per arc
+        """
+        tissue = self._tissue
+        scale = tissue.scale_at(float(frame[2, 3]))
+        if not tissue.kappa_layers:
+            return [(s0, length, curvature_in(scale), frame)]
+        out = []
+        while length > 0.0:
+            curvature = curvature_in(scale)
+            n = max(2, int(math.ceil(length / _SAMPLE_STEP)) + 1)
+            s = np.linspace(0.0, length, n)
+            z = (frame @ arc_transform(s, curvature, 0.0))[:, 2, 3]
+            changed = np.asarray(tissue.scale_at(z)) != scale
+            if not changed.any():
+                out.append((s0, length, curvature, frame))
+                break
+            first = int(np.argmax(changed))
+            lo, hi = s[first - 1], s[first]
+            for _ in range(50):
+                mid = 0.5 * (lo + hi)
+                z_mid = (frame @ arc_transform(mid, curvature, 0.0))[2, 3]
+                lo, hi = (mid, hi) if tissue.scale_at(float(z_mid)) == scale else (lo, mid)
+            if hi <= 0.0 or hi >= length:
+                out.append((s0, length, curvature, frame))
+                break
+            out.append((s0, hi, curvature, frame))
+            frame = frame @ arc_transform(hi, curvature, 0.0)
+            s0, length = s0 + hi, length - hi
+            scale = tissue.scale_at(float(frame[2, 3]))
+        return out
+
     def _clip_to_workspace(self, pieces: list) -> float:
         """Append pieces up to the first point outside the workspace; return their length."""
         workspace = self._scene.workspace
         executed = 0.0
-        for s0, length, curvature, frame in pieces:
+        for s0, length, curvature, frame, roll in pieces:
             n = max(2, int(math.ceil(length / _SAMPLE_STEP)) + 1)
             s = np.linspace(0.0, length, n)
             points = (frame @ arc_transform(s, curvature, 0.0))[:, :3, 3]
@@ -310,19 +441,19 @@ class NeedleInTissue:
                     p = (frame @ arc_transform(mid, curvature, 0.0))[:3, 3]
                     lo, hi = (mid, hi) if workspace.contains(p[None])[0] else (lo, mid)
                 if lo > 0.0:
-                    self._append_piece(s0, lo, curvature, frame)
+                    self._append_piece(s0, lo, curvature, frame, roll)
                 return executed + lo
-            self._append_piece(s0, length, curvature, frame)
+            self._append_piece(s0, length, curvature, frame, roll)
             executed += length
         return executed
 
     def _append_piece(self, s0: float, length: float, curvature: float,
-                      frame: np.ndarray) -> None:
+                      frame: np.ndarray, roll: float) -> None:
         self._s0 = np.append(self._s0, s0)
         self._len = np.append(self._len, length)
         self._kappa = np.append(self._kappa, curvature)
         self._frames = np.concatenate([self._frames, frame[None]])
-        self._piece_roll = np.append(self._piece_roll, self._roll)
+        self._piece_roll = np.append(self._piece_roll, roll)
 
     def _truncate(self, depth: float) -> None:
         """Forget the shaft beyond `depth`: a new insertion cuts a new branch from there."""
@@ -356,13 +487,54 @@ class NeedleInTissue:
         local = arc_transform(s, self._kappa[i], 0.0)
         return self._frames[i] @ local @ _turn(self._roll - self._piece_roll[i])
 
+    def _depths_at(self, t: np.ndarray) -> np.ndarray:
+        """Return the tip's depth at times in the latest interval or after it, (n,) [m]."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if self._speed == 0.0 or not np.isfinite(self._t0):
+            return np.full(t.shape, self._depth)
+        moving = np.minimum(t, self._t_stop) - self._t0
+        return np.clip(self._d0 + self._speed * np.maximum(moving, 0.0),
+                       min(self._d0, self._depth), max(self._d0, self._depth))
+
+    def _lag_at(self, t: float) -> float:
+        """Return the tip's lag behind the drive at time t of the latest interval [rad]."""
+        lag = self._lag
+        for start, duration, omega, lag0, depth0, v in self._segments:
+            if t < start:
+                break
+            tau = min(t - start, duration)
+            lag = _clip_lag(lag0 + omega * tau, self._backlash * max(depth0 + v * tau, 0.0))
+        return lag
+
+    def _roll_offsets(self, t: np.ndarray) -> np.ndarray:
+        """
+        Return the tip roll at times t of the latest interval minus its roll at the end, (n,).
+
+        A spinning phase turns the drive at omega (whole turns: only the part in progress
+        counts) and the tip follows with its lag; after the motion ends the offset is 0.
+        """
+        out = np.zeros(t.shape)
+        for start, duration, omega, lag0, depth0, v in self._segments:
+            inside = (t >= start) & (t < start + duration) & (t < self._t_stop)
+            if not inside.any():
+                continue
+            tau = t[inside] - start
+            if self._backlash > 0.0:
+                lag = np.clip(lag0 + omega * tau, -self._backlash * np.maximum(depth0 + v * tau,
+                                                                               0.0),
+                              self._backlash * np.maximum(depth0 + v * tau, 0.0))
+                out[inside] = omega * tau - lag + self._lag
+            elif omega != 0.0:
+                out[inside] = omega * tau
+        return out
+
     def pose_at(self, t: float | np.ndarray) -> np.ndarray:
         """
         Return the true tip pose at times in the latest interval or after it.
 
         The depth moves at the interval's constant speed until the motion ends; during a
-        spinning phase the tip frame turns about its tangent. At the interval's start stamp
-        the bevel rotation has already been applied.
+        spinning phase the tip frame turns about its tangent, behind the base by its lag. At
+        the interval's start stamp the bevel rotation has already been applied.
 
         :param t: stamp(s) [s], each >= the latest interval's start
         :returns: (4, 4) for a scalar, else (n, 4, 4)
@@ -372,15 +544,14 @@ class NeedleInTissue:
         t = np.atleast_1d(np.asarray(t, dtype=float))
         if np.any(t < self._t0 - 1e-9):
             raise ValueError('pose_at: time before the interval being executed')
-        if self._speed == 0.0 or not np.isfinite(self._t0):
-            depths = np.full(t.shape, self._depth)
-        else:
-            moving = np.minimum(t, self._t_stop) - self._t0
-            depths = np.clip(self._d0 + self._speed * np.maximum(moving, 0.0),
-                             min(self._d0, self._depth), max(self._d0, self._depth))
-        poses = self._pose_at_depth(depths)
-        if self._phases:
-            spin = np.where(t < self._t_stop, spin_angle(self._phases, t - self._t0), 0.0)
+        poses = self._pose_at_depth(self._depths_at(t))
+        if self._segments:
+            spin = self._roll_offsets(t)
             if np.any(spin != 0.0):
                 poses = poses @ _turn(spin)
         return poses[0] if scalar else poses
+
+
+def _clip_lag(lag: float, backlash: float) -> float:
+    """Return the lag held within [-backlash, backlash] [rad]."""
+    return min(max(lag, -backlash), backlash)

@@ -6,6 +6,16 @@ at the tracker's 25 Hz. Here a measurement is the true pose with Gaussian positi
 axis and a small random rotation (axis-angle, Gaussian per axis) applied in the tip frame;
 targets and obstacle centres get Gaussian noise of their own. The random generator is
 passed in, so runs are reproducible.
+
+Truth side (docs/world.md, `world.tracker`): the noise is the actual one, not the datasheet's.
+A 5-DOF tracker (electromagnetic, ultrasound needle tracking) sees the tip position and the
+needle axis but not the roll about it: the orientation it reports is the minimal rotation
+taking world +z onto the measured axis (the z column of the noisy 6-DOF orientation), so its
+roll carries nothing of the bevel. A sample taken at t keeps the stamp t and is delivered at
+t + latency_s; a fraction dropout_rate of the samples is never delivered. `sample()` draws in a
+fixed order, the same in the in-process loop and the tracker node: tip (position, then
+orientation), one vector per obstacle, the targets, then one uniform of the dropout generator
+(a sample is measured whether or not it is dropped, so a dropout changes no other sample).
 """
 
 from __future__ import annotations
@@ -30,22 +40,72 @@ class TrackerConfig:
         axis [rad]
     :ivar target_noise: target / obstacle position noise per axis [m]; None uses
         `position_noise`
+    :ivar dof: 6 (full pose) or 5 (position and axis: the roll is not observed)
+    :ivar latency_s: delivery delay of every sample [s]
+    :ivar dropout_rate: fraction of samples never delivered
     """
 
     rate_hz: float = 25.0
     position_noise: float = 0.0
     orientation_noise: float = 0.0
     target_noise: float | None = None
+    dof: int = 6
+    latency_s: float = 0.0
+    dropout_rate: float = 0.0
 
     def __post_init__(self) -> None:
-        """Refuse a non-positive rate or negative noise."""
+        """Refuse a non-positive rate, negative noise or latency, a bad dof or dropout rate."""
         if not (self.rate_hz > 0.0 and math.isfinite(self.rate_hz)):
             raise ValueError(f'rate_hz must be positive, got {self.rate_hz}')
+        if self.dof not in (5, 6):
+            raise ValueError(f'dof must be 5 or 6, got {self.dof}')
+        if not (self.latency_s >= 0.0 and math.isfinite(self.latency_s)):
+            raise ValueError(f'latency_s must be finite and >= 0, got {self.latency_s}')
+        if not 0.0 <= self.dropout_rate < 1.0:
+            raise ValueError(f'dropout_rate must be in [0, 1), got {self.dropout_rate}')
         noises = [self.position_noise, self.orientation_noise]
         if self.target_noise is not None:
             noises.append(self.target_noise)
         if not all(n >= 0.0 and math.isfinite(n) for n in noises):
             raise ValueError('noise standard deviations must be finite and >= 0')
+
+
+@dataclass(frozen=True, eq=False)
+class TrackerSample:
+    """
+    One tracker sample: what was measured at `stamp` and when it arrives.
+
+    :ivar stamp: acquisition time [s] (the stamp it carries)
+    :ivar delivery: when it is delivered [s], stamp + latency
+    :ivar tip: (4, 4) measured tip pose
+    :ivar targets: (n, 3) measured target positions [m]
+    :ivar obstacles: the obstacles as measured
+    :ivar dropped: whether it never arrives
+    """
+
+    stamp: float
+    delivery: float
+    tip: np.ndarray
+    targets: np.ndarray
+    obstacles: tuple
+    dropped: bool
+
+
+def axis_rotation(axis: np.ndarray) -> np.ndarray:
+    """
+    Return the minimal rotation taking world +z onto `axis` (what a 5-DOF tracker reports).
+
+    :param axis: (3,) direction, normalized here
+    :returns: (3, 3); for -z, the half turn about world x
+    """
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    c = float(a[2])
+    if c < -1.0 + 1e-12:
+        return np.diag([1.0, -1.0, -1.0])
+    v = np.array([-a[1], a[0], 0.0])  # z x a
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
 
 
 def _nearest_rotation(matrix: np.ndarray) -> np.ndarray:
@@ -59,15 +119,19 @@ def _nearest_rotation(matrix: np.ndarray) -> np.ndarray:
 class UltrasoundTracker:
     """Turn true poses and positions into noisy tracker measurements."""
 
-    def __init__(self, config: TrackerConfig, rng: np.random.Generator) -> None:
+    def __init__(self, config: TrackerConfig, rng: np.random.Generator,
+                 dropout_rng: np.random.Generator | None = None) -> None:
         """
         Create a tracker.
 
         :param config: rate and noise
         :param rng: the source of all noise
+        :param dropout_rng: the source of dropouts (one uniform per sample); None: a fixed
+            default_rng(0) (only matters with a dropout rate)
         """
         self._config = config
         self._rng = rng
+        self._dropout_rng = np.random.default_rng(0) if dropout_rng is None else dropout_rng
         self._target_noise = (config.position_noise if config.target_noise is None
                               else config.target_noise)
 
@@ -82,7 +146,7 @@ class UltrasoundTracker:
 
         :param true_pose: (4, 4) tip frame in `world`
         :returns: (4, 4) pose; its rotation is orthonormal with determinant 1, and with zero
-            noise it equals `true_pose`
+            noise it equals `true_pose` (6 DOF) or has its axis (5 DOF)
         """
         pose = np.array(true_pose, dtype=float)
         if pose.shape != (4, 4):
@@ -94,7 +158,26 @@ class UltrasoundTracker:
             # Perturb in the tip frame, then project back onto SO(3) against round-off.
             perturbation = Rotation.from_rotvec(rotvec).as_matrix()
             pose[:3, :3] = _nearest_rotation(pose[:3, :3] @ perturbation)
+        if self._config.dof == 5:
+            pose[:3, :3] = axis_rotation(pose[:3, 2])
         return pose
+
+    def sample(self, stamp: float, true_pose: np.ndarray, true_obstacles: tuple,
+               true_targets: np.ndarray) -> TrackerSample:
+        """
+        Measure everything at `stamp`, in the draw order of the module docstring.
+
+        :param stamp: acquisition time [s]
+        :param true_pose: (4, 4) true tip pose at stamp
+        :param true_obstacles: the true obstacles at stamp (snapshots)
+        :param true_targets: (n, 3) true target positions at stamp [m]
+        """
+        tip = self.measure_tip(true_pose)
+        obstacles = self.measure_obstacles(tuple(true_obstacles))
+        targets = self.measure_points(true_targets)
+        dropped = bool(self._dropout_rng.random() < self._config.dropout_rate)
+        return TrackerSample(float(stamp), float(stamp) + self._config.latency_s, tip, targets,
+                             obstacles, dropped)
 
     def measure_points(self, true_positions: np.ndarray) -> np.ndarray:
         """
