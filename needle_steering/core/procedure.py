@@ -134,9 +134,17 @@ class ProcedureConfig:
         periods of a 5 s breathing, the least from which it is predicted (held positions of
         targets breathing by +-3 mm miss by 3.7 mm on average)
     :param history_s: anatomy history used by the motion fits [s]
+    :param local_cycles: breathing is also refitted over this many latest cycles, for
+        motions that vary cycle by cycle (`MotionPredictor`; 0: never)
     :param collision_step: spacing of the fine obstacle check [m]
     :param plan_clearance: new paths keep this much more than the safety margin from
         obstacles [m] (paths being followed, the margin)
+    :param lead_noise: the least spread assumed of the shortfalls along the needle that set
+        the lead of final approaches [m] (`ReplanningProcedure._lead`)
+    :param max_lead: the largest lead [m]
+    :param gate_speed: a moving target is approached when it is predicted this slow at the
+        arrival [m/s] (respiratory gating, `ReplanningProcedure._commit`)
+    :param gate_max_wait: the most intervals an arrival is put off for that
     """
 
     speed: float = 0.005
@@ -172,8 +180,13 @@ class ProcedureConfig:
     motion_model: str = 'auto'
     warmup_s: float = 10.0
     history_s: float = 30.0
+    local_cycles: float = 1.5
     collision_step: float = 5e-4
     plan_clearance: float = 2.5e-4
+    lead_noise: float = 1.5e-4
+    gate_speed: float = 1e-3
+    gate_max_wait: int = 3
+    max_lead: float = 0.004
 
 
 # --- Internal records -------------------------------------------------------------------------
@@ -250,8 +263,10 @@ class ReplanningProcedure:
         self._unvisited = set(range(n))
         self._attempts = np.zeros(n, dtype=int)
         self._entry_failures = np.zeros(n, dtype=int)
-        self._targets = MotionPredictor(cfg.motion_model, cfg.history_s)
-        self._obstacle_refs = MotionPredictor(cfg.motion_model, cfg.history_s)
+        self._targets = MotionPredictor(cfg.motion_model, cfg.history_s,
+                                        local_cycles=cfg.local_cycles)
+        self._obstacle_refs = MotionPredictor(cfg.motion_model, cfg.history_s,
+                                              local_cycles=cfg.local_cycles)
         self._obstacles: tuple = tuple(o.at(0.0) for o in scene.obstacles)
         self._obstacle_ref_latest = np.array([reference_point(o) for o in self._obstacles]
                                              ).reshape(-1, 3)
@@ -271,7 +286,7 @@ class ReplanningProcedure:
         self._script = (self._script_multi() if strategy == 'multi'
                         else self._script_sequential())
         self._script_done = False
-        self._pending: tuple[int, float, bool] | None = None
+        self._pending: tuple[int, float, bool, float] | None = None
         self._approach_depth = 0.0
         self._done = False
         self._issued_insert = False
@@ -282,6 +297,7 @@ class ReplanningProcedure:
         self._roll_nest = 0.0
         self._t_next = 0.0
         self._events: list[Event] = []
+        self._leads: list[float] = []
         self.replan_latencies: list[float] = []
 
     # -- public state -------------------------------------------------------------------------
@@ -465,16 +481,19 @@ class ReplanningProcedure:
         """At the end of a final approach: declare the target reached, or missed."""
         if self._pending is None or now < self._pending[1] - _EPS_T:
             return
-        j, end, from_entry = self._pending
+        j, end, from_entry, lead = self._pending
         self._pending = None
         target = self._targets.predict(now)[j]
         error = float(np.linalg.norm(estimate[:3, 3] - target))
+        # What a near miss fell short along the needle: the lead it would have needed.
+        if error <= 2.0 * self._scene.target_radius:
+            self._leads.append(lead + float((target - estimate[:3, 3]) @ estimate[:3, 2]))
         if error <= self._cfg.reach_fraction * self._scene.target_radius:
             self._events.append(Event('target_reached', end, self._names[j],
                                       {'estimated_error_m': error}))
             return
         self._unvisited.add(j)
-        self._failed(j, from_entry, 'missed', now)
+        self._failed(j, from_entry, 'missed', now, error)
 
     # -- commands -----------------------------------------------------------------------------
 
@@ -576,7 +595,8 @@ class ReplanningProcedure:
             self._outcome = 'failed'
         return command
 
-    def _failed(self, j: int, from_entry: bool, reason: str, stamp: float) -> None:
+    def _failed(self, j: int, from_entry: bool, reason: str, stamp: float,
+                error: float | None = None) -> None:
         """
         Count a missed or aborted approach of target j.
 
@@ -584,7 +604,10 @@ class ReplanningProcedure:
         from the entry; it is given up only when `max_entry_failures` of those failed.
         """
         self._attempts[j] += 1
-        self._events.append(Event('target_missed', stamp, self._names[j], {'reason': reason}))
+        extra = {'reason': reason}
+        if error is not None:
+            extra['estimated_error_m'] = error
+        self._events.append(Event('target_missed', stamp, self._names[j], extra))
         if from_entry:
             self._entry_failures[j] += 1
             if self._entry_failures[j] >= self._cfg.max_entry_failures:
@@ -841,14 +864,33 @@ class ReplanningProcedure:
         next. So an insertion fixes its arrival instant when it starts and the remaining
         intervals share the remaining length (the speed adapts); it is fixed again only
         when that would change the speed by more than half.
+
+        Respiratory gating: a breathing target is where it is least certain while it moves
+        fastest (breathing varies cycle by cycle, and the tip can correct only a fraction of
+        a millimetre sideways in its last interval), so the arrival may be put off by up to
+        `gate_max_wait` intervals, inserting slower, to an instant at which the target is
+        predicted slower than `gate_speed`, or at least a quarter slower than at the
+        earliest arrival (the ends of a breath).
         """
         if goal.arrival is not None:
             left = max(1, int(round((goal.arrival - self._t_next) / self._delta)) + 1)
             if left == 1 or 0.5 * self._step <= rest / left <= 1.5 * self._step:
                 return left
-        left = self._intervals_for(rest)
+        left = self._still_arrival(goal.target, self._intervals_for(rest), rest)
         goal.arrival = self._t_next + (left - 1) * self._delta
         return left
+
+    def _still_arrival(self, j: int, earliest: int, rest: float) -> int:
+        """Return the intervals to arrival that `_commit`'s gating chooses."""
+        if self._targets.count == 0 or self._cfg.gate_max_wait <= 0:
+            return earliest
+        options = [k for k in range(earliest, earliest + self._cfg.gate_max_wait + 1)
+                   if k == earliest or rest / k >= 0.5 * self._step]
+        speeds = [self._target_speed(j, self._t_next + k * self._delta) for k in options]
+        best = int(np.argmin(speeds))
+        if speeds[0] <= self._cfg.gate_speed or speeds[0] <= 1.25 * speeds[best]:
+            return earliest
+        return options[best]
 
     def _insertion_step(self, goal: _Goal) -> IntervalCommand | None:
         """Replan from X_nest toward the target and issue the next interval's command."""
@@ -882,6 +924,12 @@ class ReplanningProcedure:
                 return None
             self._plan = _Plan(j, False, self._x_nest, arcs)
         return self._step_along(self._plan, self._length(self._plan.arcs) / left)
+
+    def _target_speed(self, j: int, t: float) -> float:
+        """Return the predicted speed of target j at time t [m/s]."""
+        h = 0.1
+        return float(np.linalg.norm(self._targets.predict(t + h)[j]
+                                    - self._targets.predict(t - h)[j])) / (2.0 * h)
 
     def _keep_previous(self, previous: _Plan, target: np.ndarray, rest: float) -> bool:
         """Whether the previous plan, re-anchored at X_nest, is clear and still good enough."""
@@ -946,6 +994,10 @@ class ReplanningProcedure:
         the arc that ends nearest the target (best effort).
         """
         kappa = self._curv.final()
+        lead = self._lead()
+        if lead > 0.0:
+            ahead = goal - self._x_nest[:3, 3]
+            goal = goal + lead * ahead / max(float(np.linalg.norm(ahead)), _EPS_D)
         longest = 1.2 * max(rest, self._cfg.final_stretch * self._step)
         arcs = self._single(self._x_nest, goal, kappa, strict=False)
         exact = arcs is not None and arcs[0][0] <= longest
@@ -978,10 +1030,28 @@ class ReplanningProcedure:
         self._display = (self._x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
-        self._pending = (j, self._t_next + self._delta, self._goal.from_entry)
+        self._pending = (j, self._t_next + self._delta, self._goal.from_entry, lead)
         self._unvisited.discard(j)
         self._approach_depth = self._depth_nest + length
         return self._issue('insert', length, phi, alpha)
+
+    def _lead(self) -> float:
+        """
+        Return how far beyond the predicted target final approaches aim [m].
+
+        Tissue pushes a target ahead of the needle as the tip nears it, so an approach aimed
+        at where the target is seen stops short along the needle. Every verified approach
+        that ended near the target (within two target radii: a far miss went wrong for
+        other reasons) says how much lead it would have needed (the lead it had plus the
+        estimated shortfall along the needle axis); the lead is their median less its
+        standard error (nothing while the shortfalls are within their noise), never
+        negative: the needle pushes, it does not pull.
+        """
+        if not self._leads:
+            return 0.0
+        needs = np.array(self._leads[-20:])
+        sem = 1.25 * max(float(np.std(needs)), self._cfg.lead_noise) / math.sqrt(needs.size)
+        return float(np.clip(np.median(needs) - sem, 0.0, self._cfg.max_lead))
 
     def _step_along(self, plan: _Plan, step: float) -> IntervalCommand:
         """

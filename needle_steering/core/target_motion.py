@@ -40,11 +40,17 @@ class MotionPredictor:
 
     def __init__(self, model: str = 'auto', history_s: float = 30.0, bin_s: float = 0.2,
                  min_period_s: float = 1.0, line_after_s: float = 10.0,
-                 cycles: float = 2.0) -> None:
+                 cycles: float = 2.0, local_cycles: float = 1.5, recent_s: float = 0.6,
+                 bias_sigma: float = 3.0) -> None:
         """
         Create an empty predictor.
 
         :param model: 'auto', 'linear' or 'constant'
+        :param local_cycles: breathing that varies cycle by cycle is refitted over this many
+            of its latest periods (0: never); see `_local_refit`
+        :param recent_s: the latest data whose mean residual corrects predictions [s]
+            (0: none); see `_recent_bias`
+        :param bias_sigma: the significance of that correction [standard errors]
         """
         if model not in ('auto', 'linear', 'constant'):
             raise ValueError(f'unknown motion model {model!r}')
@@ -54,6 +60,10 @@ class MotionPredictor:
         self._min_period = float(min_period_s)
         self._line_after = float(line_after_s)
         self._cycles = float(cycles)
+        self._local_cycles = float(local_cycles)
+        self._recent = float(recent_s)
+        self._bias_sigma = float(bias_sigma)
+        self._bias: np.ndarray | None = None
         self._t: list[float] = []
         self._p: list[np.ndarray] = []
         self._fit: tuple | None = None
@@ -108,6 +118,29 @@ class MotionPredictor:
         if self._fit is None:
             self._fit = self._fit_history()
             self._fitted_at = self._t[-1]
+            self._bias = self._recent_bias()
+        return self._evaluate(t) + self._bias
+
+    def _recent_bias(self) -> np.ndarray:
+        """
+        Return the mean residual of the latest `recent_s` of data where it is significant.
+
+        A fit over the whole history follows a fast recent change late: a target pushed
+        ahead by the needle in its last seconds, a breath deeper than the ones before. Where
+        the residuals of the latest samples are off by more than `bias_sigma` standard errors,
+        their mean is added to the predictions.
+        """
+        n = self._p[-1].shape[0]
+        recent = [i for i in range(len(self._t)) if self._t[i] >= self._t[-1] - self._recent]
+        if self._recent <= 0.0 or len(recent) < 4:
+            return np.zeros((n, 3))
+        residual = np.array([self._p[i] - self._evaluate(self._t[i]) for i in recent])  # (m, n, 3)
+        mean = residual.mean(axis=0)
+        se = residual.std(axis=0, ddof=1) / math.sqrt(len(recent))
+        significant = np.linalg.norm(mean, axis=1) > self._bias_sigma * np.linalg.norm(se, axis=1)
+        return np.where(significant[:, None], mean, 0.0)
+
+    def _evaluate(self, t: float) -> np.ndarray:
         t_ref, latest, line, sinusoid, use, span = self._fit
         if line is None or span < self._line_after and not np.any(use):
             return latest.copy()
@@ -163,7 +196,44 @@ class MotionPredictor:
             bic_line = m * np.log(np.maximum(rss_line, 1e-300) / m) + 6 * np.log(m)
             bic_sine = m * np.log(np.maximum(rss, 1e-300) / m) + 13 * np.log(m)
         use = (bic_sine < bic_line) & (self._cycles * 2.0 * np.pi / omega <= span)
+        if self._local_cycles > 0.0 and np.any(use):
+            omega, coef = self._local_refit(tau, pts, w, omega, coef)
         return t_ref, latest, line, (omega, coef), use, span
+
+    def _local_refit(self, tau: np.ndarray, pts: np.ndarray, w: np.ndarray, omega: np.ndarray,
+                     coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Refit each point's sinusoid over its latest `local_cycles` periods where that fits better.
+
+        Breathing is not periodic: each cycle lasts and reaches a little differently, so a fit
+        over the whole history carries the phase of cycles long gone (10 % period jitter
+        drifts it by 0.6 rad a cycle). The local fit searches the frequency within -20 % /
+        +25 % of the long one over the latest cycles only; it replaces the long fit for a
+        point whose residual over its latest cycle it lowers by a fifth or more (for a
+        periodic motion both fit alike, and the long one, with more data, is kept).
+        """
+        n = pts.shape[0]
+        window = self._local_cycles * 2.0 * np.pi / omega                     # (n,)
+        w_local = w[None, :] * (tau[None, :] >= -window[:, None])             # (n, B)
+        last = w[None, :] * (tau[None, :] >= -2.0 * np.pi / omega[:, None])   # latest cycle
+        grid = omega[None, :] * np.geomspace(0.8, 1.25, 31)[:, None]         # (G, n)
+        ones = np.ones((grid.shape[0], n, tau.size))
+        design = np.stack([ones, ones * tau, np.sin(grid[..., None] * tau),
+                           np.cos(grid[..., None] * tau)], axis=-1)           # (G, n, B, 4)
+        local_coef, _ = _weighted_lsq(design, pts[None], w_local)
+        residual = pts[None] - design @ local_coef
+        rss_last = np.einsum('nb,gnbd->gn', last, residual * residual)
+        best = np.argmin(rss_last, axis=0)
+        rows = np.arange(n)
+        long_design = design[0].copy()
+        long_design[..., 2] = np.sin(omega[:, None] * tau)
+        long_design[..., 3] = np.cos(omega[:, None] * tau)
+        long_residual = pts - long_design @ coef
+        long_rss = np.einsum('nb,nbd->n', last, long_residual * long_residual)
+        better = rss_last[best, rows] < 0.8 * long_rss
+        omega = np.where(better, grid[best, rows], omega)
+        coef = np.where(better[:, None, None], local_coef[best, rows], coef)
+        return omega, coef
 
     def _search_omega(self, lin: np.ndarray, tau: np.ndarray, pts: np.ndarray, w: np.ndarray,
                       span: float) -> np.ndarray:
@@ -201,17 +271,17 @@ def _weighted_lsq(design: np.ndarray, y: np.ndarray, w: np.ndarray
 
     :param design: (..., B, k)
     :param y: (..., B, 3), broadcast against design's leading axes
-    :param w: (B,) weights
+    :param w: (B,) weights, or (..., B) broadcast against design's leading axes
     :returns: coefficients (..., k, 3) and the weighted residual sum of squares (...)
     """
-    weighted = design * w[:, None]
+    weighted = design * w[..., None]
     normal = np.swapaxes(weighted, -1, -2) @ design
     # A whisker of ridge keeps aliased designs (a period sampled at its own rate) solvable.
     k = normal.shape[-1]
     ridge = 1e-12 * np.trace(normal, axis1=-2, axis2=-1)[..., None, None] / k
     coef = np.linalg.solve(normal + ridge * np.eye(k), np.swapaxes(weighted, -1, -2) @ y)
     residual = y - design @ coef
-    return coef, np.einsum('b,...bd->...', w, residual * residual)
+    return coef, np.sum(w[..., None] * residual * residual, axis=(-2, -1))
 
 
 def reference_point(obstacle: Obstacle) -> np.ndarray:
