@@ -56,6 +56,7 @@ import yaml
 from .cli import _check_output, BadInput, init_ros, int_arg, positive_float
 
 NODE_NAMES = ('insertion_device', 'ultrasound_tracker', 'curvature_estimator', 'replanner')
+TRUTH_NODES = ('insertion_device', 'ultrasound_tracker')  # the simulated hardware: the world
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
@@ -506,6 +507,7 @@ class RunConfig:
     gated: bool = True
     startup_timeout_s: float = STARTUP_TIMEOUT_S
     stall_timeout_s: float = GATE_TIMEOUT_S
+    world: str | None = None        # a world preset overriding the scene's (truth nodes only)
 
 
 class NodeDied(Exception):
@@ -596,7 +598,7 @@ class ClosedLoopRun:
         """Load the scene and parameters (errors here are bad input: nothing started yet)."""
         from .core.scene import load_scene
         self.config = config
-        self.scene = load_scene(config.scene_file)
+        self.scene = load_scene(config.scene_file, config.world)
         self.params = load_params_file(config.params_file)
         self.plan = timer_plan(self.scene, self.params, config.delta_s, config.specs)
         self.processes: list[NodeProcess] = []
@@ -685,7 +687,10 @@ class ClosedLoopRun:
         """Start every node process and write processes.json (name, pid, argv)."""
         parameters = self.node_parameters()
         for spec in self.config.specs:
-            argv = node_command(spec, parameters, self.config.params_file)
+            own = dict(parameters)
+            if self.config.world and spec.name in TRUTH_NODES:
+                own['world'] = self.config.world   # the controllers never get the world
+            argv = node_command(spec, own, self.config.params_file)
             self.processes.append(
                 NodeProcess(spec, argv, env, self.config.log_dir / f'{spec.name}.log'))
         _write_json(self.config.log_dir / 'processes.json',
@@ -929,6 +934,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--stall-timeout', type=positive_float, default=GATE_TIMEOUT_S,
                         metavar='S', help='wall seconds a silent node may hold the clock before '
                         f'it goes on without it (default: {GATE_TIMEOUT_S:g})')
+    parser.add_argument('--world', metavar='PRESET',
+                        help='world preset overriding the scene\'s: ideal, clinical or hard '
+                        '(docs/world.md; given to the device and tracker nodes only)')
     parser.add_argument('--node', type=_node_arg, action='append', default=[],
                         metavar='NAME=MODULE', help='run node NAME from another python module '
                         'or script (e.g. a modified node under test); repeatable')
@@ -952,7 +960,7 @@ def run(args: argparse.Namespace) -> int:
     from .core.scene import load_scene
     from .simulate import resolve_scene
     scene_file = resolve_scene(args.scene)
-    load_scene(scene_file)  # SceneError: exit 2 before anything is written
+    load_scene(scene_file, args.world)  # SceneError: exit 2 before anything is written
     _check_bag_dir(args.record)
     if args.free_run and args.speed is None:
         raise BadInput('--free-run needs a --speed')
@@ -972,7 +980,8 @@ def run(args: argparse.Namespace) -> int:
         timeout_s=args.timeout, params_file=params_file, domain_id=domain,
         discovery_range=args.discovery_range, static_peers=args.static_peers,
         specs=tuple(specs), gated=not args.free_run,
-        startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout)
+        startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
+        world=args.world)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     print(f'scene {closed_loop.scene.name}: {len(specs)} nodes on ROS_DOMAIN_ID={domain} '
           f'({args.discovery_range}'

@@ -207,7 +207,8 @@ def report_from_bag(run: BagRun) -> dict:
         seed if isinstance(seed, int) and not isinstance(seed, bool) else None,
         run.tip_stamps, run.tip_positions, run.target_stamps, run.target_positions, names,
         run.events, clearance, run.latencies, end - start,
-        deadline_misses=run.deadline_misses)
+        deadline_misses=run.deadline_misses,
+        world=run.scene.world.preset if run.scene is not None else None)
 
 
 def _loss_line(contents: BagContents) -> str:

@@ -81,8 +81,8 @@ def resolve_scene(text: str) -> str:
 
 
 @functools.lru_cache(maxsize=None)
-def _scene(path: str) -> Scene:
-    return load_scene(path)
+def _scene(path: str, world: str | None = None) -> Scene:
+    return load_scene(path, world)
 
 
 def _run_closed_loop(scene: Scene, strategy: str, seed: int, delta: float):
@@ -136,15 +136,17 @@ def _failed(strategy: str, seed: int, wall_s: float, error: str) -> RunResult:
 
 def simulate_one(task: tuple) -> RunResult:
     """
-    Run one seeded closed loop: task (scene file, strategy, seed, delta [s], keep_path).
+    Run one seeded closed loop: task (scene file, strategy, seed, delta [s], keep_path[,
+    world preset]).
 
     A run that raises comes back as a RunResult with `error` set, so one bad seed does not
     hide the others.
     """
-    scene_file, strategy, seed, delta, keep_path = task
+    scene_file, strategy, seed, delta, keep_path, *rest = task
+    world = rest[0] if rest else None
     t0 = time.perf_counter()
     try:
-        record = _run_closed_loop(_scene(scene_file), strategy, seed, delta)
+        record = _run_closed_loop(_scene(scene_file, world), strategy, seed, delta)
         return reduce_record(record, time.perf_counter() - t0, keep_path)
     except Exception as exc:  # noqa: BLE001 - reported per seed, the run exits 1
         return _failed(strategy, seed, time.perf_counter() - t0,
@@ -153,7 +155,7 @@ def simulate_one(task: tuple) -> RunResult:
 
 def simulate_runs(scene_file: str, strategies: Sequence[str], seeds: Sequence[int],
                   delta: float = 1.0, jobs: int | None = None, keep_paths: bool = False,
-                  progress=None) -> dict[str, list[RunResult]]:
+                  progress=None, world: str | None = None) -> dict[str, list[RunResult]]:
     """
     Run every strategy with every seed; return the results per strategy, in seed order.
 
@@ -164,8 +166,9 @@ def simulate_runs(scene_file: str, strategies: Sequence[str], seeds: Sequence[in
     :param jobs: worker processes; None: min(2, runs); 1 runs in this process
     :param keep_paths: keep every run's executed path (memory: about 1 MB per run)
     :param progress: a text stream for one line per finished run, or None
+    :param world: a world preset overriding the scene's (docs/world.md); None: the scene's
     """
-    tasks = [(scene_file, strategy, int(seed), float(delta), keep_paths)
+    tasks = [(scene_file, strategy, int(seed), float(delta), keep_paths, world)
              for strategy in strategies for seed in seeds]
     jobs = min(2, len(tasks)) if jobs is None else min(jobs, len(tasks))
     results = []
@@ -223,7 +226,9 @@ def summarize(results: Sequence[RunResult]) -> dict:
                   if rep['min_obstacle_clearance_m'] is not None]
     latencies = np.concatenate([r.latencies for r in results]) if results else np.zeros(0)
     all_errors = [t['error_m'] for rep in reports for t in rep['targets'] if t['reached']]
+    retries = [int(rep.get('retries') or 0) for rep in reports]
     return {
+        'retries': int(sum(retries)),
         'runs': len(reports), 'targets': targets,
         'reached': sum(t['reached'] for t in targets),
         'attempted': sum(t['runs'] for t in targets),
@@ -269,6 +274,7 @@ def format_summary(summary: dict, strategy: str) -> str:
         lines.append(f'  min obstacle clearance {clearance * 1e3:.3f} mm (worst run, seed {seed})')
     else:
         lines.append('  min obstacle clearance n/a (no obstacles)')
+    lines.append(f'  retries {summary.get("retries", 0)} (target_missed events over the runs)')
     if summary['latency_s'] is not None:
         p50, p95, high = summary['latency_s']
         lines.append(f'  replanning latency p50 {p50 * 1e3:.1f} ms, p95 {p95 * 1e3:.1f} ms, '
@@ -532,6 +538,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='write {"scene", "strategy", "runs": [REPORT, ...]} (topics.md)')
     parser.add_argument('--plot', metavar='FILE.png',
                         help='draw Fig. 5.3 (one run), Fig. 5.5 (N > 1), Fig. 5.6 (--compare)')
+    parser.add_argument('--world', metavar='PRESET',
+                        help='world preset overriding the scene\'s: ideal, clinical or hard '
+                        '(docs/world.md; the controllers never see it)')
     parser.add_argument('--compare', action='store_true',
                         help='run both strategies with the same seeds (ignores --strategy)')
 
@@ -553,17 +562,19 @@ def run(args: argparse.Namespace) -> int:
     """Run `needle-steering simulate`; print the summary; return the exit code."""
     _check_args(args)
     scene_file = resolve_scene(args.scene)
-    scene = load_scene(scene_file)
+    world = getattr(args, 'world', None)
+    scene = load_scene(scene_file, world)
     strategies = STRATEGIES if args.compare else (args.strategy,)
     seeds = list(range(args.seed, args.seed + args.runs))
     jobs = min(2, args.runs * len(strategies)) if args.jobs is None else args.jobs
     keep = args.plot is not None and args.runs == 1 and not args.compare
     print(f'scene {scene.name} ({scene.dimension}D), {args.runs} run(s) per strategy '
-          f'(seeds {seeds[0]}..{seeds[-1]}), delta {args.delta:g} s, {jobs} job(s)',
-          flush=True)
+          f'(seeds {seeds[0]}..{seeds[-1]}), delta {args.delta:g} s, {jobs} job(s), '
+          f'world {scene.world.preset}', flush=True)
     t0 = time.perf_counter()
     progress = sys.stderr if sys.stderr.isatty() else None
-    results = simulate_runs(scene_file, strategies, seeds, args.delta, jobs, keep, progress)
+    results = simulate_runs(scene_file, strategies, seeds, args.delta, jobs, keep, progress,
+                            world)
     wall = time.perf_counter() - t0
     failed = [r for rs in results.values() for r in rs if r.error]
     for r in failed:
@@ -580,7 +591,8 @@ def run(args: argparse.Namespace) -> int:
     runs = sum(len(rs) for rs in results.values())
     print(f'wall time {wall:.1f} s ({wall / runs:.2f} s per run, {jobs} job(s))')
     if args.json:
-        doc = {'scene': scene.name, 'strategy': strategies[0],
+        doc = {'scene': scene.name, 'strategy': strategies[0], 'world': scene.world.preset,
+               'retries': summarize(results[strategies[0]])['retries'],
                'runs': [r.report for r in results[strategies[0]]]}
         if args.compare:
             doc['compare'] = {'strategy': 'sequential',

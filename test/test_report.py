@@ -16,7 +16,8 @@ from needle_steering.core.report import (
 from needle_steering.core.scene import load_scene, Motion, Obstacle
 
 REPORT_KEYS = ['scene', 'strategy', 'seed', 'targets', 'insertion_length_m',
-               'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s', 'deadline_misses']
+               'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s', 'deadline_misses',
+               'retries', 'world']
 
 
 def series(duration=4.0, rate=25.0):
@@ -45,6 +46,7 @@ def test_error_comes_from_the_samples_nearest_the_event():
     report = compute_report('s', 'multi', 3, stamps, tip, stamps, targets, ['A', 'B'], events,
                             0.002, [0.01, 0.02], 4.0, insertion_length_m=0.02)
     assert list(report) == REPORT_KEYS
+    assert report['retries'] == 0 and report['world'] is None
     a, b = report['targets']
     assert a == {'name': 'A', 'reached': True, 'error_m': pytest.approx(0.001),
                  'reach_time_s': 2.03}
@@ -402,3 +404,15 @@ def test_bag_of_a_closed_loop_run_reports_what_simulate_reports(tmp_path):
     # The tip path's chords against the simulation's own forward length.
     assert report['insertion_length_m'] == pytest.approx(expected['insertion_length_m'],
                                                          rel=5e-3)
+
+
+def test_retries_count_the_target_missed_events():
+    stamps, tip, targets = series()
+    events = [{'event': 'target_missed', 'target': 'A', 'stamp': 1.0},
+              {'event': 'target_missed', 'target': 'A', 'stamp': 2.0},
+              {'event': 'target_reached', 'target': 'A', 'stamp': 3.0},
+              {'event': 'target_missed', 'target': 'B', 'stamp': 3.5}]
+    report = compute_report('s', 'multi', 3, stamps, tip, stamps, targets, ['A', 'B'], events,
+                            0.002, [0.01], 4.0, world='clinical')
+    assert report['retries'] == 3 and report['world'] == 'clinical'
+    assert 'retries 3' in format_report(report) and 'world clinical' in format_report(report)

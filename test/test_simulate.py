@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / 'config' / 'scenes'
 SCENE = str(SCENES / 'homogeneous-3d-5-moving.yaml')
 REPORT_KEYS = ['scene', 'strategy', 'seed', 'targets', 'insertion_length_m',
-               'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s', 'deadline_misses']
+               'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s', 'deadline_misses',
+               'retries', 'world']
 HAVE_CLOSED_LOOP = importlib.util.find_spec('needle_steering.core.closed_loop') is not None
 
 

@@ -1,5 +1,6 @@
 """The `world` key: presets, overrides, validation, and the preoperative part of a scene."""
 
+import json
 import math
 from pathlib import Path
 
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
+from needle_steering.cli import main
 from needle_steering.core.scene import load_scene, parse_scene, SceneError
 from needle_steering.core.world import PRESET_NAMES, PRESETS
 
@@ -104,3 +106,25 @@ def test_planar_preoperative_scene_keeps_its_polygons():
     pre = scene.preoperative()
     assert pre.planar and len(pre.obstacles) == len(scene.obstacles)
     assert math.isinf(pre.workspace.min[0])
+
+
+@pytest.mark.parametrize('command', ['simulate', 'run'])
+def test_cli_refuses_a_bad_world_preset_before_writing(command, tmp_path, capsys):
+    out = tmp_path / 'out.json'
+    argv = [command, str(SCENES / 'short-3d-2.yaml'), '--world', 'realistic']
+    argv += ['--json', str(out)] if command == 'simulate' else ['--record', str(tmp_path / 'b')]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'error: world: unknown world preset' in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_simulate_runs_the_world_given_and_reports_retries(tmp_path, capsys):
+    out = tmp_path / 'runs.json'
+    assert main(['simulate', str(SCENES / 'short-3d-2.yaml'), '--world', 'clinical',
+                 '--jobs', '1', '--json', str(out)]) == 0
+    text = capsys.readouterr().out
+    assert 'world clinical' in text and 'retries' in text
+    doc = json.loads(out.read_text())
+    assert doc['world'] == 'clinical' and doc['runs'][0]['world'] == 'clinical'
+    assert doc['retries'] == doc['runs'][0]['retries'] >= 0

@@ -151,7 +151,7 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
                    obstacle_clearance: float | None,
                    replan_latencies: np.ndarray | Sequence[float] | None,
                    duration_s: float, insertion_length_m: float | None = None,
-                   deadline_misses: int | None = None) -> dict:
+                   deadline_misses: int | None = None, world: str | None = None) -> dict:
     """
     Return the report of one run, as contracts/topics.md lays it out.
 
@@ -172,6 +172,7 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
     :param deadline_misses: replannings whose command came later than delta / 2 (None when
         not known, as in process where there is no wall deadline); an optional field beyond
         topics.md, so a run that could not keep its deadline says so
+    :param world: the world preset of the run (docs/world.md), None when unknown
     :returns: a JSON-ready dict (Python floats, None for null)
     """
     tip_stamps = np.asarray(tip_stamps, dtype=float).reshape(-1)
@@ -218,6 +219,9 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
         'replan_latency_s': latency_summary(replan_latencies),
         'duration_s': float(duration_s),
         'deadline_misses': None if deadline_misses is None else int(deadline_misses),
+        # Approaches that ended outside their target (the controller's target_missed events).
+        'retries': sum(1 for event in events if event.get('event') == 'target_missed'),
+        'world': None if world is None else str(world),
     }
 
 
@@ -234,7 +238,7 @@ def report_from_record(record) -> dict:
         record.stamps, record.true_targets, record.target_names,
         [event.to_dict() for event in record.events], record.min_obstacle_clearance,
         record.replan_latency_s, record.duration_s,
-        insertion_length_m=record.insertion_length)
+        insertion_length_m=record.insertion_length, world=getattr(record, 'world', None))
 
 
 def _mm(value: float | None, digits: int = 2) -> str:
@@ -252,10 +256,12 @@ def format_report(report: Mapping) -> str:
     targets = report['targets']
     reached = [t for t in targets if t['reached']]
     scene = report.get('scene') or 'unknown scene'
+    world = f', world {report["world"]}' if report.get('world') else ''
     lines = [f'scene {scene}, strategy {strategy}, '
-             f'seed {"unknown" if seed is None else seed}, '
+             f'seed {"unknown" if seed is None else seed}{world}, '
              f'duration {report["duration_s"]:.1f} s',
-             f'targets reached {len(reached)}/{len(targets)}']
+             f'targets reached {len(reached)}/{len(targets)}'
+             f', retries {report.get("retries", 0)}']
     width = max((len(t['name']) for t in targets), default=0)
     for t in sorted(targets, key=lambda t: (not t['reached'], t['reach_time_s'] or 0.0)):
         if t['reached']:
