@@ -4,6 +4,7 @@
 /**/insertion_device:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    world: ''               # world preset overriding the scene's (docs/world.md)
     seed: 0
     delta: 1.0              # interval Delta [s]
     publish_period: 0.0     # /sim/tip_pose and /sim/targets period [s]; 0: the tracking period
@@ -14,6 +15,7 @@
 /**/ultrasound_tracker:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    world: ''               # world preset overriding the scene's (docs/world.md)
     seed: 0
     # Fault injection, off here (the fault tests turn it on):
     fault_gap_start: 0.0         # [s] first sample stamp of a silent gap

@@ -69,6 +69,7 @@ NS_PER_S = 10**9
 
 EVENTS_TOPIC = '/needle/events'
 DIAGNOSTICS_TOPIC = '/diagnostics'
+TRACKER_STATUS_TOPIC = '/needle/tracker_status'  # ros/qos.py's (no rclpy import here)
 
 
 # --- The node graph -----------------------------------------------------------------------------
@@ -128,20 +129,22 @@ NODE_SPECS = (
                         EVENTS_TOPIC, DIAGNOSTICS_TOPIC),
              subscribes=('/needle/command', EVENTS_TOPIC),
              gate=Gate('/sim/tip_pose', 'publish_period', 0.0, catches_up=True)),
+    # Its gate is its status, not its samples: with latency or dropouts (docs/world.md) a
+    # tick need not publish the sample of that tick.
     NodeSpec('ultrasound_tracker', 'needle_steering.ros.ultrasound_tracker_node',
              publishes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
-                        DIAGNOSTICS_TOPIC),
+                        TRACKER_STATUS_TOPIC, DIAGNOSTICS_TOPIC),
              subscribes=('/sim/tip_pose', '/sim/targets'),
-             gate=Gate('/needle/tip_pose', 'tracking')),
+             gate=Gate(TRACKER_STATUS_TOPIC, 'tracking')),
     NodeSpec('curvature_estimator', 'needle_steering.ros.curvature_estimator_node',
              publishes=('/needle/kappa_max', DIAGNOSTICS_TOPIC),
-             subscribes=('/needle/tip_pose', '/needle/command'),
+             subscribes=('/needle/tip_pose', '/needle/command', TRACKER_STATUS_TOPIC),
              gate=Gate('/needle/kappa_max', 'delta', at_zero=False)),
     NodeSpec('replanner', 'needle_steering.ros.replanner_node',
              publishes=('/needle/command', '/needle/plan', '/needle/plan_markers', EVENTS_TOPIC,
                         DIAGNOSTICS_TOPIC),
              subscribes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
-                         '/needle/kappa_max', '/needle/joint_states'),
+                         '/needle/kappa_max', '/needle/joint_states', TRACKER_STATUS_TOPIC),
              gate=Gate('/needle/command', 'delta', ahead=True)),
 )
 

@@ -107,6 +107,11 @@ class StandInNode(Node):
             msg = conv.pose_to_msg(make_pose(np.eye(3), position), stamp)
         msg.header.stamp = stamp
         self.pubs[topic].publish(msg)
+        if topic != '/needle/tip_pose' and '/needle/tip_pose' in self.pubs:
+            # The tracker's gate is its status (docs/world.md); its samples go out as well.
+            position = self.scene.entry_position + np.array([0.0, 0.0, 1e-3 * t])
+            self.pubs['/needle/tip_pose'].publish(
+                conv.pose_to_msg(make_pose(np.eye(3), position), stamp))
         if '/needle/joint_states' in self.pubs:
             joints = conv.joint_state_to_msg(1e-3 * t, 0.0, stamp)
             self.pubs['/needle/joint_states'].publish(joints)

@@ -25,6 +25,7 @@ from rosbags.highlevel import AnyReader  # noqa: E402
 from needle_steering.core.closed_loop import run_closed_loop  # noqa: E402
 from needle_steering.core.report import report_from_record  # noqa: E402
 from needle_steering.core.scene import load_scene  # noqa: E402
+from needle_steering.ros.conversions import interval_command_from_msg as conv_command  # noqa
 from needle_steering.ros.qos import TOPIC_TYPES  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -154,3 +155,54 @@ def test_in_process_and_ros_runs_agree(bag_report):
     assert bag_report['duration_s'] == simulated['duration_s']
     assert bag_report['scene'] == simulated['scene'] == 'short-3d-2'
     assert (bag_report['strategy'], bag_report['seed']) == ('multi', SEED)
+
+
+@pytest.fixture(scope='module')
+def clinical_run(tmp_path_factory):
+    """Run the closed loop once in the clinical world; return (its bag report, the bag)."""
+    bag = tmp_path_factory.mktemp('integration-clinical') / 'bag'
+    result = subprocess.run(
+        [sys.executable, '-m', 'needle_steering.cli', 'run', str(SCENE), '--seed', str(SEED),
+         '--world', 'clinical', '--record', str(bag)],
+        capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)
+    assert result.returncode == 0, result.stdout + result.stderr
+    out = bag.parent / 'report.json'
+    subprocess.run([sys.executable, '-m', 'needle_steering.cli', 'report', str(bag), '--json',
+                    str(out)], check=True, capture_output=True, timeout=120, cwd=ROOT)
+    return json.loads(out.read_text()), bag
+
+
+def test_a_clinical_ros_run_is_the_in_process_run(clinical_run):
+    """Torsion, 5 DOF, latency, dropouts, push, breathing: the nodes run the same truth."""
+    bag_report, bag = clinical_run
+    record = run_closed_loop(load_scene(SCENE, world='clinical'), strategy='multi', seed=SEED,
+                             delta=1.0)
+    simulated = report_from_record(record)
+    assert bag_report['world'] == simulated['world'] == 'clinical'
+    assert bag_report['duration_s'] == simulated['duration_s']
+    assert bag_report['insertion_length_m'] == pytest.approx(simulated['insertion_length_m'],
+                                                             abs=1e-6)
+    assert bag_report['retries'] == simulated['retries']
+    for ros, sim in zip(bag_report['targets'], simulated['targets']):
+        assert (ros['reached'], ros['reach_time_s']) == (sim['reached'], sim['reach_time_s'])
+    with AnyReader([bag]) as reader:
+        def stamps_and(topic):
+            conns = [c for c in reader.connections if c.topic == topic]
+            return [reader.deserialize(raw, c.msgtype)
+                    for c, _, raw in reader.messages(connections=conns)]
+        tips = stamps_and('/needle/tip_pose')
+        commands = stamps_and('/needle/command')
+    # The tracker delivered exactly the samples the in-process tracker did not drop.
+    ros_stamps = np.array([_seconds(m.header.stamp) for m in tips])
+    kept = record.stamps[~record.dropped]
+    assert record.dropped.any()
+    end = kept[-1] - 0.08
+    np.testing.assert_allclose(ros_stamps[ros_stamps <= end + 1e-9], kept[kept <= end + 1e-9],
+                               atol=1e-9)
+    # And the replanner issued the same commands.
+    got = [conv_command(m) for m in commands]
+    assert len(got) >= len(record.commands) - 1
+    for ros, sim in zip(got, record.commands):
+        assert (ros.kind, ros.stamp) == (sim.kind, sim.stamp)
+        assert ros.length == pytest.approx(sim.length, abs=1e-12)
+        assert ros.phi == pytest.approx(sim.phi, abs=1e-12)

@@ -46,7 +46,8 @@ def test_timer_plan_from_scene_and_parameters():
     assert plan.delta_s == 2.0
     # The device catches up missed ticks: its 10 ms need not divide the 40 ms step.
     assert plan.step_ns == 40_000_000
-    assert plan.gate_periods_ns == {'/sim/tip_pose': 10_000_000, '/needle/tip_pose': 40_000_000,
+    assert plan.gate_periods_ns == {'/sim/tip_pose': 10_000_000,
+                                    '/needle/tracker_status': 40_000_000,
                                     '/needle/kappa_max': 2 * 10**9,
                                     '/needle/command': 2 * 10**9}
     # The command line's --delta wins, and the step divides it.
@@ -297,7 +298,7 @@ def test_deadline_misses_and_silent_node_are_reported(tmp_path):
     assert result.returncode == 0, result.stderr
     assert 'the replanner missed 3 replanning deadline(s)' in result.stderr
     assert 'replanning deadlines missed: 3' in result.stdout
-    assert 'warning: /needle/tip_pose fell silent 1 time(s)' in result.stderr
+    assert 'warning: /needle/tracker_status fell silent 1 time(s)' in result.stderr
     stamps = [m.message.header.stamp.sec + m.message.header.stamp.nanosec * 1e-9
               for m in read_bag(bag).topic('/needle/tip_pose')]
     # 25 Hz from 0 to 3 s, less the silent second (stopped within a step of the end)

@@ -22,7 +22,7 @@ from nav_msgs.msg import Path
 import numpy as np
 from rosgraph_msgs.msg import Clock
 from scipy.spatial.transform import Rotation
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import JointState, TimeReference
 from std_msgs.msg import ColorRGBA, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import Marker, MarkerArray
@@ -100,6 +100,28 @@ def stamp_to_seconds(stamp: Any) -> float:
 def seconds_to_stamp(t_seconds: float) -> Time:
     """Return the builtin_interfaces Time nearest to `t_seconds` [s] (to 1 ns, no drift)."""
     return nanoseconds_to_stamp(seconds_to_nanoseconds(t_seconds))
+
+
+def tracker_status_to_msg(stamp_ns: int, delivered_ns: int | None) -> TimeReference:
+    """
+    Return the tracker's progress: it has processed `stamp_ns` and delivered up to a stamp.
+
+    :param stamp_ns: the sample time processed [ns] (header.stamp)
+    :param delivered_ns: acquisition stamp of the newest sample delivered by then [ns]
+        (time_ref); None when none was (source 'none')
+    """
+    msg = TimeReference()
+    msg.header.stamp = nanoseconds_to_stamp(stamp_ns)
+    msg.header.frame_id = WORLD_FRAME
+    msg.time_ref = nanoseconds_to_stamp(0 if delivered_ns is None else delivered_ns)
+    msg.source = 'none' if delivered_ns is None else 'delivered'
+    return msg
+
+
+def tracker_status_from_msg(msg: Any) -> tuple[int, int | None]:
+    """Return (processed stamp [ns], newest delivered stamp [ns] or None) of a status."""
+    delivered = None if msg.source == 'none' else stamp_to_nanoseconds(msg.time_ref)
+    return stamp_to_nanoseconds(msg.header.stamp), delivered
 
 
 def _time_msg(stamp: Any) -> Time:

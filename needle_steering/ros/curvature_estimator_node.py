@@ -23,6 +23,12 @@ geometry_msgs/Vector3Stamped:
     vector.z      1.0 if a measurement updated the filter at this boundary, else 0.0
 
 Poses with a non-finite position or orientation are rejected and counted (diagnostics).
+
+With a tracker that publishes `/needle/tracker_status` (latency, dropouts), interval k is
+closed instead when the tracker says it has processed (k + 1) delta and the pose it had
+delivered by then has arrived: the positions of the interval delivered by its end, as the
+in-process loop gives them; one of it that arrives later is late. The node is built from the
+scene's preoperative part only (Scene.preoperative: the nominal kappa0, the datasheet noise).
 """
 
 from __future__ import annotations
@@ -35,13 +41,15 @@ from geometry_msgs.msg import PoseStamped, Vector3Stamped
 import numpy as np
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
+from sensor_msgs.msg import TimeReference
 from trajectory_msgs.msg import JointTrajectory
 
 from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, interval_command_from_msg, kappa_to_msg,
-                          nanoseconds_to_stamp, pose_from_msg, stamp_to_nanoseconds)
-from .node_main import declare_delta, declare_scene, float_range, run_node
-from .qos import COMMAND_TOPIC, KAPPA_TOPIC, TOPIC_QOS
+                          nanoseconds_to_stamp, pose_from_msg, stamp_to_nanoseconds,
+                          tracker_status_from_msg)
+from .node_main import declare_delta, declare_preoperative_scene, float_range, run_node
+from .qos import COMMAND_TOPIC, KAPPA_TOPIC, TOPIC_QOS, TRACKER_STATUS_TOPIC
 from ..core.curvature_estimator import CurvatureEstimate, CurvatureEstimator
 from ..core.datatypes import IntervalCommand
 
@@ -67,9 +75,9 @@ class CurvatureEstimatorNode(Node):
         :raises ParameterException: a parameter of the wrong type or out of range
         """
         super().__init__(NODE_NAME, **kwargs)
-        _, scene = declare_scene(
+        scene = declare_preoperative_scene(
             self, 'scene YAML (contracts/scene.md): needle.kappa0 is the prior '
-                  'kappa_max, tracking the tracker rate and noise')
+                  'kappa_max, tracking the tracker rate and datasheet noise')
         delta = declare_delta(
             self, 'interval Delta [s]; boundaries at k Delta on the node clock')
         estimation_interval = self.declare_parameter(
@@ -123,6 +131,8 @@ class CurvatureEstimatorNode(Node):
         self._positions: list[tuple[int, np.ndarray]] = []  # received, not yet used
         self._next_k: int | None = None     # the interval to close next
         self._last_stamp_ns = -1            # newest position stamp taken
+        self._seen_tip_ns = -1              # newest pose stamp received (taken or not)
+        self._statuses: dict[int, int | None] = {}  # tracker status: stamp -> delivered
         self._pending: list[IntervalCommand] = []   # insertions of the open estimation group
         self._chain_broken = False
         self._poses_in_interval = 0
@@ -139,6 +149,9 @@ class CurvatureEstimatorNode(Node):
             PoseStamped, '/needle/tip_pose', self._on_tip, TOPIC_QOS['/needle/tip_pose'])
         self._command_sub = self.create_subscription(
             JointTrajectory, COMMAND_TOPIC, self._on_command, TOPIC_QOS[COMMAND_TOPIC])
+        self._status_sub = self.create_subscription(
+            TimeReference, TRACKER_STATUS_TOPIC, self._on_status,
+            TOPIC_QOS[TRACKER_STATUS_TOPIC])
         self._fallback_ticks = create_ticks(self, 1.0 / scene.tracking.rate_hz,
                                             self._on_fallback)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
@@ -156,6 +169,7 @@ class CurvatureEstimatorNode(Node):
     # -- messages in ------------------------------------------------------------------------
 
     def _on_tip(self, msg: PoseStamped) -> None:
+        self._seen_tip_ns = max(self._seen_tip_ns, stamp_to_nanoseconds(msg.header.stamp))
         try:
             pose = pose_from_msg(msg)
         except ValueError:  # zero or non-finite quaternion
@@ -174,8 +188,32 @@ class CurvatureEstimatorNode(Node):
         self._counts['poses_received'] += 1
         self._positions.append((stamp_ns, pose[:3, 3]))
         self._catch_up(stamp_ns)
+        if self._statuses:
+            self._close_delivered()
+            return
         # Every interval that ended at or before this stamp has all its positions now.
         while stamp_ns >= (self._next_k + 1) * self._delta_ns:
+            self._close_next()
+
+    def _on_status(self, msg: TimeReference) -> None:
+        stamp_ns, delivered_ns = tracker_status_from_msg(msg)
+        self._statuses[stamp_ns] = delivered_ns
+        for old in sorted(self._statuses)[:-_COMMAND_HISTORY]:
+            del self._statuses[old]
+        if self._next_k is None:
+            self._next_k = max(-(-stamp_ns // self._delta_ns) - 1, 0)
+        self._close_delivered()
+
+    def _close_delivered(self) -> None:
+        """Close every interval whose end the tracker has processed and whose poses are in."""
+        while self._next_k is not None:
+            end_ns = (self._next_k + 1) * self._delta_ns
+            due = [s for s in self._statuses if s >= end_ns]
+            if not due:
+                return
+            delivered = self._statuses[min(due)]
+            if delivered is not None and self._seen_tip_ns < delivered:
+                return  # the pose it had delivered by then is still on its way
             self._close_next()
 
     def _on_command(self, msg: JointTrajectory) -> None:

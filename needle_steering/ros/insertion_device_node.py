@@ -19,6 +19,12 @@ up in order (a clock step above the period; on simulated time they run at every 
 clock_ticks), so every stamp of the grid is published. The tissue's randomness comes from
 np.random.default_rng([seed, 0]), as in the in-process loop (core.closed_loop).
 
+World (docs/world.md). The device is the needle in the tissue of the scene's world (parameter
+`world` overrides its preset): torsion, the true kappa0 and duty-cycle relation, the anatomy's
+breathing and push (core.anatomy.Anatomy(world, seed), as in process). `/sim/scene` carries the
+scene file, with `world.preset` set to the override when there is one. Its joint `rotation` is
+the encoder: the base's rotations, not the tip's.
+
 Safety. The hard limits (workspace, max_depth, max_speed) are NeedleInTissue's: a command it
 refuses or shortens is reported in diagnostics (WARN) with what was applied. Watchdog: after
 `watchdog_intervals` intervals without a fresh command the device reports the stale state
@@ -40,19 +46,22 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
+import yaml
 
 from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, event_from_msg, event_to_msg,
                           interval_command_from_msg, joint_state_to_msg, nanoseconds_to_stamp,
                           pose_to_msg, positions_to_pose_array, stamp_to_nanoseconds)
-from .node_main import declare_delta, declare_scene, declare_seed, float_range, run_node
+from .node_main import declare_delta, declare_seed, declare_world_scene, float_range, run_node
 from .qos import COMMAND_TOPIC, JOINT_STATES_TOPIC, SCENE_TOPIC, TOPIC_QOS
+from ..core.anatomy import Anatomy
 from ..core.datatypes import IntervalCommand
 from ..core.needle_sim import NeedleInTissue
+from ..core.world import TISSUE_STREAM
 
 NODE_NAME = 'insertion_device'
 DIAGNOSTICS_PERIOD_S = 1.0
-RNG_STREAM = 0  # np.random.default_rng([seed, 0]), as core.closed_loop
+RNG_STREAM = TISSUE_STREAM  # np.random.default_rng([seed, 0]), as core.closed_loop
 EVENTS_TOPIC = '/needle/events'
 _NS_PER_S = 10**9
 _COMMAND_QUEUE = 8       # commands kept for future boundaries
@@ -71,9 +80,9 @@ class InsertionDeviceNode(Node):
         :raises ParameterException: a parameter of the wrong type or out of range
         """
         super().__init__(NODE_NAME, **kwargs)
-        scene_file, self._scene = declare_scene(
-            self, 'scene YAML (contracts/scene.md), including the tissue and the '
-                  'target and obstacle motions (the truth)')
+        scene_file, self._scene = declare_world_scene(
+            self, 'scene YAML (contracts/scene.md), including the tissue, the '
+                  'target and obstacle motions and the world (the truth)')
         seed = declare_seed(
             self, 'random seed; the tissue perturbations come from '
                   'default_rng([seed, 0])')
@@ -100,9 +109,10 @@ class InsertionDeviceNode(Node):
                             'the device stale (it holds meanwhile)',
                 integer_range=[IntegerRange(from_value=1, to_value=100, step=1)])).value
         with open(scene_file, encoding='utf-8-sig') as stream:
-            scene_text = stream.read()
+            scene_text = _with_world(stream.read(), self.get_parameter('world').value)
         self._sim = NeedleInTissue(self._scene, np.random.default_rng([seed, RNG_STREAM]),
-                                   max_depth if max_depth > 0.0 else None, max_speed)
+                                   max_depth if max_depth > 0.0 else None, max_speed,
+                                   Anatomy(self._scene.world, seed))
         self._delta_ns = round(delta * _NS_PER_S)
         tracker_ns = round(_NS_PER_S / self._scene.tracking.rate_hz)
         if publish_period <= 0.0:
@@ -308,6 +318,16 @@ class InsertionDeviceNode(Node):
                   'min_clearance_m': self._min_clearance, **self._counts}
         self._diag_pub.publish(diagnostics_to_msg(self.get_clock().now(), NODE_NAME, level,
                                                   message, values, hardware_id='simulated'))
+
+
+def _with_world(text: str, preset: str) -> str:
+    """Return the scene text, with `world.preset` set to `preset` when one is given."""
+    if not preset:
+        return text
+    doc = yaml.safe_load(text)
+    world = doc.get('world') if isinstance(doc.get('world'), dict) else {}
+    doc['world'] = {**world, 'preset': preset}
+    return yaml.safe_dump(doc, sort_keys=False)
 
 
 def main(args=None) -> int:

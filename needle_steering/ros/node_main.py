@@ -37,6 +37,32 @@ def declare_scene(node, description: str) -> tuple[str, Scene]:
     return path, load_scene(path)
 
 
+def declare_world_scene(node, description: str) -> tuple[str, Scene]:
+    """
+    Declare `scene_file` and `world` and load the whole scene (the truth nodes only).
+
+    :returns: the path and the scene, its world preset overridden by `world` when set
+    :raises SceneError: as declare_scene, or for an unknown preset (key path `world`)
+    """
+    path = node.declare_parameter('scene_file', '', ParameterDescriptor(
+        description=description, read_only=True)).value
+    world = node.declare_parameter('world', '', ParameterDescriptor(
+        description='world preset overriding the scene\'s (ideal, clinical, hard; '
+                    'docs/world.md); empty: the scene\'s', read_only=True)).value
+    if not path:
+        raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
+    return path, load_scene(path, world or None)
+
+
+def declare_preoperative_scene(node, description: str) -> Scene:
+    """
+    Declare `scene_file` and return the preoperative part of its scene (the controllers).
+
+    No world, no motion, no tissue, the tracker's datasheet only (Scene.preoperative).
+    """
+    return declare_scene(node, description)[1].preoperative()
+
+
 def declare_seed(node, description: str) -> int:
     """Declare `seed` (0 .. 2^31 - 1; `description` says which stream the node draws)."""
     return node.declare_parameter('seed', 0, ParameterDescriptor(

@@ -58,6 +58,10 @@ PLAN_MARKERS_TOPIC = '/needle/plan_markers'
 KAPPA_TOPIC = '/needle/kappa_max'
 JOINT_STATES_TOPIC = '/needle/joint_states'
 SCENE_TOPIC = '/sim/scene'
+# The tracker's progress (sensor_msgs/TimeReference): header.stamp the sample time it has
+# processed, time_ref the stamp of the newest sample it has delivered by then (latency and
+# dropouts: conversions.tracker_status_to_msg).
+TRACKER_STATUS_TOPIC = '/needle/tracker_status'
 
 # Every topic of topics.md (plus the project's own) and its interface type.
 TOPIC_TYPES = {
@@ -75,6 +79,7 @@ TOPIC_TYPES = {
     KAPPA_TOPIC: 'geometry_msgs/msg/Vector3Stamped',
     JOINT_STATES_TOPIC: 'sensor_msgs/msg/JointState',
     SCENE_TOPIC: 'std_msgs/msg/String',
+    TRACKER_STATUS_TOPIC: 'sensor_msgs/msg/TimeReference',
 }
 
 TOPIC_QOS = {
@@ -92,6 +97,7 @@ TOPIC_QOS = {
     KAPPA_TOPIC: ESTIMATE_QOS,
     JOINT_STATES_TOPIC: SENSOR_QOS,
     SCENE_TOPIC: LATCHED_QOS,
+    TRACKER_STATUS_TOPIC: ESTIMATE_QOS,
 }
 
 RECORDING_DEPTH = 100

@@ -27,6 +27,12 @@ update, a `/diagnostics` status with `replan_latency_s` (wall time of that updat
 `deadline_misses`: an update misses its deadline when its command goes out more than
 delta / 2 after the boundary, on the node clock or in wall time (WARN, counted, logged).
 
+With a tracker that publishes `/needle/tracker_status` (latency, dropouts), "the measurements
+of t are in" means instead: the tracker says it has processed t, and the pose and anatomy it
+had delivered by then have arrived. The update then sees what the in-process loop gives the
+procedure at t: every sample delivered by t. The node is built from the scene's preoperative
+part only (Scene.preoperative: no motion, no tissue, the datasheet noise, no world).
+
 Fault injection (off by default; for the fault tests): `fault_delay_s` more wall seconds of
 planning in every update at a boundary in [`fault_delay_start`, `fault_delay_start` +
 `fault_delay_duration`), as a planner that overruns its deadline.
@@ -45,7 +51,7 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import JointState, TimeReference
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
@@ -54,10 +60,11 @@ from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, event_to_msg, interval_command_to_msg,
                           kappa_from_msg, markers_to_obstacles, nanoseconds_to_stamp,
                           plan_tree_to_markers, pose_from_msg, positions_from_pose_array,
-                          positions_to_path, stamp_to_nanoseconds)
-from .node_main import declare_delta, declare_scene, declare_seed, float_range, run_node
+                          positions_to_path, stamp_to_nanoseconds, tracker_status_from_msg)
+from .node_main import (declare_delta, declare_preoperative_scene, declare_seed, float_range,
+                        run_node)
 from .qos import (COMMAND_TOPIC, JOINT_STATES_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC,
-                  recording_qos, TOPIC_QOS)
+                  recording_qos, TOPIC_QOS, TRACKER_STATUS_TOPIC)
 from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
 from ..core.procedure import ProcedureConfig, ReplanningProcedure
 
@@ -88,10 +95,10 @@ class ReplannerNode(Node):
             strategy
         """
         super().__init__(NODE_NAME, **kwargs)
-        _, self._scene = declare_scene(
-            self, 'scene YAML (contracts/scene.md); the procedure reads its '
-                  'geometry, entry, needle, target names and tracking spec, never '
-                  'the motions')
+        self._scene = declare_preoperative_scene(
+            self, 'scene YAML (contracts/scene.md); the procedure gets its preoperative '
+                  'part: geometry, entry, needle, targets at t = 0 and the tracking '
+                  'datasheet, never the world')
         self._seed = declare_seed(
             self, 'random seed; the planners draw from default_rng([seed, 2])')
         delta = declare_delta(
@@ -148,6 +155,7 @@ class ReplannerNode(Node):
         self._tip: TipMeasurement | None = None          # newest observed (valid) pose
         self._anatomy: AnatomyMeasurement | None = None  # newest observed anatomy
         self._seen = {'tip': -math.inf, 'anatomy': -math.inf, 'kappa': -math.inf}
+        self._statuses: dict[int, int | None] = {}  # tracker status: stamp -> delivered
         self._targets: dict[int, np.ndarray] = {}
         self._obstacles: dict[int, tuple] = {}
         self._kappa = self._scene.kappa0
@@ -187,6 +195,9 @@ class ReplannerNode(Node):
         # executed a command: one that came late it refused, and held.
         self._joints_sub = self.create_subscription(
             JointState, JOINT_STATES_TOPIC, self._on_joints, TOPIC_QOS[JOINT_STATES_TOPIC])
+        self._status_sub = self.create_subscription(
+            TimeReference, TRACKER_STATUS_TOPIC, self._on_status,
+            TOPIC_QOS[TRACKER_STATUS_TOPIC])
         self._fallback_ticks = create_ticks(self, 1.0 / self._scene.tracking.rate_hz,
                                             self._on_fallback)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_tick)
@@ -276,6 +287,27 @@ class ReplannerNode(Node):
         self._check_executed(stamp_ns)
         self._advance()
 
+    def _on_status(self, msg: TimeReference) -> None:
+        stamp_ns, delivered_ns = tracker_status_from_msg(msg)
+        self._statuses[stamp_ns] = delivered_ns
+        for old in sorted(self._statuses)[:-_JOINT_HISTORY]:
+            del self._statuses[old]
+        if self._next_ns is None:
+            # The first update is at the first boundary at or after the tracker's start.
+            self._next_ns = -(-stamp_ns // self._delta_ns) * self._delta_ns
+        self._advance()
+
+    def _measured(self, t: int) -> bool:
+        """Whether the measurements of boundary t [ns] are in (module docstring)."""
+        if not self._statuses:
+            return self._seen['tip'] >= t and self._seen['anatomy'] >= t
+        due = [s for s in self._statuses if s >= t]
+        if not due:
+            return False
+        delivered = self._statuses[min(due)]
+        return delivered is None or (self._seen['tip'] >= delivered
+                                     and self._seen['anatomy'] >= delivered)
+
     def _check_executed(self, t_ns: int) -> None:
         """
         Take back the motion sent for boundary t_ns if the device's joint state shows it still.
@@ -336,8 +368,7 @@ class ReplannerNode(Node):
         moving = self._in_flight is not None and self._in_flight.kind != 'hold'
         joints_ok = (not moving or t in self._joints
                      or self._joints_sub.get_publisher_count() == 0)
-        return (self._seen['tip'] >= t and self._seen['anatomy'] >= t and kappa_ok
-                and joints_ok)
+        return self._measured(t) and kappa_ok and joints_ok
 
     def _advance(self) -> None:
         if self._next_ns is None:

@@ -7,6 +7,16 @@ and publishes what an ultrasound tracker would see: `/needle/tip_pose` (noisy ti
 `/needle/targets` (noisy target positions, scene order) and `/needle/obstacles` (the obstacles
 at their positions at that time, each moved by one noise draw).
 
+World (docs/world.md; parameter `world` overrides the scene's preset). The noise is the
+world's actual one, a 5-DOF tracker reports the axis only, and the truth of core.tracker and
+core.anatomy is the in-process loop's: breathing obstacles from Anatomy(world, seed), the same
+draws (core.tracker.UltrasoundTracker.sample), dropouts from default_rng([seed, 5]). A sample
+stamped g is published, with its stamp, when the tracker processes the first stamp at or after
+g + latency; a dropped one never. After each processed stamp g, `/needle/tracker_status`
+(sensor_msgs/TimeReference) says so: header.stamp g, time_ref the stamp of the newest sample
+published by then, so the controllers know when everything due by g is in whatever the
+latency, without being told it.
+
 Sampling. The tracker samples at the stamps k / rate_hz of the node clock (the scene's
 tracking rate). The sample at stamp g measures the newest truth stamped at or before g, and is
 taken as soon as truth stamped at or after g has arrived (on the device's grid, the
@@ -36,20 +46,23 @@ from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.node import Node
+from sensor_msgs.msg import TimeReference
 from visualization_msgs.msg import MarkerArray
 
 from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_markers,
                           pose_from_msg, pose_to_msg, positions_from_pose_array,
-                          positions_to_pose_array, stamp_to_nanoseconds)
-from .node_main import declare_scene, declare_seed, run_node
-from .qos import recording_qos, TOPIC_QOS
+                          positions_to_pose_array, stamp_to_nanoseconds, tracker_status_to_msg)
+from .node_main import declare_seed, declare_world_scene, run_node
+from .qos import recording_qos, TOPIC_QOS, TRACKER_STATUS_TOPIC
+from ..core.anatomy import Anatomy
 from ..core.closed_loop import DEFAULT_ORIENTATION_NOISE
-from ..core.tracker import TrackerConfig, UltrasoundTracker
+from ..core.tracker import TrackerConfig, TrackerSample, UltrasoundTracker
+from ..core.world import DROPOUT_STREAM, FAULT_STREAM, TRACKER_STREAM
 
 NODE_NAME = 'ultrasound_tracker'
 DIAGNOSTICS_PERIOD_S = 1.0
-RNG_STREAM = 1  # np.random.default_rng([seed, 1]), as core.closed_loop
-FAULT_RNG_STREAM = 3  # np.random.default_rng([seed, 3]): injected faults only
+RNG_STREAM = TRACKER_STREAM  # np.random.default_rng([seed, 1]), as core.closed_loop
+FAULT_RNG_STREAM = FAULT_STREAM  # np.random.default_rng([seed, 3]): injected faults only
 _NS_PER_S = 10**9
 _TRUTH_HISTORY = 8  # truth samples kept to pick the one at a sample stamp
 
@@ -66,24 +79,31 @@ class UltrasoundTrackerNode(Node):
         :raises ParameterException: a parameter of the wrong type or out of range
         """
         super().__init__(NODE_NAME, **kwargs)
-        _, self._scene = declare_scene(
-            self, 'scene YAML (contracts/scene.md): tracking rate and noise, '
-                  'obstacles and their motion')
+        _, self._scene = declare_world_scene(
+            self, 'scene YAML (contracts/scene.md): tracking rate, obstacles and their '
+                  'motion, the world (the truth)')
         seed = declare_seed(
             self, 'random seed; the noise comes from default_rng([seed, 1])')
         self._declare_faults()
         self._fault_rng = np.random.default_rng([seed, FAULT_RNG_STREAM])
-        tracking = self._scene.tracking
+        truth = self._scene.world.tracker
+        self._anatomy = Anatomy(self._scene.world, seed)
         self._tracker = UltrasoundTracker(
-            TrackerConfig(tracking.rate_hz, tracking.position_noise,
-                          tracking.orientation_noise or DEFAULT_ORIENTATION_NOISE),
-            np.random.default_rng([seed, RNG_STREAM]))
-        self._period_ns = round(_NS_PER_S / tracking.rate_hz)
+            TrackerConfig(truth.rate_hz, truth.position_noise,
+                          truth.orientation_noise or DEFAULT_ORIENTATION_NOISE, dof=truth.dof,
+                          latency_s=truth.latency_s, dropout_rate=truth.dropout_rate),
+            np.random.default_rng([seed, RNG_STREAM]),
+            np.random.default_rng([seed, DROPOUT_STREAM]))
+        self._latency_ns = round(truth.latency_s * _NS_PER_S)
+        self._outbox: deque[tuple[int, TrackerSample]] = deque()  # measured, not delivered
+        self._delivered_ns: int | None = None  # stamp of the newest sample published
+        self._period_ns = round(_NS_PER_S / truth.rate_hz)
         self._tips: deque[tuple[int, np.ndarray]] = deque(maxlen=_TRUTH_HISTORY)
         self._targets: deque[tuple[int, np.ndarray]] = deque(maxlen=_TRUTH_HISTORY)
         self._next_ns: int | None = None  # stamp of the next sample to take
         self._counts = {'samples': 0, 'samples_skipped': 0, 'truth_rejected': 0,
-                        'fault_gap_samples': 0, 'fault_nan_poses': 0, 'fault_outlier_poses': 0}
+                        'samples_dropped': 0, 'fault_gap_samples': 0, 'fault_nan_poses': 0,
+                        'fault_outlier_poses': 0}
 
         self._tip_pub = self.create_publisher(PoseStamped, '/needle/tip_pose',
                                               TOPIC_QOS['/needle/tip_pose'])
@@ -93,6 +113,8 @@ class UltrasoundTrackerNode(Node):
                                                     TOPIC_QOS['/needle/obstacles'])
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                TOPIC_QOS['/diagnostics'])
+        self._status_pub = self.create_publisher(TimeReference, TRACKER_STATUS_TOPIC,
+                                                 TOPIC_QOS[TRACKER_STATUS_TOPIC])
         self._tip_sub = self.create_subscription(
             PoseStamped, '/sim/tip_pose', self._on_truth_tip, TOPIC_QOS['/sim/tip_pose'])
         # /sim/targets is latched (depth 1): a deeper queue keeps every sample of a burst.
@@ -153,6 +175,7 @@ class UltrasoundTrackerNode(Node):
             if stamp_ns < history[-1][0]:  # the clock went back (a replay restarted)
                 self._tips.clear()
                 self._targets.clear()
+                self._outbox.clear()
                 self._next_ns = None
             else:
                 return
@@ -173,26 +196,37 @@ class UltrasoundTrackerNode(Node):
             if (tip is None or targets is None or g - tip[0] >= self._period_ns
                     or g - targets[0] >= self._period_ns):
                 self._counts['samples_skipped'] += 1
-                continue
-            self._publish_sample(g, tip[1], targets[1])
+            else:
+                self._measure(g, tip[1], targets[1])
+            self._deliver(g)
 
-    def _publish_sample(self, stamp_ns: int, true_pose: np.ndarray,
-                        true_targets: np.ndarray) -> None:
+    def _measure(self, stamp_ns: int, true_pose: np.ndarray, true_targets: np.ndarray) -> None:
         t = stamp_ns / _NS_PER_S
-        stamp = nanoseconds_to_stamp(stamp_ns)
-        # Draw order of core.closed_loop: tip, obstacles, targets.
-        measured = self._tracker.measure_tip(true_pose)
-        obstacles = self._tracker.measure_obstacles(
-            tuple(o.at(t) for o in self._scene.obstacles))
-        targets = self._tracker.measure_points(true_targets)
+        # The draw order of core.closed_loop (core.tracker.UltrasoundTracker.sample).
+        sample = self._tracker.sample(t, true_pose, self._anatomy.obstacles_at(t), true_targets)
         if self._gap_start_ns <= stamp_ns < self._gap_end_ns:
             self._counts['fault_gap_samples'] += 1
             return
-        measured = self._inject_pose_fault(measured)
-        self._tip_pub.publish(pose_to_msg(measured, stamp))
-        self._targets_pub.publish(positions_to_pose_array(targets, stamp))
-        self._obstacles_pub.publish(obstacles_to_markers(obstacles, stamp))
-        self._counts['samples'] += 1
+        if sample.dropped:
+            self._counts['samples_dropped'] += 1
+            return
+        self._outbox.append((stamp_ns + self._latency_ns, sample))
+
+    def _deliver(self, now_ns: int) -> None:
+        """Publish every sample due by `now_ns`, then the status of `now_ns`."""
+        if self._gap_start_ns <= now_ns < self._gap_end_ns:
+            return  # an injected gap: the tracker is silent, status and all
+        while self._outbox and self._outbox[0][0] <= now_ns:
+            _, sample = self._outbox.popleft()
+            stamp_ns = round(sample.stamp * _NS_PER_S)
+            stamp = nanoseconds_to_stamp(stamp_ns)
+            measured = self._inject_pose_fault(sample.tip)
+            self._tip_pub.publish(pose_to_msg(measured, stamp))
+            self._targets_pub.publish(positions_to_pose_array(sample.targets, stamp))
+            self._obstacles_pub.publish(obstacles_to_markers(sample.obstacles, stamp))
+            self._counts['samples'] += 1
+            self._delivered_ns = stamp_ns
+        self._status_pub.publish(tracker_status_to_msg(now_ns, self._delivered_ns))
 
     def _inject_pose_fault(self, pose: np.ndarray) -> np.ndarray:
         """Return the pose to publish: as measured, or with a NaN or outlier position."""
