@@ -136,10 +136,9 @@ def _failed(strategy: str, seed: int, wall_s: float, error: str) -> RunResult:
 
 def simulate_one(task: tuple) -> RunResult:
     """
-    Run one seeded closed loop: task (scene file, strategy, seed, delta [s], keep_path[,
-    world preset]).
+    Run one seeded closed loop: task (scene, strategy, seed, delta, keep_path[, world]).
 
-    A run that raises comes back as a RunResult with `error` set, so one bad seed does not
+    delta is in seconds, world a preset name or None (the scene's). A run that raises comes back as a RunResult with `error` set, so one bad seed does not
     hide the others.
     """
     scene_file, strategy, seed, delta, keep_path, *rest = task
