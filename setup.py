@@ -15,6 +15,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/config/scenes', glob('config/scenes/*.yaml')),
+        ('share/' + package_name + '/config/studies', glob('config/studies/*.yaml')),
     ],
     python_requires='>=3.10',
     # rclpy and the message packages come from a sourced ROS 2 Jazzy, or from the PyPI
@@ -34,6 +35,8 @@ setup(
             'ros-jazzy-common-interfaces',
             'ros-jazzy-rmw-fastrtps-cpp',
         ],
+        # `needle-steering study`: runs on a local or remote Dask cluster.
+        'study': ['distributed>=2024.1'],
         'test': ['pytest', 'pytest-timeout', 'hypothesis', 'flake8', 'pydocstyle'],
     },
     zip_safe=True,

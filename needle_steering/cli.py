@@ -157,6 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser('replay', help='publish a recorded bag again, on its own clock')
     replay.add_arguments(r)
     r.set_defaults(func=replay.run)
+    from . import study
+    r = sub.add_parser('study', help='many closed-loop runs on a (local or remote) Dask cluster')
+    study.add_arguments(r)
+    r.set_defaults(func=study.run)
     return parser
 
 
