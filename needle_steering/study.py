@@ -118,7 +118,8 @@ def _integer(value: object, path: str, low: int) -> int:
     return value
 
 
-def _names(value: object, path: str, allowed: tuple[str, ...] | None = None) -> tuple[str, ...]:
+def _names(value: object, path: str, allowed: tuple[str, ...] | None = None,
+           noun: str = '') -> tuple[str, ...]:
     """Check a non-empty list of distinct non-empty strings (from `allowed` when given)."""
     if not isinstance(value, list):
         raise SceneError(path, f'expected a list, got {_describe(value)}')
@@ -130,7 +131,7 @@ def _names(value: object, path: str, allowed: tuple[str, ...] | None = None) -> 
             raise SceneError(f'{path}[{i}]', f'expected a non-empty string, got '
                                              f'{_describe(item)}')
         if allowed is not None and item not in allowed:
-            raise SceneError(f'{path}[{i}]', f'unknown {path[:-1]} {item!r} '
+            raise SceneError(f'{path}[{i}]', f'unknown {noun} {item!r} '
                                              f'(allowed: {", ".join(allowed)})')
         if item in seen:
             raise SceneError(f'{path}[{i}]', f'{item!r} is also {path}[{seen[item]}]')
@@ -167,8 +168,9 @@ def parse_study(doc: object, source: str) -> dict:
     if not isinstance(name, str) or not name:
         raise SceneError('name', f'expected a non-empty string, got {_describe(name)}')
     scenes = _names(doc['scenes'], 'scenes')
-    worlds = _names(doc.get('worlds', [IDEAL]), 'worlds', known_worlds())
-    strategies = _names(doc.get('strategies', ['multi']), 'strategies', STRATEGIES)
+    worlds = _names(doc.get('worlds', [IDEAL]), 'worlds', known_worlds(), 'world')
+    strategies = _names(doc.get('strategies', ['multi']), 'strategies', STRATEGIES,
+                        'strategy')
     seeds = doc['seeds']
     if not isinstance(seeds, dict):
         raise SceneError('seeds', f'expected a mapping {{start, count}}, got {_describe(seeds)}')
@@ -505,4 +507,3 @@ def run(args: argparse.Namespace) -> int:
         print(f'needle-steering study: {failed} of {len(rows)} run(s) failed (the error column '
               f'of {out / RESULTS})', file=sys.stderr)
     return 1 if failed or outcome['lost'] else 0
-

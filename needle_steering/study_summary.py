@@ -202,11 +202,10 @@ def write_figures(out: Path, study, rows: Mapping[tuple, dict]) -> list[Path]:
             ax_r.set_ylim(0.0, 108.0)
             ax_r.set_ylabel('targets reached [%]')
         for fig, what in ((error_fig, 'targeting error'), (rate_fig, 'reach rate')):
-            fig.legend(handles=legend, loc='outside upper right', fontsize=7, frameon=False,
+            fig.legend(handles=legend, loc='outside lower center', fontsize=7, frameon=False,
                        ncols=len(strategies))
             fig.suptitle(f'{study.name}: {what} per world, {len(study.seeds)} seeds',
                          fontsize=9)
         _save_atomic(error_fig, [], paths[0])
         _save_atomic(rate_fig, [], paths[1])
     return paths
-
