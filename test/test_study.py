@@ -347,3 +347,19 @@ def test_workers_and_scheduler_exclude_each_other(tmp_path, capsys):
     assert '--workers sets the local cluster' in err and 'must be at least 1, got 0' in err
     assert not (tmp_path / 'o').exists()
     assert os.path.exists(path)
+
+
+def test_the_realism_ladder_study_file():
+    import yaml
+    path = ROOT / 'config' / 'studies' / 'realism-ladder.yaml'
+    spec = study.parse_study(yaml.safe_load(path.read_text()), str(path))
+    assert spec['worlds'] == ('ideal', 'clinical', 'hard')
+    assert spec['strategies'] == ('multi', 'sequential') and len(spec['seeds']) == 50
+    for scene in spec['scenes']:
+        assert (path.parent / scene).is_file()
+    try:
+        ladder = study.load_study(str(path))
+    except cli.BadInput as exc:  # until the world model lands
+        assert "preset 'clinical' needs the world model" in str(exc)
+    else:
+        assert len(ladder.tasks()) == 600
