@@ -37,6 +37,7 @@ STRATEGIES = ('multi', 'sequential')
 # world.md's presets; the world model's own list when it is there.
 KNOWN_WORLDS = ('ideal', 'clinical', 'hard')
 RESULTS, SUMMARY, INPUTS = 'results.csv', 'summary.md', 'inputs.json'
+CONNECT_TIMEOUT = '20s'  # to reach a --scheduler
 _TOP_KEYS = ('name', 'scenes', 'worlds', 'strategies', 'seeds', 'delta')
 
 
@@ -372,7 +373,7 @@ def _client(scheduler: str | None, workers: int | None):
                          '"needle_steering[study]" (or distributed)') from None
     if scheduler is not None:
         try:
-            return Client(scheduler, timeout='20s'), None
+            return Client(scheduler, timeout=CONNECT_TIMEOUT), None
         except (OSError, TimeoutError, ValueError) as exc:
             raise RunFailure(f'cannot reach the Dask scheduler {scheduler}: '
                              f'{" ".join(str(exc).split())}') from None
@@ -396,7 +397,6 @@ def run_study(study: Study, out: Path, scheduler: str | None = None,
     :returns: {'rows': every row of the study by key, 'ran': runs made now, 'lost': runs the
         cluster lost (no row written: a rerun makes them), 'wall_s': time of the runs}
     """
-    out.mkdir(parents=True, exist_ok=True)
     results = out / RESULTS
     rows = read_results(results)
     inputs = check_inputs(out, study)
@@ -404,18 +404,25 @@ def run_study(study: Study, out: Path, scheduler: str | None = None,
     t0 = time.perf_counter()
     lost: list[str] = []
     if todo:
-        write_json_atomic(out / INPUTS, inputs)
+        # The cluster first: a scheduler that cannot be reached leaves no DIR behind.
         client, cluster = _client(scheduler, workers)
-        writer = ResultsWriter(results)
-        bar = Progress(len(todo), progress_stream)
+        writer = None
         try:
-            _gather(client, todo, rows, writer, bar, lost)
+            out.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(out / INPUTS, inputs)
+            writer = ResultsWriter(results)
+            bar = Progress(len(todo), progress_stream)
+            try:
+                _gather(client, todo, rows, writer, bar, lost)
+            finally:
+                bar.close()
         finally:
-            bar.close()
-            writer.close()
+            if writer is not None:
+                writer.close()
             client.close()
             if cluster is not None:
                 cluster.close()
+    out.mkdir(parents=True, exist_ok=True)
     keys = {task.key for task in study.tasks()}
     return {'rows': {k: r for k, r in rows.items() if k in keys}, 'ran': len(todo) - len(lost),
             'lost': lost, 'wall_s': time.perf_counter() - t0}

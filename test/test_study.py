@@ -363,3 +363,17 @@ def test_the_realism_ladder_study_file():
         assert "preset 'clinical' needs the world model" in str(exc)
     else:
         assert len(ladder.tasks()) == 600
+
+
+def test_a_scheduler_out_of_reach_exits_one_leaving_nothing(tmp_path, monkeypatch, capsys):
+    import socket
+    with socket.socket() as sock:  # a port of 127.0.0.1 that nothing listens on
+        sock.bind(('127.0.0.1', 0))
+        port = sock.getsockname()[1]
+    monkeypatch.setattr(study, 'CONNECT_TIMEOUT', '1s')
+    path = write_study(tmp_path)
+    out = tmp_path / 'out'
+    assert cli.main(['study', str(path), '--out', str(out), '--scheduler',
+                     f'tcp://127.0.0.1:{port}']) == 1
+    assert f'cannot reach the Dask scheduler tcp://127.0.0.1:{port}' in capsys.readouterr().err
+    assert not out.exists()
