@@ -378,9 +378,14 @@ def _client(scheduler: str | None, workers: int | None):
             raise RunFailure(f'cannot reach the Dask scheduler {scheduler}: '
                              f'{" ".join(str(exc).split())}') from None
     import logging
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           host='127.0.0.1', dashboard_address=None,
-                           silence_logs=logging.ERROR)
+
+    import dask
+    # No dashboard here, so no use for the worker's stack sampler (every 10 ms, about 5 % of
+    # the CPU of a study of short runs, measured: BENCHMARKS.md); the nannies pass it on.
+    with dask.config.set({'distributed.worker.profile.enabled': False}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               host='127.0.0.1', dashboard_address=None,
+                               silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
