@@ -494,7 +494,8 @@ def run(args: argparse.Namespace) -> int:
     if out.is_dir():
         check_inputs(out, study)
     total = len(study.tasks())
-    workers = args.workers or len(os.sched_getaffinity(0))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count()
+    workers = args.workers or cores or 1
     where = (f'scheduler {args.scheduler}' if args.scheduler
              else f'a local cluster of {workers} worker(s)')
     print(f'study {study.name}: {len(study.scenes)} scene(s) x {len(study.worlds)} world(s) x '
