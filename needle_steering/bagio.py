@@ -124,21 +124,50 @@ class BagWriter:
         self._closed = False
 
     def _register(self) -> dict[str, int]:
-        schemas = {
+        self._schemas = {
             msgtype: self._writer.register_schema(name=msgtype, encoding='ros2msg',
                                                   data=text.encode())
             for msgtype, text in self._definitions.items()
         }
-        channels = {}
-        for topic, msgtype in self.topics.items():
-            metadata = {
-                'offered_qos_profiles': _dump_yaml(self._qos[topic]) if self._qos[topic] else '',
-                'topic_type_hash': self._hashes[msgtype],
-            }
-            channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding='cdr', schema_id=schemas[msgtype],
-                metadata=metadata)
-        return channels
+        return {topic: self._register_channel(topic, msgtype)
+                for topic, msgtype in self.topics.items()}
+
+    def _register_channel(self, topic: str, msgtype: str) -> int:
+        metadata = {
+            'offered_qos_profiles': _dump_yaml(self._qos[topic]) if self._qos[topic] else '',
+            'topic_type_hash': self._hashes[msgtype],
+        }
+        return self._writer.register_channel(
+            topic=topic, message_encoding='cdr', schema_id=self._schemas[msgtype],
+            metadata=metadata)
+
+    def add_topic(self, topic: str, msgtype: str,
+                  offered_qos: list[dict] | None = None) -> None:
+        """
+        Declare one more topic while the bag is open (a recorder that discovers topics).
+
+        :raises KeyError: an unknown interface type (nothing is changed)
+        :raises ValueError: the topic is declared already with another type, or the bag is closed
+        """
+        with self._lock:
+            if self._closed:
+                raise ValueError(f'bag {self.path} is closed')
+            known = self.topics.get(topic)
+            if known is not None:
+                if known != msgtype:
+                    raise ValueError(f'topic {topic!r} is {known} in bag {self.path}, '
+                                     f'not {msgtype}')
+                return
+            if msgtype not in self._definitions:
+                text = self._typestore.generate_msgdef(msgtype, ros_version=2)[0]
+                self._definitions[msgtype] = text
+                self._hashes[msgtype] = self._typestore.hash_rihs01(msgtype)
+                self._schemas[msgtype] = self._writer.register_schema(
+                    name=msgtype, encoding='ros2msg', data=text.encode())
+            self.topics[topic] = msgtype
+            self._qos[topic] = list(offered_qos or [])
+            self._counts[topic] = 0
+            self._channels[topic] = self._register_channel(topic, msgtype)
 
     def write(self, topic: str, t_ns: int, data: bytes) -> None:
         """

@@ -157,6 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser('replay', help='publish a recorded bag again, on its own clock')
     replay.add_arguments(r)
     r.set_defaults(func=replay.run)
+    from . import compare
+    r = sub.add_parser('compare', help='compare two bags topic by topic (integration tests)')
+    compare.add_arguments(r)
+    r.set_defaults(func=compare.run)
     return parser
 
 

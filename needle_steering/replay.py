@@ -13,6 +13,9 @@ construction. The graph is private (a domain id from the process id, loopback di
 `--domain-id` says otherwise: to replay into another terminal's graph, give that terminal's
 ROS_DOMAIN_ID (`--domain-id $ROS_DOMAIN_ID`) and start its nodes with
 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (the replay's range) or pass `--discovery-range`.
+
+With `--record OUT_BAG`, what the graph publishes meanwhile is recorded (replay_record.py);
+`needle-steering compare` then holds it to a reference bag.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from pathlib import Path
 import sys
 import time
 
+from . import replay_record
 from .cli import BadInput, init_ros
 from .orchestrator import (_environment, _speed_arg, add_network_arguments, choose_domain_id,
                            network_environment, NS_PER_S)
@@ -104,6 +108,7 @@ class Replayer:
                                          TOPIC_QOS.get(topic, QoSProfile(depth=10)))
             for topic, msgtype in types.items()
         }
+        self.now_ns = 0  # log time of the message published last: the replayed clock [ns]
 
     def play(self, items: Sequence[ReplayItem], speed: float | None,
              should_stop: Callable[[], bool] = lambda: False) -> int:
@@ -115,6 +120,7 @@ class Replayer:
         if not items:
             return 0
         t0, start, count = items[0].t_ns, time.monotonic(), 0
+        self.now_ns = max(self.now_ns, t0)
         for item in items:
             if should_stop():
                 break
@@ -122,6 +128,7 @@ class Replayer:
                 pause = start + (item.t_ns - t0) / NS_PER_S / speed - time.monotonic()
                 if pause > 0.0:
                     time.sleep(pause)  # pacing to the wall clock, not a wait for an event
+            self.now_ns = item.t_ns
             self.publishers[item.topic].publish(item.data)
             count += 1
         return count
@@ -191,11 +198,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='before publishing, wait until node NODE is in the graph and '
                         'subscribed to the replayed topics it uses (repeatable)')
     add_network_arguments(parser)
+    replay_record.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering replay`; return the exit code."""
     from .report_cli import open_bag
+    replay_record.check_arguments(args)
     bag = Path(args.bag)
     contents = open_bag(bag)
     items, types = replay_items(contents, args.topics, clock=not args.no_clock)
@@ -225,24 +234,43 @@ def _replay(items: Sequence[ReplayItem], types: Mapping[str, str], args: argpars
     context = Context()
     with _environment(network_environment(args.discovery_range, args.static_peers)):
         init_ros(context, domain)
-        node = None
+        node = recording = None
+        keep = False  # the recorded bag, once anything may have been recorded
         try:
             node = Node('bag_replay', context=context, start_parameter_services=False)
             replayer = Replayer(node, types)
+            if args.record:
+                recording = replay_record.ReplayRecording(context, args, replayer, types)
             if args.wait_for:
                 missing = wait_for_nodes(node, replayer, args.wait_for, WAIT_TIMEOUT_S)
                 if missing:
                     print(f'needle-steering replay: not connected after {WAIT_TIMEOUT_S:g} s: '
                           + '; '.join(missing), file=sys.stderr)
                     return 1
+            if recording is not None:
+                replayer.now_ns = items[0].t_ns  # what a node says before the first message
+                missing = recording.wait_ready(args.wait_for, WAIT_TIMEOUT_S)
+                if missing:
+                    print(f'needle-steering replay: --record not ready after '
+                          f'{WAIT_TIMEOUT_S:g} s: ' + '; '.join(missing), file=sys.stderr)
+                    return 1
+                keep = True
             total = replayer.play(items, args.speed)
             while args.loop:
                 total += replayer.play(items, args.speed)
             replayer.flush(ACK_TIMEOUT_S)
             print(f'published {total} messages', file=sys.stderr)
+            if recording is not None:
+                if not recording.drain():
+                    print(f'needle-steering replay: warning: the graph was still publishing '
+                          f'{replay_record.DRAIN_TIMEOUT_S:g} s after the replay ended',
+                          file=sys.stderr)
+                print(recording.summary(), file=sys.stderr)
         except KeyboardInterrupt:
             print('needle-steering replay: interrupted', file=sys.stderr)
         finally:
+            if recording is not None:
+                recording.close(keep=keep)
             if node is not None:
                 node.destroy_node()
             rclpy.try_shutdown(context=context)
