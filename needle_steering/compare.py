@@ -1,5 +1,5 @@
 """
-`needle-steering compare EXPECTED_BAG ACTUAL_BAG`: do two bags say the same thing?
+`needle-steering compare EXPECTED_BAG ACTUAL_BAG`: whether two bags say the same thing.
 
 For integration tests against a recorded run: the messages of each topic are paired, by
 header stamp when the type has a `header` (the n-th message stamped t in one bag with the
