@@ -49,5 +49,7 @@ setup(
             'curvature_estimator = needle_steering.ros.curvature_estimator_node:main',
             'replanner = needle_steering.ros.replanner_node:main',
         ],
+        # The pytest plugin of bag-based integration tests (docs/testing.md).
+        'pytest11': ['needle_steering = needle_steering.testing'],
     },
 )

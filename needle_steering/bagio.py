@@ -16,7 +16,7 @@ and `read_bag` recovers it.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 import functools
 import io
@@ -309,6 +309,7 @@ class LossReport:
     chunks_recovered: int
     summary_missing: bool    # no footer: the writer never closed the file
     error: str               # why reading stopped early ('' when it reached the footer)
+    last_log_time_ns: int | None = None  # latest log time of a recovered message [ns]
 
     @property
     def bytes_lost(self) -> int:
@@ -353,28 +354,34 @@ def _mcap_file(path: Path) -> Path:
     return files[0]
 
 
-def read_bag(path: Path | str) -> BagContents:
+def read_bag(path: Path | str, topics: Iterable[str] | None = None) -> BagContents:
     """
     Read a bag (directory or .mcap file) and decode every message.
 
     A bag that rosbags cannot open (no metadata.yaml, or a truncated .mcap without its
     summary) is read by `recover_bag` instead; the result then has `recovered=True`.
+
+    :param topics: decode only these topics' messages (None: all); `types` lists every topic
     """
     path = Path(path)
+    wanted = None if topics is None else set(topics)
     if not path.exists():
         raise FileNotFoundError(f'{path}: no such bag')
     if path.is_dir() and not (path / 'metadata.yaml').exists():
-        return recover_bag(path)  # the recorder never closed it
+        return recover_bag(path, topics)  # the recorder never closed it
     try:
         with AnyReader([path]) as reader:
             types = {conn.topic: conn.msgtype for conn in reader.connections}
+            connections = [conn for conn in reader.connections
+                           if wanted is None or conn.topic in wanted]
             messages = [
                 BagMessage(conn.topic, conn.msgtype, timestamp,
                            decode_cdr(reader.typestore, raw, conn.msgtype)[0])
-                for conn, timestamp, raw in reader.messages()
+                for conn, timestamp, raw in (reader.messages(connections=connections)
+                                             if connections else ())
             ]
     except AnyReaderError:
-        return recover_bag(path)
+        return recover_bag(path, topics)
     messages.sort(key=lambda m: m.log_time_ns)
     return BagContents(path=path, messages=messages, types=types)
 
@@ -449,11 +456,13 @@ def _recovery_typestore(scan: _Scan) -> Typestore:
     return store
 
 
-def recover_bag(path: Path | str) -> BagContents:
+def recover_bag(path: Path | str, topics: Iterable[str] | None = None) -> BagContents:
     """
     Recover every complete chunk of a bag whose writer did not close it.
 
     :param path: bag directory (with or without metadata.yaml) or its .mcap file
+    :param topics: decode only these topics' messages (None: all); the loss report still
+        counts every recovered message
     :returns: the decoded messages in log time order, `recovered=True` and a `LossReport`
     """
     path = Path(path)
@@ -463,14 +472,16 @@ def recover_bag(path: Path | str) -> BagContents:
     store = _recovery_typestore(scan)
     schema_names = {sid: schema.name for sid, schema in scan.schemas.items()}
     types = {ch.topic: schema_names.get(ch.schema_id, '') for ch in scan.channels.values()}
+    wanted = None if topics is None else set(topics)
     messages = [
         BagMessage(channel.topic, types[channel.topic], record.log_time,
                    decode_cdr(store, record.data, types[channel.topic])[0])
-        for channel, record in scan.raw
+        for channel, record in scan.raw if wanted is None or channel.topic in wanted
     ]
     messages.sort(key=lambda m: m.log_time_ns)
     loss = LossReport(
         bytes_total=mcap_path.stat().st_size, bytes_read=scan.bytes_read,
-        messages_recovered=len(messages), chunks_recovered=scan.chunks,
-        summary_missing=not scan.footer, error=scan.error)
+        messages_recovered=len(scan.raw), chunks_recovered=scan.chunks,
+        summary_missing=not scan.footer, error=scan.error,
+        last_log_time_ns=max((record.log_time for _, record in scan.raw), default=None))
     return BagContents(path=path, messages=messages, types=types, recovered=True, loss=loss)

@@ -360,12 +360,18 @@ def _recorded_counts(path: Path) -> dict[str, int] | None:
         return None
 
 
-def loss_notes(role: str, contents: BagContents) -> list[str]:
-    """Return what recovering a truncated bag lost, in words (nothing for a complete bag)."""
+def loss_notes(role: str, contents: BagContents,
+               topics: Iterable[str] | None = None) -> list[str]:
+    """
+    Return what recovering a truncated bag lost, in words (nothing for a complete bag).
+
+    :param topics: the topics whose loss to count from metadata.yaml (None: all)
+    """
     if not contents.recovered or contents.loss is None:
         return []
     loss = contents.loss
-    last = contents.messages[-1].log_time_ns / _NS_PER_S if contents.messages else None
+    end = _recovered_end(contents)
+    last = None if end is None else end / _NS_PER_S
     notes = [f'{role} bag {contents.path} was not closed by its recorder: recovered '
              f'{loss.messages_recovered} messages in {loss.chunks_recovered} chunks'
              + (f' (up to log time {last:.3f} s)' if last is not None else '')
@@ -375,7 +381,8 @@ def loss_notes(role: str, contents: BagContents) -> list[str]:
     if promised:
         counts = contents.counts
         short = [f'{topic} {promised[topic] - counts.get(topic, 0)} of {promised[topic]}'
-                 for topic in sorted(promised) if counts.get(topic, 0) < promised[topic]]
+                 for topic in sorted(promised) if counts.get(topic, 0) < promised[topic]
+                 and (topics is None or topic in topics)]
         if short:
             notes.append(f'{role} bag: messages lost per its metadata.yaml: ' + ', '.join(short))
     return notes
@@ -383,9 +390,11 @@ def loss_notes(role: str, contents: BagContents) -> list[str]:
 
 def _recovered_end(contents: BagContents) -> int | None:
     """Return the log time of the last message of a recovered bag [ns] (None: complete)."""
-    if contents.recovered and contents.messages:
-        return contents.messages[-1].log_time_ns
-    return None
+    if not contents.recovered:
+        return None
+    if contents.loss is not None and contents.loss.last_log_time_ns is not None:
+        return contents.loss.last_log_time_ns
+    return contents.messages[-1].log_time_ns if contents.messages else None
 
 
 def compare_contents(expected: BagContents, actual: BagContents,
@@ -407,7 +416,7 @@ def compare_contents(expected: BagContents, actual: BagContents,
         if unknown:
             raise BadInput(f'no topic {unknown[0]} in either bag (expected has '
                            f'{", ".join(sorted(expected.types)) or "none"})')
-    notes = loss_notes('expected', expected) + loss_notes('actual', actual)
+    notes = loss_notes('expected', expected, names) + loss_notes('actual', actual, names)
     ignore = tuple(ignore)
     compared = [compare_topic(name, expected.topic(name), actual.topic(name),
                               tolerance=tolerance, rel_tolerance=rel_tolerance, ignore=ignore,
@@ -438,8 +447,14 @@ def compare_bags(expected: Path | str, actual: Path | str,
     for value, name in ((tolerance, 'tolerance'), (rel_tolerance, 'rel_tolerance')):
         if not (value >= 0.0 and math.isfinite(value)):
             raise BadInput(f'{name} must be a finite number >= 0, got {value}')
-    return compare_contents(open_bag(expected), open_bag(actual), topics, tolerance=tolerance,
-                            rel_tolerance=rel_tolerance, ignore=ignore)
+    bags = []
+    for path in (expected, actual):
+        contents = open_bag(path, topics)
+        if contents.recovered and contents.loss is not None and contents.loss.bytes_read == 0:
+            raise BadInput(f'{path}: not a bag (no MCAP data: {contents.loss.error})')
+        bags.append(contents)
+    return compare_contents(*bags, topics, tolerance=tolerance, rel_tolerance=rel_tolerance,
+                            ignore=ignore)
 
 
 # --- Command line -------------------------------------------------------------------------------

@@ -163,9 +163,11 @@ def extract_run(contents: BagContents, scene: Scene | None = None) -> BagRun:
                   latencies, _deadline_misses(contents), notes)
 
 
-def open_bag(path: str | Path) -> BagContents:
+def open_bag(path: str | Path, topics=None) -> BagContents:
     """
     Read the bag a command was given (bagio.read_bag, recovering a truncated one).
+
+    :param topics: decode only these topics' messages (None: all)
 
     :raises BadInput: no such bag, or one that cannot be read
     """
@@ -173,7 +175,7 @@ def open_bag(path: str | Path) -> BagContents:
     if not bag.exists():
         raise BadInput(f'{bag}: no such bag')
     try:
-        return read_bag(bag)
+        return read_bag(bag, topics)
     except (OSError, ValueError) as exc:
         raise BadInput(f'{bag}: cannot read the bag: {" ".join(str(exc).split())}') from None
 
