@@ -101,7 +101,7 @@ class Replayer:
         matches reliable and best-effort subscribers alike.
         """
         from rclpy.qos import QoSProfile
-        from .ros.conversions import message_type
+        from .ros.interfaces import message_type
         from .ros.qos import TOPIC_QOS
         self.publishers = {
             topic: node.create_publisher(message_type(msgtype), topic,
@@ -206,7 +206,8 @@ def run(args: argparse.Namespace) -> int:
     from .report_cli import open_bag
     replay_record.check_arguments(args)
     bag = Path(args.bag)
-    contents = open_bag(bag)
+    # Decode only what is replayed (the sample bag: 1.3 s instead of 4.9 s on a loaded machine).
+    contents = open_bag(bag, None if args.topics is None else [*args.topics, CLOCK_TOPIC])
     items, types = replay_items(contents, args.topics, clock=not args.no_clock)
     if not items:
         raise BadInput(f'{bag}: nothing to replay')

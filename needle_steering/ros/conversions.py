@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from fractions import Fraction
-import importlib
 import json
 import math
 from typing import Any
@@ -31,6 +30,7 @@ from ..core.curvature_estimator import CurvatureEstimate
 from ..core.datatypes import IntervalCommand
 from ..core.kinematics import interval_profile, make_pose, Phase
 from ..core.scene import Obstacle
+from .interfaces import message_type, type_name  # noqa: F401 (re-exported)
 
 WORLD_FRAME = 'world'
 COMMAND_JOINTS = ('insertion', 'rotation')  # insertion depth [m], shaft rotation [rad]
@@ -51,25 +51,8 @@ _SCALAR_MAX = 8          # up to this many rotations are converted in floats, no
 
 # --- Interface types ---------------------------------------------------------------------------
 
-def message_type(type_name: str) -> type:
-    """
-    Return the rclpy message class of an interface type name.
-
-    :param type_name: 'geometry_msgs/msg/PoseStamped' (bag form) or 'geometry_msgs/PoseStamped'
-    """
-    parts = type_name.split('/')
-    if len(parts) == 2:
-        parts = [parts[0], 'msg', parts[1]]
-    if len(parts) != 3 or not all(parts):
-        raise ValueError(f'not an interface type name: {type_name!r}')
-    module = importlib.import_module(f'{parts[0]}.{parts[1]}')
-    return getattr(module, parts[2])
-
-
-def type_name(msg_type: type) -> str:
-    """Return the bag form 'pkg/msg/Name' of an rclpy message class."""
-    package, kind = msg_type.__module__.split('.')[:2]
-    return f'{package}/{kind}/{msg_type.__name__}'
+# message_type and type_name live in interfaces.py (no numpy, scipy or core imports), so
+# replay and the recorders start fast; they stay importable from here.
 
 
 # --- Time ---------------------------------------------------------------------------------------
