@@ -94,11 +94,11 @@ class ReplayRecording:
         self.path = Path(args.record)
         if self.path.is_dir():
             self.path.rmdir()  # empty (checked): the writer creates it
-        replayed = set(types)
+        replayed = set(types) | {CLOCK_TOPIC}  # /clock also when another source drives it
         exclude = set(DEFAULT_EXCLUDED) | (set() if args.include_replayed else replayed)
         topics = args.record_topics
         if topics is not None and args.include_replayed:
-            topics = list(dict.fromkeys([*topics, *sorted(replayed)]))
+            topics = list(dict.fromkeys([*topics, *sorted(types)]))
         self.node = GraphRecorderNode(
             self.path, topics, exclude=exclude, known_types={**TOPIC_TYPES, **types},
             log_time_ns=lambda: replayer.now_ns, node_name='replay_recorder', context=context,

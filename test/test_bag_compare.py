@@ -8,6 +8,8 @@ exactly which message differs where; the sample bag is compared with itself on r
 import math
 import os
 from pathlib import Path
+import subprocess
+import sys
 
 import pytest
 
@@ -158,3 +160,14 @@ def test_the_sample_bag_agrees_with_itself():
     counts = {t.topic: (t.matched, t.paired_by) for t in comparison.topics}
     assert counts['/needle/obstacles'][1] == 'order' and counts['/needle/obstacles'][0] > 100
     assert counts['/diagnostics'][1] == 'header stamp' and counts['/needle/events'][0] >= 3
+
+
+def test_the_pytest_plugin_is_registered_and_imports_no_ros():
+    from importlib.metadata import entry_points
+    plugins = {ep.name: ep.value for ep in entry_points(group='pytest11')}
+    assert plugins.get('needle_steering') == 'needle_steering.testing'
+    code = ('import sys, needle_steering.testing; '
+            'sys.exit(sorted(m for m in sys.modules if m.split(".")[0] in '
+            '("rclpy", "rosbags", "mcap", "numpy")) or 0)')
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
