@@ -161,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser('study', help='many closed-loop runs on a (local or remote) Dask cluster')
     study.add_arguments(r)
     r.set_defaults(func=study.run)
+    from . import compare
+    r = sub.add_parser('compare', help='compare two bags topic by topic (integration tests)')
+    compare.add_arguments(r)
+    r.set_defaults(func=compare.run)
     return parser
 
 
