@@ -30,6 +30,7 @@ import zlib
 
 import numpy as np
 
+from . import bench_plans
 from .cli import int_arg, positive_float
 from .core.kinematics import arc_transform
 from .core.multi_target import checker_for, default_config, entry_pose, plan_scene
@@ -52,7 +53,8 @@ REPLAN_WINDOW = (0.03, 0.06)  # remaining path length to the target of a replann
 SECTIONS_2D = ('table4_1', 'table4_2', 'table4_3', 'best_of_n', 'table4_4', 'unreachable',
                'kappa_min')
 SECTIONS_3D = ('mt_rrt_3d', 'replanning_3d')
-SECTIONS = SECTIONS_2D + SECTIONS_3D
+SECTIONS_PLANS = ('plan_quality', 'plan_budget', 'entry_choice')  # bench_plans (issue 12)
+SECTIONS = SECTIONS_2D + SECTIONS_3D + SECTIONS_PLANS
 
 # The thesis' numbers (cost [cm], time [s] in 4.1, [ms] elsewhere).
 THESIS_41 = {  # (radius [m], target): cost mean, std; time mean, std; N_nds mean, std
@@ -125,6 +127,7 @@ class BenchConfig:
     :param replan_budget_s: time budget of each replanning call [s]; None: no budget
     :param reference_trees: trees of the unhurried reference replan
     :param reference_iterations: iterations of the unhurried reference replan
+    :param budget_runs: seeds of every budget of `plan_budget` (budgets up to 10 s)
     """
 
     sections: tuple[str, ...] = SECTIONS
@@ -140,6 +143,7 @@ class BenchConfig:
     replan_budget_s: float | None = None
     reference_trees: int = 256
     reference_iterations: int = 1000
+    budget_runs: int = 10
 
     def count(self, thesis_runs: int) -> int:
         """Return the run count of a cell the thesis ran `thesis_runs` times."""
@@ -520,6 +524,8 @@ SECTION_FUNCTIONS = {
     'table4_1': table4_1, 'table4_2': table4_2, 'table4_3': table4_3, 'best_of_n': best_of_n,
     'table4_4': table4_4, 'unreachable': unreachable, 'kappa_min': kappa_min,
     'mt_rrt_3d': mt_rrt_3d, 'replanning_3d': replanning_3d,
+    'plan_quality': bench_plans.plan_quality, 'plan_budget': bench_plans.plan_budget,
+    'entry_choice': bench_plans.entry_choice,
 }
 
 
@@ -813,6 +819,8 @@ MARKDOWN = {
     'table4_1': _md_table4_1, 'table4_2': _md_table4_2, 'table4_3': _md_table4_3,
     'best_of_n': _md_best_of_n, 'table4_4': _md_table4_4, 'unreachable': _md_unreachable,
     'kappa_min': _md_kappa_min, 'mt_rrt_3d': _md_mt_rrt_3d, 'replanning_3d': _md_replanning_3d,
+    'plan_quality': bench_plans.md_plan_quality, 'plan_budget': bench_plans.md_plan_budget,
+    'entry_choice': bench_plans.md_entry_choice,
 }
 
 
@@ -910,6 +918,10 @@ def write_figures(results: dict, out_dir: Path) -> list[Path]:
         ax.set_title('ST-IRRT replanning, target 3-6 cm ahead')
         ax.legend(fontsize=8)
         save(fig, 'replan_3d.png')
+    if 'plan_budget' in sections:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        bench_plans.figure_plan_budget(sections['plan_budget'], ax)
+        save(fig, 'plan_budget.png')
     return written
 
 
@@ -950,6 +962,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='replanning poses per 3D scene (default: 100)')
     parser.add_argument('--replan-budget', type=positive_float, metavar='S',
                         help='time budget of each replanning call [s] (default: none)')
+    parser.add_argument('--budget-runs', type=int_arg(1), default=10, metavar='N',
+                        help='seeds per budget of plan_budget (default: 10; budgets up to 10 s)')
 
 
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
@@ -961,7 +975,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
     return BenchConfig(sections=sections, seed=args.seed, quick=args.quick, runs=args.runs,
                        jobs=args.jobs, table41_iterations=args.table41_iterations,
                        iterations=args.iterations, kappa18_runs=args.kappa18_runs,
-                       replan_poses=args.replan_poses, replan_budget_s=args.replan_budget)
+                       replan_poses=args.replan_poses, replan_budget_s=args.replan_budget,
+                       budget_runs=args.budget_runs)
 
 
 def run(args: argparse.Namespace) -> int:
