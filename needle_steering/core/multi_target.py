@@ -26,9 +26,10 @@ import time
 
 import numpy as np
 
-from .kinematics import arc_transform, frame_from_direction, make_pose
+from .kinematics import arc_transform, frame_from_direction, make_pose, planar_rotation
 from .plan import Plan, PlanBuilder
 from .rrt import PathArc, PlanStatus, Problem, RRTConfig, RRTResult, single_arcs, st_rrt
+from .tree_search import RootOptions, SearchTree
 from .validity import ArcChecker
 
 
@@ -52,6 +53,15 @@ class PlannerConfig:
     :param retry_factor: budget multiplier of the second ST-RRT attempt before a target is
         set aside as unreachable
     :param first_attempt_iterations: iterations of the first attempt at a full insertion
+    :param search: 'tree' grows the plan cheapest arc first from every state of the tree and
+        improves it by cutting and regrowing (core.tree_search); 'thesis' branches off the
+        trunk's retraction states deepest first, as the pseudocode of 4.3
+    :param full_candidates: of the `candidates` trunks, how many (best by a quick bound)
+        are grown into whole trees to pick the trunk ('tree')
+    :param improve_passes: sweeps of the cut-and-regrow local search ('tree')
+    :param budget_s: wall-clock budget [s] of an anytime search: new forests and trunks are
+        tried until it is spent and the shortest plan is kept; None: one round (the default
+        effort, the same plan for a seed on any machine)
     """
 
     rrt: RRTConfig = RRTConfig(trees=32, max_iterations=200, quorum=0.5)
@@ -65,6 +75,14 @@ class PlannerConfig:
     retry_factor: int = 3
     first_attempt_iterations: int = 30
     unreachable_test: bool = True
+    search: str = 'tree'
+    full_candidates: int = 1
+    improve_passes: int = 1
+    budget_s: float | None = None
+
+    def with_budget(self, seconds: float | None) -> 'PlannerConfig':
+        """Return this configuration with an anytime budget (`plan --budget SECONDS`)."""
+        return replace(self, budget_s=seconds)
 
 
 @dataclass
@@ -88,6 +106,101 @@ def entry_pose(scene) -> np.ndarray:
     if scene.entry_direction is not None:
         return make_pose(frame_from_direction(scene.entry_direction), scene.entry_position)
     return make_pose(np.eye(3), scene.entry_position)
+
+
+def entry_points(scene, grid: int = 5) -> np.ndarray:
+    """
+    Return the entry points an insertion may start from, (K, 3) [m].
+
+    The scene's candidates (`entry.candidates`), a grid of `grid` points per axis over
+    `entry.region` (its centre first), or the one entry position.
+    """
+    candidates = getattr(scene, 'entry_candidates', None)
+    if candidates is not None:
+        return np.asarray(candidates, dtype=float).reshape(-1, 3)
+    region = getattr(scene, 'entry_region', None)
+    if region is not None:
+        lo, hi = np.asarray(region.min, dtype=float), np.asarray(region.max, dtype=float)
+        axes = [np.linspace(a, b, grid) if b > a else np.array([a]) for a, b in zip(lo, hi)]
+        points = np.stack(np.meshgrid(*axes, indexing='ij'), axis=-1).reshape(-1, 3)
+        return np.concatenate([(0.5 * (lo + hi))[None], points])
+    return np.asarray(scene.entry_position, dtype=float)[None]
+
+
+def has_entry_choice(scene) -> bool:
+    """Whether the scene lets the planner choose the entry point (candidates or a region)."""
+    return (getattr(scene, 'entry_candidates', None) is not None
+            or getattr(scene, 'entry_region', None) is not None)
+
+
+def nearest_entry(scene, point: np.ndarray) -> np.ndarray:
+    """Return the entry point nearest to `point`: a candidate, or the region's closest point."""
+    region = getattr(scene, 'entry_region', None)
+    if region is not None:
+        return np.clip(point, region.min, region.max)
+    points = entry_points(scene)
+    return points[int(np.argmin(np.linalg.norm(points - point, axis=1)))]
+
+
+def entry_frame(scene, position: np.ndarray, toward: np.ndarray | None = None) -> np.ndarray:
+    """
+    Return the entry frame at `position`: along `entry.direction`, or toward `toward`.
+
+    With a free orientation and no `toward` it is the thesis' X_0 = [I | P_0]. In 2D the
+    frame keeps the tip x axis on world x (planar_rotation), so every arc stays in x = 0.
+    """
+    position = np.asarray(position, dtype=float)
+    if scene.entry_direction is not None:
+        return make_pose(frame_from_direction(scene.entry_direction), position)
+    if toward is None:
+        return make_pose(np.eye(3), position)
+    d = np.asarray(toward, dtype=float) - position
+    if scene.dimension == 2:
+        return make_pose(planar_rotation(float(np.arctan2(d[1], d[2]))), position)
+    return make_pose(frame_from_direction(d), position)
+
+
+def root_options(scene, checker: ArcChecker, targets: np.ndarray, config) -> RootOptions:
+    """
+    Return the best single-arc new insertion to every target over the entry points.
+
+    Free orientation: the straight line from an entry point (every candidate, the region's
+    grid and its point closest to the target), when it enters the tissue (+z) and is
+    collision-free. With `entry.direction`: the single arc from each entry frame.
+    """
+    points = entry_points(scene)
+    g = len(targets)
+    if getattr(scene, 'entry_region', None) is not None:
+        own = np.array([nearest_entry(scene, t) for t in targets])
+        starts = np.concatenate([np.broadcast_to(points, (g,) + points.shape),
+                                 own[:, None]], axis=1)            # (G, K + 1, 3)
+    else:
+        starts = np.broadcast_to(points, (g,) + points.shape)
+    k = starts.shape[1]
+    flat = starts.reshape(-1, 3)
+    goal = np.repeat(targets, k, axis=0)
+    if scene.entry_direction is None:
+        poses = np.array([entry_frame(scene, p, t) for p, t in zip(flat, goal)])
+        length = np.linalg.norm(goal - flat, axis=1)
+        ok = (goal[:, 2] - flat[:, 2] > 1e-9) & (length > 0.0)
+        curvature = np.zeros(len(flat))
+        phi = np.zeros(len(flat))
+        idx = np.flatnonzero(ok)
+        if idx.size:
+            ok[idx] = checker.arcs_valid(poses[idx], length[idx], 0.0, 0.0)
+    else:
+        frames = np.array([entry_frame(scene, p) for p in flat])
+        arcs, ok_all = single_arcs(frames, targets, scene.kappa0, checker, scene.planar,
+                                   scene.max_turn, config.kappa_min)
+        cols = np.repeat(np.arange(g), k)
+        rows = np.arange(len(flat))
+        ok = ok_all[rows, cols]
+        poses, length = frames, arcs.length[rows, cols]
+        curvature, phi = arcs.curvature[rows, cols], arcs.phi[rows, cols]
+    cost = np.where(ok, length, np.inf).reshape(g, k)
+    best = np.argmin(cost, axis=1)
+    pick = np.arange(g) * k + best
+    return RootOptions(poses[pick], cost[np.arange(g), best], curvature[pick], phi[pick])
 
 
 def _split(arc: PathArc, spacing: float) -> list[np.ndarray]:
@@ -128,19 +241,44 @@ class _Planner:
         self.names = scene.target_names()
         self.planar = scene.dimension == 2
         self.start = entry_pose(scene)
+        self.choice = has_entry_choice(scene)
         self.unreached: list[str] = []
         self._proven: np.ndarray | None = None
 
     def problem(self, goal: np.ndarray, start: np.ndarray | None = None) -> Problem:
         free = start is None and self.scene.entry_direction is None
+        starts = self.entry_starts(goal) if start is None and self.choice else None
         return Problem(self.start if start is None else start, goal, self.scene.target_radius,
                        self.scene.kappa0, self.checker, free_orientation=free,
                        planar=self.planar, max_turn=self.scene.max_turn,
-                       kappa_min=self.config.kappa_min)
+                       kappa_min=self.config.kappa_min, starts=starts)
+
+    def entry_starts(self, goal: np.ndarray) -> np.ndarray:
+        """
+        Return the entry points the trees of a full insertion start from, (n, 3).
+
+        Candidates: all of them, nearest to the goal first (the forest's trees take them in
+        turn). A region: its point nearest to the goal, then points drawn uniformly in it.
+        Points inside an inflated obstacle are left out.
+        """
+        region = getattr(self.scene, 'entry_region', None)
+        if region is None:
+            points = entry_points(self.scene)
+            points = points[np.argsort(np.linalg.norm(points - goal, axis=1), kind='stable')]
+        else:
+            n = self.config.rrt.trees
+            lo, hi = np.asarray(region.min), np.asarray(region.max)
+            drawn = lo + (hi - lo) * self.rng.random((n - 1, 3))
+            points = np.concatenate([nearest_entry(self.scene, goal)[None], drawn])
+        obstacles = self.checker.obstacles
+        if len(obstacles):
+            free = obstacles.distance(points) >= self.checker.margin
+            points = points[free] if free.any() else points[:1]
+        return points
 
     def proven_unreachable(self, j: int) -> bool:
         """Whether target j is provably unreachable (computed once for all targets)."""
-        if not self.config.unreachable_test or not self.planar:
+        if not self.config.unreachable_test or not self.planar or self.choice:
             return False
         if self._proven is None:
             from .unreachability import prove_unreachable_2d
@@ -181,6 +319,18 @@ class _Planner:
         return single_arcs(states, self.targets[order], self.scene.kappa0, self.checker,
                            self.planar, self.scene.max_turn, cfg.kappa_min,
                            cfg.branch_max_length)
+
+    def reach_all(self, states: np.ndarray, cols: np.ndarray) -> tuple:
+        """Return the single arcs from states (S, 4, 4) to targets `cols`, and which are ok."""
+        cfg = self.config
+        return single_arcs(states, self.targets[cols], self.scene.kappa0, self.checker,
+                           self.planar, self.scene.max_turn, cfg.kappa_min,
+                           cfg.branch_max_length)
+
+    def entry_distance(self, j: int) -> float:
+        """Return the distance of target j from its nearest entry point [m]."""
+        t = self.targets[j]
+        return float(np.linalg.norm(t - nearest_entry(self.scene, t)))
 
     def branch_states(self, start: np.ndarray, arc: tuple[float, float, float]) -> np.ndarray:
         """Second-level states of a branch, deepest (its target) first (S_r2 of MT-RRT_3D)."""
@@ -321,7 +471,106 @@ def _rows(arcs, rows: slice):
 
 
 def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) -> Plan:
-    """Plan a tree-like path to every reachable target (MT-RRT_2D / MT-RRT_3D)."""
+    """
+    Plan a tree-like path to every reachable target (MT-RRT_2D / MT-RRT_3D).
+
+    With `config.budget_s` the search is anytime: rounds of new forests run until the budget
+    is spent (at least one round), and the shortest plan is returned.
+    """
+    if config.search == 'thesis':
+        return _plan_thesis(scene, config, rng)
+    if config.search != 'tree':
+        raise ValueError(f'unknown search {config.search!r}')
+    t0 = time.perf_counter()
+    planner = _Planner(scene, config, rng)
+    deadline = None
+    if config.budget_s is not None:
+        end = t0 + config.budget_s
+        deadline = lambda: time.perf_counter() >= end  # noqa: E731
+    best = _tree_round(planner, deadline)
+    rounds = 1
+    while deadline is not None and not deadline():
+        tree = _tree_round(planner, deadline)
+        rounds += 1
+        if _better(tree, best):
+            best = tree
+    tree, unreached = best
+    builder = PlanBuilder()
+    tree.write(builder, planner.names)
+    elapsed = time.perf_counter() - t0
+    return builder.build(scene.name, scene.dimension, scene.kappa0, 'multi-target', unreached,
+                         elapsed, {'search_rounds': rounds})
+
+
+def _better(a: tuple, b: tuple) -> bool:
+    """Whether round a beats round b: fewer targets set aside, then a shorter tree."""
+    return (len(a[1]), a[0].length) < (len(b[1]), b[0].length)
+
+
+def _tree_round(planner: _Planner, deadline=None) -> tuple[SearchTree, list[str]]:
+    """
+    One round of the tree search: trunks to the farthest targets, cheapest attachment, local
+    search. Returns the tree and the names of the targets set aside.
+
+    As MT-RRT: while targets remain, the farthest one gets a full insertion (ST-RRT forest);
+    its shortest few routes are each tried as the trunk with everything then attachable
+    grown onto the tree, and the one leaving the least to insert is kept.
+    """
+    config = planner.config
+    roots = root_options(planner.scene, planner.checker, planner.targets, config)
+    tree = SearchTree(planner.reach_all, len(planner.targets), config.retraction_spacing, roots)
+    remaining = set(range(len(planner.targets)))
+    unreached: list[str] = []
+    while remaining:
+        far = max(remaining, key=planner.entry_distance)
+        result = planner.full_insertion(far)
+        if result is None:
+            remaining.discard(far)
+            unreached.append(planner.names[far])
+            continue
+        paths = _diverse(result.tree_paths, max(1, config.candidates), config.diversity)
+        rest = remaining - {far}
+        if len(paths) > config.full_candidates and rest:
+            paths = _rank_trunks(planner, paths, sorted(rest))[:max(1, config.full_candidates)]
+        best = None
+        for arcs in paths:
+            mark = tree.mark()
+            tree.add_path(arcs, far)
+            left = tree.grow(rest)
+            # A target left over costs at least its distance from the entry later.
+            score = tree.length + sum(planner.entry_distance(j) for j in left)
+            if best is None or score < best[0]:
+                best = (score, arcs)
+            tree.undo(mark)
+        tree.add_path(best[1], far)
+        remaining = tree.grow(rest)
+    tree.improve(config.improve_passes, deadline)
+    return tree, unreached
+
+
+def _rank_trunks(planner: _Planner, paths: list, order: list[int]) -> list:
+    """
+    Return candidate trunks, best first, by a quick bound on their whole plan.
+
+    Score: the trunk, plus for each other target the shortest single arc from one of the
+    trunk's retraction states (or its entry distance): one vectorized reachability test for
+    every candidate, before the few best are grown in full.
+    """
+    spacing = planner.config.retraction_spacing
+    states = [retraction_states(arcs, spacing) for arcs in paths]
+    arcs_all, ok = planner.reach_all(np.concatenate(states), np.asarray(order))
+    cost = np.where(ok, arcs_all.length, np.inf)
+    fallback = np.array([planner.entry_distance(j) for j in order])
+    scores, offset = [], 0
+    for arcs, st in zip(paths, states):
+        best = cost[offset:offset + len(st)].min(axis=0)
+        offset += len(st)
+        scores.append(sum(a.length for a in arcs) + float(np.minimum(best, fallback).sum()))
+    return [paths[i] for i in np.argsort(scores, kind='stable')]
+
+
+def _plan_thesis(scene, config: PlannerConfig, rng: np.random.Generator) -> Plan:
+    """MT-RRT as the pseudocode of 4.3: branches off the trunk, deepest state first."""
     t0 = time.perf_counter()
     planner = _Planner(scene, config, rng)
     builder = PlanBuilder()

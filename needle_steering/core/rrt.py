@@ -95,6 +95,8 @@ class Problem:
     :param goal_radius: the tip must end this close to the goal [m]
     :param kappa0: largest curvature [1/m]
     :param checker: validity of arcs (workspace, inflated obstacles)
+    :param starts: (T, 3) entry points the trees start from, one per tree in turn; None:
+        every tree starts at `start`
     """
 
     start: np.ndarray
@@ -106,6 +108,19 @@ class Problem:
     planar: bool = False
     max_turn: float = 0.5 * np.pi
     kappa_min: float = 0.0
+    starts: np.ndarray | None = None
+
+    def tree_starts(self, trees: int) -> np.ndarray:
+        """
+        Return the start position of every tree, (trees, 3).
+
+        With `starts` (entry points chosen over candidates or a region, scene.md) tree b
+        starts at starts[b % len(starts)], in the orientation of `start`; else all at start.
+        """
+        if self.starts is None:
+            return np.broadcast_to(self.start[:3, 3], (trees, 3)).copy()
+        starts = np.asarray(self.starts, dtype=float).reshape(-1, 3)
+        return starts[np.arange(trees) % len(starts)]
 
 
 @dataclass(frozen=True)
@@ -144,14 +159,15 @@ def _sample_ball(rng: np.random.Generator, n: int, radius: float, planar: bool) 
 class _Forest:
     """Node arrays of `trees` RRTs grown in lock-step; slot 0 of each tree is the root."""
 
-    def __init__(self, trees: int, capacity: int, start: np.ndarray) -> None:
+    def __init__(self, trees: int, capacity: int, start: np.ndarray,
+                 positions: np.ndarray) -> None:
         self.pos = np.zeros((trees, capacity, 3))
         self.rot = np.zeros((trees, capacity, 3, 3))
         self.start_rot = np.zeros((trees, capacity, 3, 3))  # frame before each node's arc
         self.parent = np.full((trees, capacity), -1, dtype=np.int64)
         self.cost = np.zeros((trees, capacity))
         self.arc = np.zeros((trees, capacity, 3))  # (length, curvature, phi) into the node
-        self.pos[:, 0] = start[:3, 3]
+        self.pos[:, 0] = positions
         self.rot[:, 0] = start[:3, :3]
         self.count = np.ones(trees, dtype=np.int64)
 
@@ -184,31 +200,36 @@ class _Forest:
 class _Sampler:
     """P_rand and entry-orientation draws for one problem and configuration."""
 
-    def __init__(self, problem: Problem, config: RRTConfig, rng: np.random.Generator) -> None:
+    def __init__(self, problem: Problem, config: RRTConfig, rng: np.random.Generator,
+                 starts: np.ndarray) -> None:
         self.problem = problem
         self.config = config
         self.rng = rng
         ws = problem.checker.workspace
         lo = np.array(ws.min, dtype=float)
         hi = np.array(ws.max, dtype=float)
-        start = problem.start[:3, 3]
         goal = np.asarray(problem.goal, dtype=float)
         if config.bias == 'bias4':
             if problem.planar:
                 # 4.2.2: limit the height of the sampled point to around the target's.
                 hi[2] = min(hi[2], goal[2] + problem.goal_radius)
             else:
-                # 5.2: the box spanned by start and target, padded where it is thin.
-                box_lo = np.minimum(start, goal) - config.sample_margin
-                box_hi = np.maximum(start, goal) + config.sample_margin
+                # 5.2: the box spanned by start(s) and target, padded where it is thin.
+                box_lo = np.minimum(starts.min(axis=0), goal) - config.sample_margin
+                box_hi = np.maximum(starts.max(axis=0), goal) + config.sample_margin
                 lo, hi = np.maximum(lo, box_lo), np.minimum(hi, box_hi)
         if problem.planar:
             lo[0] = hi[0] = 0.0
         self.lo, self.hi = lo, hi
-        chord = goal - start
-        self.tangent = chord / max(np.linalg.norm(chord), 1e-12)
-        self.nominal = frame_from_direction(self.tangent)
-        self.heading = float(np.arctan2(self.tangent[1], self.tangent[2]))
+        # The tangent of each tree: from its own start to the target.
+        chord = goal - starts
+        self.tangent = chord / np.maximum(np.linalg.norm(chord, axis=1, keepdims=True), 1e-12)
+        if problem.starts is None:   # one start: one nominal frame
+            self.nominal = np.broadcast_to(frame_from_direction(self.tangent[0]),
+                                           (len(starts), 3, 3))
+        else:
+            self.nominal = np.array([frame_from_direction(t) for t in self.tangent])
+        self.heading = np.arctan2(self.tangent[:, 1], self.tangent[:, 2])
 
     def points(self, n: int) -> np.ndarray:
         """Draw P_rand for n trees, shape (n, 3)."""
@@ -231,12 +252,13 @@ class _Sampler:
         lo, hi = np.radians(self.config.sigma_range_deg)
         return self.rng.uniform(lo, hi, n)
 
-    def orientations(self, n: int) -> np.ndarray:
-        """Draw entry orientations R0, shape (n, 3, 3)."""
+    def orientations(self, trees: np.ndarray) -> np.ndarray:
+        """Draw entry orientations R0 of `trees` (indices), shape (n, 3, 3)."""
+        n = len(trees)
         normal = self.config.bias == 'bias4' or self.config.theta0_sigma_deg is not None
         if self.problem.planar:
             if normal:
-                theta0 = self.heading + self._sigma(n) * self.rng.normal(size=n)
+                theta0 = self.heading[trees] + self._sigma(n) * self.rng.normal(size=n)
             else:
                 theta0 = self.rng.uniform(-0.5 * np.pi, 0.5 * np.pi, n)
             return planar_rotation(theta0)
@@ -245,7 +267,7 @@ class _Sampler:
             sigma = self._sigma(n)
             a, b = sigma * self.rng.normal(size=n), sigma * self.rng.normal(size=n)
             c = self.rng.uniform(-np.pi, np.pi, n)  # roll is free: the first phi sets the bevel
-            return self.nominal @ rot_x(a) @ rot_y(b) @ rot_z(c)
+            return self.nominal[trees] @ rot_x(a) @ rot_y(b) @ rot_z(c)
         # Unbiased: a direction uniform in the hemisphere about +z.
         v = self.rng.normal(size=(n, 3))
         v /= np.linalg.norm(v, axis=1, keepdims=True)
@@ -255,9 +277,10 @@ class _Sampler:
 
 def _check_endpoints(problem: Problem) -> PlanStatus | None:
     checker = problem.checker
-    start = problem.start[:3, 3]
-    if not checker.workspace.contains(start[None])[0] or (
-            len(checker.obstacles) and checker.obstacles.distance(start[None])[0] < 0.0):
+    start = problem.start[:3, 3][None] if problem.starts is None else \
+        np.asarray(problem.starts, dtype=float).reshape(-1, 3)
+    if not checker.workspace.contains(start).all() or (
+            len(checker.obstacles) and checker.obstacles.distance(start).min() < 0.0):
         return PlanStatus.INVALID_START
     goal = np.asarray(problem.goal, dtype=float)[None]
     if not checker.workspace.contains(goal)[0]:
@@ -282,14 +305,15 @@ def st_rrt(problem: Problem, config: RRTConfig, rng: np.random.Generator) -> RRT
     if invalid is not None:
         return RRTResult(invalid, (), np.inf, np.inf, time.perf_counter() - t0, none,
                          np.zeros(B, int), np.zeros(B, int))
-    sampler = _Sampler(problem, config, rng)
-    forest = _Forest(B, K + 1, problem.start)
+    positions = problem.tree_starts(B)
+    sampler = _Sampler(problem, config, rng, positions)
+    forest = _Forest(B, K + 1, problem.start, positions)
     checker, planar = problem.checker, problem.planar
     goal = np.asarray(problem.goal, dtype=float)
     connect = config.bias != 'none'
     free = problem.free_orientation
     if free and config.theta0 == 'per_run':
-        forest.rot[:, 0] = sampler.orientations(B)
+        forest.rot[:, 0] = sampler.orientations(np.arange(B))
     # Solutions: the node the final arc leaves from, and that arc (None: the node is in goal).
     sol_cost = np.full(B, np.inf)
     sol_node = np.full(B, -1, dtype=np.int64)
@@ -308,7 +332,7 @@ def st_rrt(problem: Problem, config: RRTConfig, rng: np.random.Generator) -> RRT
         n_act = active.size
         p_rand = sampler.points(n_act)
         if free and config.theta0 == 'per_iteration':
-            forest.rot[active, 0] = sampler.orientations(n_act)
+            forest.rot[active, 0] = sampler.orientations(active)
         # Connect-to-goal candidates: every new node (bias2), and the root whenever its
         # orientation is new (a direct single arc from the entry is the best path there is).
         cand_trees, cand_nodes = [], []

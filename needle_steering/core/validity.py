@@ -7,9 +7,10 @@ rather than sampled:
   coordinate is a sinusoid of the turn angle), so containment is exact.
 - Obstacles: every point of an arc lies within c/2 (arc length, hence Euclidean) of one of
   its points spaced c apart. A coarse pass (c = `coarse`) accepts an arc whose points all have
-  clearance >= margin + c/2; the few arcs near an obstacle get a fine pass (c = `step`) that
-  requires max(margin, step/2) at the checked points. Either way the whole arc stays at
-  least margin (or, with margin 0, outside) from every obstacle.
+  clearance >= margin + c/2; around the few coarse points closer than that, a fine pass
+  (c = `step`) over the half-spacing either side requires max(margin, step/2) at the
+  checked points. Either way the whole arc stays at least margin (or, with margin 0,
+  outside) from every obstacle.
 """
 
 from __future__ import annotations
@@ -70,14 +71,42 @@ class ArcChecker:
         if not len(self.obstacles) or not ok.any():
             return ok
         idx = np.flatnonzero(ok)
-        dist = self._distances(start[idx, :3, 3], turned[idx], length[idx], curvature[idx],
-                               self.coarse)
-        near = idx[~self._all_at_least(dist, self.margin + 0.5 * self.coarse)]
-        if near.size:
-            dist = self._distances(start[near, :3, 3], turned[near], length[near],
-                                   curvature[near], self.step)
-            ok[near] = self._all_at_least(dist, self.clearance)
+        dist, first = self._distances(start[idx, :3, 3], turned[idx], length[idx],
+                                      curvature[idx], self.coarse)
+        near = ~self._all_at_least((dist, first), self.margin + 0.5 * self.coarse)
+        if not near.any():
+            return ok
+        # A checked point closer than the clearance fails its arc outright; around the other
+        # close coarse points (within half the coarse spacing) the fine pass checks.
+        ok[idx[~self._all_at_least((dist, first), self.clearance)]] = False
+        n = np.diff(np.append(first, dist.size))
+        owner = np.repeat(np.arange(idx.size), n)
+        k = np.arange(dist.size) - first[owner]
+        close = np.flatnonzero((dist < self.margin + 0.5 * self.coarse) & ok[idx[owner]])
+        if close.size:
+            arc = owner[close]
+            spacing = length[idx[arc]] / (n[arc] - 1)
+            s_mid = k[close] * spacing
+            lo = np.maximum(s_mid - 0.5 * spacing, 0.0)
+            hi = np.minimum(s_mid + 0.5 * spacing, length[idx[arc]])
+            fine = self._interval_distances(start[idx[arc], :3, 3], turned[idx[arc]], lo, hi,
+                                            curvature[idx[arc]], self.step)
+            bad = np.unique(arc[~self._all_at_least(fine, self.clearance)])
+            ok[idx[bad]] = False
         return ok
+
+    def _interval_distances(self, position: np.ndarray, turned: np.ndarray, lo: np.ndarray,
+                            hi: np.ndarray, curvature: np.ndarray,
+                            spacing: float) -> tuple[np.ndarray, np.ndarray]:
+        """Obstacle distances at points `spacing` apart over [lo, hi] of each arc (ends too)."""
+        n = np.ceil((hi - lo) / spacing).astype(np.int64) + 1
+        owner = np.repeat(np.arange(lo.size), n)
+        first = np.cumsum(n) - n
+        k = np.arange(owner.size) - first[owner]
+        s = lo[owner] + (hi - lo)[owner] * (k / np.maximum(n[owner] - 1, 1))
+        local = arc_local_position(s, curvature[owner])
+        points = position[owner] + np.einsum('tij,tj->ti', turned[owner], local)
+        return self.obstacles.distance(points), first
 
     def _inside_workspace(self, position: np.ndarray, turned: np.ndarray, length: np.ndarray,
                           curvature: np.ndarray) -> np.ndarray:
