@@ -105,6 +105,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
             raise BadInput(f'--kappa-min {args.kappa_min}: expected 0 <= kappa_min <= kappa0 '
                            f'({scene.kappa0} 1/m)')
         config = replace(config, kappa_min=args.kappa_min)
+    if args.budget is not None:
+        config = config.with_budget(args.budget)
     plan = plan_scene(scene, strategy, config, seed=args.seed)
     reached = plan.reached
     print(f'scene {scene.name} ({scene.dimension}D), strategy {plan.strategy}, seed {args.seed}')
@@ -138,6 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--plot', metavar='FILE.png', help='draw the plan')
     p.add_argument('--kappa-min', type=float, default=0.0, metavar='K',
                    help='lower bound on path curvature [1/m] (thesis 4.4); 0 = duty cycling')
+    p.add_argument('--budget', type=positive_float, metavar='SECONDS',
+                   help='anytime multi-target search: keep improving the plan for this long '
+                   'and write the shortest found (wall time: not repeatable); default: one '
+                   'round, the same plan for a seed')
     p.set_defaults(func=cmd_plan)
     from . import bench
     b = sub.add_parser('bench', help='the benchmark suite (thesis tables and figures)')

@@ -56,6 +56,8 @@ class PlannerConfig:
     :param search: 'tree' grows the plan cheapest arc first from every state of the tree and
         improves it by cutting and regrowing (core.tree_search); 'thesis' branches off the
         trunk's retraction states deepest first, as the pseudocode of 4.3
+    :param entry_tree_factor: with entry candidates or a region, a full insertion's forest
+        has this many times the trees (they start at the entry points in turn)
     :param full_candidates: of the `candidates` trunks, how many (best by a quick bound)
         are grown into whole trees to pick the trunk ('tree')
     :param improve_passes: sweeps of the cut-and-regrow local search ('tree')
@@ -76,6 +78,7 @@ class PlannerConfig:
     first_attempt_iterations: int = 30
     unreachable_test: bool = True
     search: str = 'tree'
+    entry_tree_factor: int = 1
     full_candidates: int = 1
     improve_passes: int = 1
     budget_s: float | None = None
@@ -160,17 +163,19 @@ def entry_frame(scene, position: np.ndarray, toward: np.ndarray | None = None) -
     return make_pose(frame_from_direction(d), position)
 
 
-def root_options(scene, checker: ArcChecker, targets: np.ndarray, config) -> RootOptions:
+def root_options(scene, checker: ArcChecker, targets: np.ndarray, config,
+                 nominal: bool = False) -> RootOptions:
     """
     Return the best single-arc new insertion to every target over the entry points.
 
     Free orientation: the straight line from an entry point (every candidate, the region's
     grid and its point closest to the target), when it enters the tissue (+z) and is
     collision-free. With `entry.direction`: the single arc from each entry frame.
+    `nominal`: from the scene's (nominal) entry position only.
     """
-    points = entry_points(scene)
+    points = scene.entry_position[None] if nominal else entry_points(scene)
     g = len(targets)
-    if getattr(scene, 'entry_region', None) is not None:
+    if getattr(scene, 'entry_region', None) is not None and not nominal:
         own = np.array([nearest_entry(scene, t) for t in targets])
         starts = np.concatenate([np.broadcast_to(points, (g,) + points.shape),
                                  own[:, None]], axis=1)            # (G, K + 1, 3)
@@ -182,7 +187,8 @@ def root_options(scene, checker: ArcChecker, targets: np.ndarray, config) -> Roo
     if scene.entry_direction is None:
         poses = np.array([entry_frame(scene, p, t) for p, t in zip(flat, goal)])
         length = np.linalg.norm(goal - flat, axis=1)
-        ok = (goal[:, 2] - flat[:, 2] > 1e-9) & (length > 0.0)
+        # A straight line needs kappa = 0: none under a curvature floor (section 4.4).
+        ok = (goal[:, 2] - flat[:, 2] > 1e-9) & (length > 0.0) & (config.kappa_min <= 0.0)
         curvature = np.zeros(len(flat))
         phi = np.zeros(len(flat))
         idx = np.flatnonzero(ok)
@@ -241,7 +247,7 @@ class _Planner:
         self.names = scene.target_names()
         self.planar = scene.dimension == 2
         self.start = entry_pose(scene)
-        self.choice = has_entry_choice(scene)
+        self.choice = has_entry_choice(scene)   # trunks start at the entry points in turn
         self.unreached: list[str] = []
         self._proven: np.ndarray | None = None
 
@@ -266,7 +272,7 @@ class _Planner:
             points = entry_points(self.scene)
             points = points[np.argsort(np.linalg.norm(points - goal, axis=1), kind='stable')]
         else:
-            n = self.config.rrt.trees
+            n = self.config.rrt.trees * self.config.entry_tree_factor
             lo, hi = np.asarray(region.min), np.asarray(region.max)
             drawn = lo + (hi - lo) * self.rng.random((n - 1, 3))
             points = np.concatenate([nearest_entry(self.scene, goal)[None], drawn])
@@ -298,6 +304,8 @@ class _Planner:
         """ST-RRT from the entry to target j; None when it is set aside (4.3.2, Fig. 4.9)."""
         problem = self.problem(self.targets[j])
         rrt = self.config.rrt
+        if self.choice:   # the trees share out the entry points: more of them
+            rrt = replace(rrt, trees=rrt.trees * self.config.entry_tree_factor)
         # A short first attempt: a forest that finds nothing in it is either facing an
         # unreachable target (the prover settles that quickly) or a hard one (full retry).
         first = replace(rrt, max_iterations=min(rrt.max_iterations,
@@ -483,17 +491,32 @@ def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) ->
         raise ValueError(f'unknown search {config.search!r}')
     t0 = time.perf_counter()
     planner = _Planner(scene, config, rng)
-    deadline = None
+    # With an entry choice, first as from the nominal entry point alone (then moved), so
+    # that the plan is never longer than the single entry's for a seed; then free.
+    best = _tree_round(planner, config, nominal=planner.choice)
+    rounds = 1
+    if planner.choice:
+        found = _tree_round(planner, config)
+        rounds += 1
+        if _better(found, best):
+            best = found
     if config.budget_s is not None:
         end = t0 + config.budget_s
         deadline = lambda: time.perf_counter() >= end  # noqa: E731
-    best = _tree_round(planner, deadline)
-    rounds = 1
-    while deadline is not None and not deadline():
-        tree = _tree_round(planner, deadline)
-        rounds += 1
-        if _better(tree, best):
-            best = tree
+        best[0].improve(ANYTIME_PASSES, deadline)
+        # Anytime: new forests, more trunks grown in full, the local search to its end, then
+        # random cuts of a few edges at once (ruin and recreate).
+        wider = replace(config, candidates=2 * config.candidates,
+                        full_candidates=max(3, config.full_candidates),
+                        improve_passes=ANYTIME_PASSES)
+        while not deadline():
+            found = _tree_round(planner, wider, deadline, nominal=planner.choice and rounds % 2)
+            if found is None:
+                break
+            rounds += 1
+            _perturb(found[0], rng, deadline)
+            if _better(found, best):
+                best = found
     tree, unreached = best
     builder = PlanBuilder()
     tree.write(builder, planner.names)
@@ -502,26 +525,70 @@ def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) ->
                          elapsed, {'search_rounds': rounds})
 
 
+ANYTIME_PASSES = 50      # local-search sweeps of the anytime search (it stops at no gain)
+PERTURB_TRIES = 30       # random multi-edge cuts tried per anytime round
+
+
+def _perturb(tree: SearchTree, rng: np.random.Generator, deadline) -> None:
+    """Cut two or three random edges at once and regrow; keep what shortens the tree."""
+    for _ in range(PERTURB_TRIES):
+        if deadline():
+            return
+        live = [e for e in range(len(tree.edges)) if tree.alive[e]
+                and tree.edges[e].parent is not None]
+        if len(live) < 2:
+            return
+        k = min(len(live), int(rng.integers(2, 4)))
+        if tree.try_regrow([int(e) for e in rng.choice(live, k, replace=False)]):
+            tree.improve(1, deadline)
+
+
 def _better(a: tuple, b: tuple) -> bool:
     """Whether round a beats round b: fewer targets set aside, then a shorter tree."""
     return (len(a[1]), a[0].length) < (len(b[1]), b[0].length)
 
 
-def _tree_round(planner: _Planner, deadline=None) -> tuple[SearchTree, list[str]]:
+def _tree_round(planner: _Planner, config: PlannerConfig, deadline=None,
+                nominal: bool = False) -> tuple[SearchTree, list[str]] | None:
     """
     One round of the tree search: trunks to the farthest targets, cheapest attachment, local
-    search. Returns the tree and the names of the targets set aside.
+    search. Returns the tree and the names of the targets set aside; None when the deadline
+    came before the tree was whole.
+
+    `nominal` (a scene with entry candidates or a region): the tree is grown from the
+    nominal entry point, as from a single one, and then the local search may move every
+    insertion to any entry point; this round is never worse than the single entry's.
 
     As MT-RRT: while targets remain, the farthest one gets a full insertion (ST-RRT forest);
     its shortest few routes are each tried as the trunk with everything then attachable
     grown onto the tree, and the one leaving the least to insert is kept.
     """
-    config = planner.config
-    roots = root_options(planner.scene, planner.checker, planner.targets, config)
+    choice = planner.choice
+    roots = root_options(planner.scene, planner.checker, planner.targets, config,
+                         nominal=nominal and choice)
     tree = SearchTree(planner.reach_all, len(planner.targets), config.retraction_spacing, roots)
+    planner.choice = choice and not nominal
+    try:
+        grown = _grow_trunks(planner, config, tree, deadline)
+    finally:
+        planner.choice = choice
+    if grown is None:
+        return None
+    tree.improve(config.improve_passes, deadline)
+    if nominal and choice:
+        tree.roots = root_options(planner.scene, planner.checker, planner.targets, config)
+        tree.improve(config.improve_passes, deadline)
+    return tree, grown
+
+
+def _grow_trunks(planner: _Planner, config: PlannerConfig, tree: SearchTree,
+                 deadline) -> list[str] | None:
+    """Add trunks to the farthest targets left and grow; return the targets set aside."""
     remaining = set(range(len(planner.targets)))
     unreached: list[str] = []
     while remaining:
+        if deadline is not None and deadline():
+            return None
         far = max(remaining, key=planner.entry_distance)
         result = planner.full_insertion(far)
         if result is None:
@@ -544,8 +611,7 @@ def _tree_round(planner: _Planner, deadline=None) -> tuple[SearchTree, list[str]
             tree.undo(mark)
         tree.add_path(best[1], far)
         remaining = tree.grow(rest)
-    tree.improve(config.improve_passes, deadline)
-    return tree, unreached
+    return unreached
 
 
 def _rank_trunks(planner: _Planner, paths: list, order: list[int]) -> list:

@@ -305,6 +305,17 @@ def segment_points(plan: Plan, step: float = 1e-4) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
+def _at_entry(point: np.ndarray, scene) -> bool:
+    """Whether a root may start at `point`: the entry, a candidate, or inside the region."""
+    candidates = getattr(scene, 'entry_candidates', None)
+    region = getattr(scene, 'entry_region', None)
+    if candidates is not None:
+        return bool(np.min(np.linalg.norm(candidates - point, axis=1)) <= TOL)
+    if region is not None:
+        return bool(np.all(point >= region.min - TOL) and np.all(point <= region.max + TOL))
+    return bool(np.linalg.norm(point - scene.entry_position) <= TOL)
+
+
 def validate_plan(plan: Plan, scene) -> list[str]:
     """
     Check a plan against its scene by the four rules of plan.md; return the problems found.
@@ -329,7 +340,7 @@ def validate_plan(plan: Plan, scene) -> list[str]:
         if np.abs(expected - s.end).max() > TOL:
             problems.append(f'segment {s.id}: end is not start * G')
         if s.parent is None:
-            if np.linalg.norm(s.start[:3, 3] - scene.entry_position) > TOL:
+            if not _at_entry(s.start[:3, 3], scene):
                 problems.append(f'segment {s.id}: root does not start at the entry')
             if scene.entry_direction is not None and (
                     np.linalg.norm(s.start[:3, 2] - scene.entry_direction) > TOL):

@@ -394,6 +394,11 @@ class Scene:
     tracking: Tracking = field(default_factory=Tracking)
     has_tissue: bool = False            # whether the file gave `tissue`
     has_tracking: bool = False          # whether the file gave `tracking`
+    # Entry choice (scene.md): the planner starts each insertion at one of these points or
+    # anywhere in this box; entry_position is then the nominal point (the candidate nearest
+    # to their centroid, or the region's centre) for code that needs a single one.
+    entry_candidates: np.ndarray | None = None  # (K, 3) [m]
+    entry_region: Workspace | None = None       # box, may be flat; 2D: x = 0
     _obstacles_t0: ObstacleSet = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -404,6 +409,10 @@ class Scene:
         if self.entry_direction is not None:
             direction = _frozen_vector(self.entry_direction, (3,), 'entry_direction')
             object.__setattr__(self, 'entry_direction', direction)
+        if self.entry_candidates is not None:
+            candidates = np.asarray(self.entry_candidates, dtype=float)
+            object.__setattr__(self, 'entry_candidates', _frozen_vector(
+                candidates, (len(candidates), 3), 'entry_candidates'))
         object.__setattr__(self, '_obstacles_t0',
                            ObstacleSet([o.at(0.0) for o in self.obstacles]))
 
@@ -793,9 +802,8 @@ def parse_scene(doc: object, source: str = '<scene>') -> Scene:
     if not 0.0 < max_turn_deg <= 180.0:
         raise SceneError('needle.max_turn_deg', f'must be in (0, 180], got {max_turn_deg:g}')
 
-    entry = _mapping(spec['entry'], 'entry', ('position',), ('direction',))
-    entry_position = _vector(entry['position'], 'entry.position', dimension)
-    _check_inside(entry_position, low, high, 'entry.position', dimension)
+    entry, entry_position, entry_candidates, entry_region = _parse_entry(
+        spec['entry'], low, high, dimension)
     entry_direction = None
     if 'direction' in entry:
         direction = _lift(_vector(entry['direction'], 'entry.direction', dimension), dimension)
@@ -845,9 +853,67 @@ def parse_scene(doc: object, source: str = '<scene>') -> Scene:
         safety_margin=safety_margin, targets=tuple(targets), obstacles=tuple(obstacles),
         tissue=_parse_tissue(spec['tissue']) if 'tissue' in spec else Tissue(),
         tracking=_parse_tracking(spec['tracking']) if 'tracking' in spec else Tracking(),
-        has_tissue='tissue' in spec, has_tracking='tracking' in spec)
-    inside = scene.obstacles_at(0.0).distances(scene.entry_position) < 0.0
-    if inside.any():
-        hit = scene.obstacles[int(np.argmax(inside))].name
-        raise SceneError('entry.position', f'inside obstacle {hit!r} at t = 0')
+        has_tissue='tissue' in spec, has_tracking='tracking' in spec,
+        entry_candidates=entry_candidates, entry_region=entry_region)
+    if entry_candidates is not None:
+        points = [(f'entry.candidates[{i}]', p) for i, p in enumerate(entry_candidates)]
+    elif entry_region is not None:
+        points = [('entry.region', scene.entry_position)]   # its centre, the nominal entry
+    else:
+        points = [('entry.position', scene.entry_position)]
+    for path, point in points:
+        inside = scene.obstacles_at(0.0).distances(point) < 0.0
+        if inside.any():
+            hit = scene.obstacles[int(np.argmax(inside))].name
+            what = 'centre ' if path == 'entry.region' else ''
+            raise SceneError(path, f'{what}inside obstacle {hit!r} at t = 0')
     return scene
+
+
+_ENTRY_POINTS = ('position', 'candidates', 'region')
+
+
+def _parse_entry(value: object, low: np.ndarray, high: np.ndarray, dimension: int) -> tuple:
+    """
+    Return (entry mapping, nominal position, candidates (K, 3) or None, region or None).
+
+    `entry` has exactly one of position, candidates and region (scene.md); every point, and
+    the region, lies inside the workspace. Vectors come back lifted to 3D but the nominal
+    position, which the caller lifts.
+    """
+    entry = _mapping(value, 'entry', (), _ENTRY_POINTS + ('direction',))
+    given = [k for k in _ENTRY_POINTS if k in entry]
+    if not given:
+        raise SceneError('entry.position', 'required key missing (or give entry.candidates '
+                                           'or entry.region instead)')
+    if len(given) > 1:
+        raise SceneError(f'entry.{given[1]}', f'give only one of entry.{given[0]} and '
+                                              f'entry.{given[1]} (scene.md: exactly one of '
+                                              'position, candidates, region)')
+    if 'position' in entry:
+        position = _vector(entry['position'], 'entry.position', dimension)
+        _check_inside(position, low, high, 'entry.position', dimension)
+        return entry, position, None, None
+    if 'candidates' in entry:
+        items = _list(entry['candidates'], 'entry.candidates')
+        if not items:
+            raise SceneError('entry.candidates', 'expected at least one point')
+        points = []
+        for i, item in enumerate(items):
+            point = _vector(item, f'entry.candidates[{i}]', dimension)
+            _check_inside(point, low, high, f'entry.candidates[{i}]', dimension)
+            points.append(point)
+        points = np.array(points)
+        nominal = points[int(np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1)))]
+        return entry, nominal, np.array([_lift(p, dimension) for p in points]), None
+    region = _mapping(entry['region'], 'entry.region', ('min', 'max'))
+    lo = _vector(region['min'], 'entry.region.min', dimension)
+    hi = _vector(region['max'], 'entry.region.max', dimension)
+    for axis, a, b in zip(_axes(dimension), lo, hi):
+        if b < a:
+            raise SceneError('entry.region.max', f'must be >= entry.region.min on every axis '
+                                                 f'({axis}: {b:g} < {a:g})')
+    _check_inside(lo, low, high, 'entry.region.min', dimension)
+    _check_inside(hi, low, high, 'entry.region.max', dimension)
+    box = Workspace(_lift(lo, dimension), _lift(hi, dimension))
+    return entry, 0.5 * (lo + hi), None, box
