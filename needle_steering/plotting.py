@@ -35,6 +35,7 @@ UNREACHED = '#D62728'
 OBSTACLE_FACE = '#B0B0B0'
 TISSUE = '#FCFAF7'
 OBSTACLE_EDGE = '#505050'
+ENTRY_OPTION = '#8C8C8C'   # entry candidates / region (scene.md), grey under the used ones
 TRUNK_WIDTH = 2.2
 BRANCH_WIDTH = 1.1
 STATE_3D_COLORS = ('#202020', '#1F5FBF')   # r_i on a trunk, r_i2 on a branch (Fig. 5.3)
@@ -349,9 +350,17 @@ def _draw_2d(ax, plan: Plan, scene: Scene, title: str, retraction_states: bool):
     ax.plot(targets[reached, 0], targets[reached, 1], 'o', ms=2.6, color='black', zorder=7)
     ax.plot(targets[unreached, 0], targets[unreached, 1], 'x', ms=6, mew=1.6, color=UNREACHED,
             zorder=7)
-    entry = scene.entry_position[1:]
-    ax.plot(*entry, marker='^', ms=7, mfc='white', mec='black', mew=1.0, zorder=7,
-            clip_on=False)
+    options, chosen = _entry_marks(plan, scene)
+    if isinstance(options, np.ndarray):
+        ax.plot(options[:, 1], options[:, 2], ls='', marker='^', ms=5, mfc='white',
+                mec=ENTRY_OPTION, mew=0.8, zorder=6, clip_on=False)
+    elif options is not None:
+        a, b = options
+        ax.plot([a[1], b[1]], [a[2], b[2]], color=ENTRY_OPTION, lw=2.4, zorder=6,
+                solid_capstyle='butt', clip_on=False)
+    for entry in chosen[:, 1:]:
+        ax.plot(*entry, marker='^', ms=7, mfc='white', mec='black', mew=1.0, zorder=7,
+                clip_on=False)
     ax.xaxis.set_major_formatter(_cm_formatter())
     ax.yaxis.set_major_formatter(_cm_formatter())
     ax.set_xlabel('y [cm]')
@@ -390,9 +399,41 @@ def _draw_2d(ax, plan: Plan, scene: Scene, title: str, retraction_states: bool):
         if scene.safety_margin > 0.0:
             handles.append(Line2D([], [], color=OBSTACLE_EDGE, lw=0.7, ls=(0, (3, 2)),
                                   label=f'safety margin {scene.safety_margin * 1e3:g} mm'))
-    handles.append(Line2D([], [], ls='', marker='^', ms=7, mfc='white', mec='black',
-                          label='entry point'))
+    handles += _entry_handles(scene)
     return handles, place
+
+
+def _entry_marks(plan: Plan, scene: Scene) -> tuple:
+    """
+    Return the entry choice and the entry points the plan's insertions start at.
+
+    :returns: (candidates (K, 3), or the region's (min, max), or None; chosen points (n, 3))
+    """
+    roots = [s.start[:3, 3] for s in plan.segments if s.parent is None]
+    chosen = np.unique(np.round(np.array(roots), 9), axis=0) if roots else \
+        np.asarray(scene.entry_position, dtype=float)[None]
+    candidates = getattr(scene, 'entry_candidates', None)
+    region = getattr(scene, 'entry_region', None)
+    if candidates is not None:
+        return np.asarray(candidates, dtype=float), chosen
+    if region is not None:
+        return (np.asarray(region.min, dtype=float), np.asarray(region.max, dtype=float)), chosen
+    return None, chosen
+
+
+def _entry_handles(scene: Scene) -> list:
+    """Return the legend entries of the entry point, or of the candidates / region."""
+    from matplotlib.lines import Line2D
+    candidates = getattr(scene, 'entry_candidates', None)
+    region = getattr(scene, 'entry_region', None)
+    if candidates is None and region is None:
+        return [Line2D([], [], ls='', marker='^', ms=7, mfc='white', mec='black',
+                       label='entry point')]
+    option = (Line2D([], [], ls='', marker='^', ms=5, mfc='white', mec=ENTRY_OPTION,
+                     label='entry candidate') if candidates is not None else
+              Line2D([], [], color=ENTRY_OPTION, lw=2.4, label='entry region'))
+    return [option, Line2D([], [], ls='', marker='^', ms=7, mfc='white', mec='black',
+                           label='entry point used')]
 
 
 def _tree_handles(tree: _Tree) -> list:
@@ -515,7 +556,18 @@ def _draw_3d(ax, plan: Plan, scene: Scene, title: str, retraction_states: bool):
     if unreached:
         ax.scatter(*targets[unreached].T, marker='x', s=30, linewidths=1.6, color=UNREACHED,
                    depthshade=False, zorder=5)
-    ax.scatter(*scene.entry_position, marker='^', s=40, facecolor='white', edgecolor='black',
+    options, chosen = _entry_marks(plan, scene)
+    if isinstance(options, np.ndarray):
+        ax.scatter(*options.T, marker='^', s=18, facecolor='white', edgecolor=ENTRY_OPTION,
+                   depthshade=False, zorder=4)
+    elif options is not None:
+        a, b = options
+        corners = np.array([[a[0], a[1]], [b[0], a[1]], [b[0], b[1]], [a[0], b[1]],
+                            [a[0], a[1]]])
+        for z in sorted({a[2], b[2]}):
+            ax.plot(corners[:, 0], corners[:, 1], np.full(5, z), color=ENTRY_OPTION, lw=1.6,
+                    zorder=4)
+    ax.scatter(*chosen.T, marker='^', s=40, facecolor='white', edgecolor='black',
                depthshade=False, zorder=5)
     style_3d_axes(ax, lo, hi, title, zoom=1.1)
 
@@ -548,8 +600,7 @@ def _draw_3d(ax, plan: Plan, scene: Scene, title: str, retraction_states: bool):
     if obstacles:
         handles.append(Patch(fc=OBSTACLE_FACE, ec=OBSTACLE_EDGE, alpha=0.6, label='obstacle'))
     handles.append(Line2D([], [], color='0.72', lw=0.6, label='shadow on the back walls'))
-    handles.append(Line2D([], [], ls='', marker='^', ms=7, mfc='white', mec='black',
-                          label='entry point'))
+    handles += _entry_handles(scene)
     return handles, place
 
 
