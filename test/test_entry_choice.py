@@ -122,3 +122,20 @@ def test_budget_keeps_the_best_plan(tmp_path):
     with pytest.raises(SystemExit) as exit_info:
         main(['plan', str(SCENES / 'workspace-small.yaml'), '--budget', '0'])
     assert exit_info.value.code == 2
+
+
+def test_choose_entry_hook_for_a_closed_loop_trunk():
+    scene = _scene('template-prostate-10')
+    targets = scene.target_positions(0.0)
+    frame, arcs = mt.choose_entry(scene, targets[5], np.delete(targets, 5, axis=0),
+                                  np.random.default_rng(0))
+    gaps = np.linalg.norm(scene.entry_candidates - frame[:3, 3], axis=1)
+    assert gaps.min() < 1e-12
+    np.testing.assert_allclose(arcs[0].start, frame)
+    assert np.linalg.norm(arcs[-1].end[:3, 3] - targets[5]) <= scene.target_radius + 1e-9
+    checker = mt.checker_for(scene, mt.default_config(scene))
+    assert all(checker.arcs_valid(a.start[None], a.length, a.curvature, a.phi)[0] for a in arcs)
+    # One entry point: the hook enters there.
+    single = _scene('prostate-10')
+    frame, _ = mt.choose_entry(single, targets[0], targets[1:], np.random.default_rng(0))
+    np.testing.assert_allclose(frame[:3, 3], single.entry_position)
