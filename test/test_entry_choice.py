@@ -139,3 +139,18 @@ def test_choose_entry_hook_for_a_closed_loop_trunk():
     single = _scene('prostate-10')
     frame, _ = mt.choose_entry(single, targets[0], targets[1:], np.random.default_rng(0))
     np.testing.assert_allclose(frame[:3, 3], single.entry_position)
+
+
+def test_bench_plan_sections(tmp_path):
+    from needle_steering import bench
+    config = bench.BenchConfig(sections=('plan_quality', 'plan_budget'), runs=1, jobs=1,
+                               budget_runs=1, quick=True)
+    results = bench.run_bench(config)
+    quality = results['sections']['plan_quality']
+    assert [c['scene'] for c in quality['cells']] == list(bench.bench_plans.PLAN_SCENES)
+    assert all(c['invalid'] == 0 and c['cost_m']['mean'] > 0.0 for c in quality['cells'])
+    budget = results['sections']['plan_budget']
+    assert budget['budgets_s'][0] is None and len(budget['scenes']) == 5
+    paths = bench.write_outputs(results, tmp_path)
+    assert 'plan_budget.png' in {p.name for p in paths}
+    assert 'Cost against a time budget' in (tmp_path / 'results.md').read_text()
