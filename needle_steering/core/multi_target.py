@@ -29,6 +29,8 @@ import numpy as np
 from .kinematics import arc_transform, frame_from_direction, make_pose
 from .plan import Plan, PlanBuilder
 from .rrt import PathArc, PlanStatus, Problem, RRTConfig, RRTResult, single_arcs, st_rrt
+from .entry_choice import entry_points, has_entry_choice, nearest_entry, root_options
+from .tree_search import SearchTree
 from .validity import ArcChecker
 
 
@@ -52,6 +54,17 @@ class PlannerConfig:
     :param retry_factor: budget multiplier of the second ST-RRT attempt before a target is
         set aside as unreachable
     :param first_attempt_iterations: iterations of the first attempt at a full insertion
+    :param search: 'tree' grows the plan cheapest arc first from every state of the tree and
+        improves it by cutting and regrowing (core.tree_search); 'thesis' branches off the
+        trunk's retraction states deepest first, as the pseudocode of 4.3
+    :param entry_tree_factor: with entry candidates or a region, a full insertion's forest
+        has this many times the trees (they start at the entry points in turn)
+    :param full_candidates: of the `candidates` trunks, how many (best by a quick bound)
+        are grown into whole trees to pick the trunk ('tree')
+    :param improve_passes: sweeps of the cut-and-regrow local search ('tree')
+    :param budget_s: wall-clock budget [s] of an anytime search: new forests and trunks are
+        tried until it is spent and the shortest plan is kept; None: one round (the default
+        effort, the same plan for a seed on any machine)
     """
 
     rrt: RRTConfig = RRTConfig(trees=32, max_iterations=200, quorum=0.5)
@@ -65,6 +78,15 @@ class PlannerConfig:
     retry_factor: int = 3
     first_attempt_iterations: int = 30
     unreachable_test: bool = True
+    search: str = 'tree'
+    entry_tree_factor: int = 1
+    full_candidates: int = 1
+    improve_passes: int = 1
+    budget_s: float | None = None
+
+    def with_budget(self, seconds: float | None) -> 'PlannerConfig':
+        """Return this configuration with an anytime budget (`plan --budget SECONDS`)."""
+        return replace(self, budget_s=seconds)
 
 
 @dataclass
@@ -128,19 +150,44 @@ class _Planner:
         self.names = scene.target_names()
         self.planar = scene.dimension == 2
         self.start = entry_pose(scene)
+        self.choice = has_entry_choice(scene)   # trunks start at the entry points in turn
         self.unreached: list[str] = []
         self._proven: np.ndarray | None = None
 
     def problem(self, goal: np.ndarray, start: np.ndarray | None = None) -> Problem:
         free = start is None and self.scene.entry_direction is None
+        starts = self.entry_starts(goal) if start is None and self.choice else None
         return Problem(self.start if start is None else start, goal, self.scene.target_radius,
                        self.scene.kappa0, self.checker, free_orientation=free,
                        planar=self.planar, max_turn=self.scene.max_turn,
-                       kappa_min=self.config.kappa_min)
+                       kappa_min=self.config.kappa_min, starts=starts)
+
+    def entry_starts(self, goal: np.ndarray) -> np.ndarray:
+        """
+        Return the entry points the trees of a full insertion start from, (n, 3).
+
+        Candidates: all of them, nearest to the goal first (the forest's trees take them in
+        turn). A region: its point nearest to the goal, then points drawn uniformly in it.
+        Points inside an inflated obstacle are left out.
+        """
+        region = getattr(self.scene, 'entry_region', None)
+        if region is None:
+            points = entry_points(self.scene)
+            points = points[np.argsort(np.linalg.norm(points - goal, axis=1), kind='stable')]
+        else:
+            n = self.config.rrt.trees * self.config.entry_tree_factor
+            lo, hi = np.asarray(region.min), np.asarray(region.max)
+            drawn = lo + (hi - lo) * self.rng.random((n - 1, 3))
+            points = np.concatenate([nearest_entry(self.scene, goal)[None], drawn])
+        obstacles = self.checker.obstacles
+        if len(obstacles):
+            free = obstacles.distance(points) >= self.checker.margin
+            points = points[free] if free.any() else points[:1]
+        return points
 
     def proven_unreachable(self, j: int) -> bool:
         """Whether target j is provably unreachable (computed once for all targets)."""
-        if not self.config.unreachable_test or not self.planar:
+        if not self.config.unreachable_test or not self.planar or self.choice:
             return False
         if self._proven is None:
             from .unreachability import prove_unreachable_2d
@@ -160,6 +207,8 @@ class _Planner:
         """ST-RRT from the entry to target j; None when it is set aside (4.3.2, Fig. 4.9)."""
         problem = self.problem(self.targets[j])
         rrt = self.config.rrt
+        if self.choice:   # the trees share out the entry points: more of them
+            rrt = replace(rrt, trees=rrt.trees * self.config.entry_tree_factor)
         # A short first attempt: a forest that finds nothing in it is either facing an
         # unreachable target (the prover settles that quickly) or a hard one (full retry).
         first = replace(rrt, max_iterations=min(rrt.max_iterations,
@@ -181,6 +230,18 @@ class _Planner:
         return single_arcs(states, self.targets[order], self.scene.kappa0, self.checker,
                            self.planar, self.scene.max_turn, cfg.kappa_min,
                            cfg.branch_max_length)
+
+    def reach_all(self, states: np.ndarray, cols: np.ndarray) -> tuple:
+        """Return the single arcs from states (S, 4, 4) to targets `cols`, and which are ok."""
+        cfg = self.config
+        return single_arcs(states, self.targets[cols], self.scene.kappa0, self.checker,
+                           self.planar, self.scene.max_turn, cfg.kappa_min,
+                           cfg.branch_max_length)
+
+    def entry_distance(self, j: int) -> float:
+        """Return the distance of target j from its nearest entry point [m]."""
+        t = self.targets[j]
+        return float(np.linalg.norm(t - nearest_entry(self.scene, t)))
 
     def branch_states(self, start: np.ndarray, arc: tuple[float, float, float]) -> np.ndarray:
         """Second-level states of a branch, deepest (its target) first (S_r2 of MT-RRT_3D)."""
@@ -321,7 +382,219 @@ def _rows(arcs, rows: slice):
 
 
 def plan_multi_target(scene, config: PlannerConfig, rng: np.random.Generator) -> Plan:
-    """Plan a tree-like path to every reachable target (MT-RRT_2D / MT-RRT_3D)."""
+    """
+    Plan a tree-like path to every reachable target (MT-RRT_2D / MT-RRT_3D).
+
+    With `config.budget_s` the search is anytime: rounds of new forests run until the budget
+    is spent (at least one round), and the shortest plan is returned.
+    """
+    if config.search == 'thesis':
+        return _plan_thesis(scene, config, rng)
+    if config.search != 'tree':
+        raise ValueError(f'unknown search {config.search!r}')
+    t0 = time.perf_counter()
+    planner = _Planner(scene, config, rng)
+    # With an entry choice, first as from the nominal entry point alone (then moved), so
+    # that the plan is never longer than the single entry's for a seed; then free.
+    best = _tree_round(planner, config, nominal=planner.choice)
+    rounds = 1
+    if planner.choice:
+        found = _tree_round(planner, config)
+        rounds += 1
+        if _better(found, best):
+            best = found
+    if config.budget_s is not None:
+        end = t0 + config.budget_s
+        deadline = lambda: time.perf_counter() >= end  # noqa: E731
+        best[0].improve(ANYTIME_PASSES, deadline)
+        # Anytime: new forests, more trunks grown in full, the local search to its end, then
+        # random cuts of a few edges at once (ruin and recreate).
+        wider = replace(config, candidates=2 * config.candidates,
+                        full_candidates=max(3, config.full_candidates),
+                        improve_passes=ANYTIME_PASSES)
+        while not deadline():
+            found = _tree_round(planner, wider, deadline, nominal=planner.choice and rounds % 2)
+            if found is None:
+                break
+            rounds += 1
+            _perturb(found[0], rng, deadline)
+            if _better(found, best):
+                best = found
+    tree, unreached = best
+    builder = PlanBuilder()
+    tree.write(builder, planner.names)
+    elapsed = time.perf_counter() - t0
+    return builder.build(scene.name, scene.dimension, scene.kappa0, 'multi-target', unreached,
+                         elapsed, {'search_rounds': rounds})
+
+
+ANYTIME_PASSES = 50      # local-search sweeps of the anytime search (it stops at no gain)
+PERTURB_TRIES = 30       # random multi-edge cuts tried per anytime round
+
+
+def _perturb(tree: SearchTree, rng: np.random.Generator, deadline) -> None:
+    """Cut two or three random edges at once and regrow; keep what shortens the tree."""
+    for _ in range(PERTURB_TRIES):
+        if deadline():
+            return
+        live = [e for e in range(len(tree.edges)) if tree.alive[e]
+                and tree.edges[e].parent is not None]
+        if len(live) < 2:
+            return
+        k = min(len(live), int(rng.integers(2, 4)))
+        if tree.try_regrow([int(e) for e in rng.choice(live, k, replace=False)]):
+            tree.improve(1, deadline)
+
+
+def _better(a: tuple, b: tuple) -> bool:
+    """Whether round a beats round b: fewer targets set aside, then a shorter tree."""
+    return (len(a[1]), a[0].length) < (len(b[1]), b[0].length)
+
+
+def _tree_round(planner: _Planner, config: PlannerConfig, deadline=None,
+                nominal: bool = False) -> tuple[SearchTree, list[str]] | None:
+    """
+    One round of the tree search: trunks to the farthest targets, cheapest attachment, local
+    search. Returns the tree and the names of the targets set aside; None when the deadline
+    came before the tree was whole.
+
+    `nominal` (a scene with entry candidates or a region): the tree is grown from the
+    nominal entry point, as from a single one, and then the local search may move every
+    insertion to any entry point; this round is never worse than the single entry's.
+
+    As MT-RRT: while targets remain, the farthest one gets a full insertion (ST-RRT forest);
+    its shortest few routes are each tried as the trunk with everything then attachable
+    grown onto the tree, and the one leaving the least to insert is kept.
+    """
+    choice = planner.choice
+    roots = root_options(planner.scene, planner.checker, planner.targets, config,
+                         nominal=nominal and choice)
+    tree = SearchTree(planner.reach_all, len(planner.targets), config.retraction_spacing, roots)
+    planner.choice = choice and not nominal
+    try:
+        grown = _grow_trunks(planner, config, tree, deadline)
+    finally:
+        planner.choice = choice
+    if grown is None:
+        return None
+    tree.improve(config.improve_passes, deadline)
+    if nominal and choice:
+        tree.roots = root_options(planner.scene, planner.checker, planner.targets, config)
+        tree.improve(config.improve_passes, deadline)
+    return tree, grown
+
+
+def _grow_trunks(planner: _Planner, config: PlannerConfig, tree: SearchTree,
+                 deadline) -> list[str] | None:
+    """Add trunks to the farthest targets left and grow; return the targets set aside."""
+    remaining = set(range(len(planner.targets)))
+    unreached: list[str] = []
+    while remaining:
+        if deadline is not None and deadline():
+            return None
+        far = max(remaining, key=planner.entry_distance)
+        result = planner.full_insertion(far)
+        if result is None:
+            remaining.discard(far)
+            unreached.append(planner.names[far])
+            continue
+        paths = _diverse(result.tree_paths, max(1, config.candidates), config.diversity)
+        rest = remaining - {far}
+        if len(paths) > config.full_candidates and rest:
+            paths = _rank_trunks(planner, paths, sorted(rest))[:max(1, config.full_candidates)]
+        best = None
+        for arcs in paths:
+            mark = tree.mark()
+            tree.add_path(arcs, far)
+            left = tree.grow(rest)
+            # A target left over costs at least its distance from the entry later.
+            score = tree.length + sum(planner.entry_distance(j) for j in left)
+            if best is None or score < best[0]:
+                best = (score, arcs)
+            tree.undo(mark)
+        tree.add_path(best[1], far)
+        remaining = tree.grow(rest)
+    return unreached
+
+
+def _rank_trunks(planner: _Planner, paths: list, order: list[int]) -> list:
+    """
+    Return candidate trunks, best first, by a quick bound on their whole plan.
+
+    Score: the trunk, plus for each other target the shortest single arc from one of the
+    trunk's retraction states (or its entry distance): one vectorized reachability test for
+    every candidate, before the few best are grown in full.
+    """
+    spacing = planner.config.retraction_spacing
+    states = [retraction_states(arcs, spacing) for arcs in paths]
+    arcs_all, ok = planner.reach_all(np.concatenate(states), np.asarray(order))
+    cost = np.where(ok, arcs_all.length, np.inf)
+    fallback = np.array([planner.entry_distance(j) for j in order])
+    scores, offset = [], 0
+    for arcs, st in zip(paths, states):
+        best = cost[offset:offset + len(st)].min(axis=0)
+        offset += len(st)
+        scores.append(sum(a.length for a in arcs) + float(np.minimum(best, fallback).sum()))
+    return [paths[i] for i in np.argsort(scores, kind='stable')]
+
+
+def choose_entry(scene, goal: np.ndarray, others: np.ndarray, rng: np.random.Generator,
+                 config: PlannerConfig | None = None, checker: ArcChecker | None = None
+                 ) -> tuple[np.ndarray, tuple[PathArc, ...]] | None:
+    """
+    Choose where a new insertion toward `goal` enters: the hook of a closed-loop procedure.
+
+    One ST-RRT forest whose trees start at the entry points (candidates, or points of the
+    region; the one entry point otherwise) grows to `goal`; its shortest few routes are
+    ranked by the whole-plan bound of MT-RRT's trunk choice (the route, plus the shortest
+    single arc from its retraction states to each of `others`, or their entry distance).
+
+    :param goal: (3,) [m] the target the insertion aims at (e.g. predicted to its arrival)
+    :param others: (n, 3) [m] the targets still to visit after it
+    :returns: (entry frame (4, 4) of the chosen route, the route's arcs), None if no route
+    """
+    config = config or default_config(scene)
+    checker = checker or checker_for(scene, config)
+    goal = np.asarray(goal, dtype=float)
+    others = np.asarray(others, dtype=float).reshape(-1, 3)
+    choice = has_entry_choice(scene)
+    if choice and getattr(scene, 'entry_region', None) is not None:
+        region = scene.entry_region
+        lo, hi = np.asarray(region.min), np.asarray(region.max)
+        starts = np.concatenate([nearest_entry(scene, goal)[None],
+                                 lo + (hi - lo) * rng.random((config.rrt.trees - 1, 3))])
+    else:
+        starts = entry_points(scene)
+    if len(checker.obstacles):
+        free = checker.obstacles.distance(starts) >= checker.margin
+        starts = starts[free] if free.any() else starts[:1]
+    problem = Problem(entry_pose(scene), goal, scene.target_radius, scene.kappa0, checker,
+                      free_orientation=scene.entry_direction is None, planar=scene.planar,
+                      max_turn=scene.max_turn, kappa_min=config.kappa_min,
+                      starts=starts if choice else None)
+    result = st_rrt(problem, replace(config.rrt, max_iterations=config.rrt.max_iterations *
+                                     config.retry_factor), rng)
+    if not result.ok:
+        return None
+    paths = _diverse(result.tree_paths, max(1, config.candidates), config.diversity)
+    best = None
+    for arcs in paths:
+        score = sum(a.length for a in arcs)
+        if len(others):
+            states = retraction_states(arcs, config.retraction_spacing)
+            table, ok = single_arcs(states, others, scene.kappa0, checker, scene.planar,
+                                    scene.max_turn, config.kappa_min, config.branch_max_length)
+            fallback = np.array([np.linalg.norm(t - nearest_entry(scene, t)) for t in others])
+            near = np.where(ok, table.length, np.inf).min(axis=0)
+            score += float(np.minimum(near, fallback).sum())
+        if best is None or score < best[0]:
+            best = (score, arcs)
+    arcs = best[1]
+    return arcs[0].start, arcs
+
+
+def _plan_thesis(scene, config: PlannerConfig, rng: np.random.Generator) -> Plan:
+    """MT-RRT as the pseudocode of 4.3: branches off the trunk, deepest state first."""
     t0 = time.perf_counter()
     planner = _Planner(scene, config, rng)
     builder = PlanBuilder()
