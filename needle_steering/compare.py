@@ -191,7 +191,7 @@ class _Matcher:
                     return found
             return None
         if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-            a, b = np.asarray(a), np.asarray(b)
+            a, b = np.asarray(a).ravel(), np.asarray(b).ravel()  # rosbags' arrays are 1-D
             if a.shape != b.shape:
                 return f'{path}[len]', len(a), len(b)
             if a.dtype.kind == 'f' or b.dtype.kind == 'f':

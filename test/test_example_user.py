@@ -22,6 +22,6 @@ def test_estimator_reproduces_the_recorded_estimates(ros_node_process, bag_recor
     ros_node_process('needle_steering.ros.curvature_estimator_node',
                      {'scene_file': ROOT / 'config/scenes/short-3d-2.yaml'})
     recording = bag_recorder(['/needle/kappa_max'])  # waits for the estimator's publisher
-    bag_replay(BAG, ['/needle/tip_pose', '/needle/command'], speed=4,
+    bag_replay(BAG, ['/needle/tip_pose', '/needle/command'], speed=2,
                wait_for=['curvature_estimator'])
     assert_bags_agree(BAG, recording.stop(), ['/needle/kappa_max'])

@@ -22,7 +22,7 @@ SCENE = ROOT / 'config' / 'scenes' / 'short-3d-2.yaml'
 ESTIMATOR = 'needle_steering.ros.curvature_estimator_node'
 KAPPA = '/needle/kappa_max'
 REPLAYED = ['/needle/tip_pose', '/needle/command']
-SPEED = 4.0  # the estimator keeps up with every best-effort tip pose (max speed drops some)
+SPEED = 2.0  # the estimator gets every best-effort tip pose, also on a loaded machine
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(300)]
 
@@ -55,10 +55,13 @@ def test_recorded_estimates_agree_with_the_sample_bag(ros_node_process, bag_repl
 
 def test_another_window_differs_and_compare_names_where(ros_node_process, bag_replay,
                                                         tmp_path, capsys):
-    ros_node_process(ESTIMATOR, {'scene_file': SCENE, 'window_intervals': 3})
+    node = ros_node_process(ESTIMATOR, {'scene_file': SCENE, 'window_intervals': 3},
+                            node_name='curvature_estimator')  # waits until it is in the graph
+    assert node.alive
     out = tmp_path / 'estimates'
-    bag_replay(BAG, REPLAYED, speed=SPEED, wait_for=['curvature_estimator'], record=out,
-               record_topics=[KAPPA])
+    result = bag_replay(BAG, REPLAYED, speed=SPEED, wait_for=['curvature_estimator'],
+                        record=out, record_topics=[KAPPA])
+    assert result.returncode == 0 and result.record == out
     assert set(read_bag(out).types) == {KAPPA}
     capsys.readouterr()
     assert main(['compare', str(BAG), str(out), '--topics', KAPPA]) == 1
