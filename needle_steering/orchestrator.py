@@ -9,7 +9,7 @@ topic of qos.TOPIC_TYPES to a rosbag2 MCAP bag and watches the run.
 
 Time: every node runs on simulated time (`use_sim_time`) and /clock advances in lockstep.
 Each timer-driven node has a gate (NodeSpec.gate): a topic it publishes at each tick of its
-timer, stamped with the tick (the tracker's samples, the device's truth, the estimator's
+timer, stamped with the tick (the tracker's status, the device's truth, the estimator's
 kappa_max, the replanner's command, stamped one interval ahead). After each clock step the
 orchestrator waits until every gate due by then has shown its stamp, so no node falls behind
 and none misses a tick, whatever the speed: the run is exact (no tracker sample lost, the
@@ -1025,10 +1025,19 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
     tracker = outcome.message_counts.get('/needle/tip_pose', 0)
     # Samples at 0, 1 / rate, ... up to the last clock step.
     expected = math.floor(outcome.sim_time_s * closed_loop.scene.tracking.rate_hz + 1e-9) + 1
+    # With dropouts and latency (docs/world.md) fewer samples go out than ticks: the
+    # tracker's status, one per tick, says whether it kept up.
+    ticks = outcome.message_counts.get(TRACKER_STATUS_TOPIC)
+    truth = closed_loop.scene.world.tracker
+    lossy = truth.dropout_rate > 0.0 or truth.latency_s > 0.0
+    kept_up = tracker if ticks is None or not lossy else ticks
     print(f'{outcome.message}: {outcome.sim_time_s:.2f} s simulated in '
           f'{outcome.wall_time_s:.2f} s wall ({outcome.speed:.1f}x); tracker messages '
-          f'{tracker} of {expected}', file=err)
-    if outcome.status in ('done', 'timeout') and tracker < expected:
+          f'{tracker} of {expected}'
+          f'{f" ({ticks} ticks; the world drops and delays samples)" if lossy else ""}',
+          file=err)
+    if outcome.status in ('done', 'timeout') and kept_up < expected:
+        tracker = kept_up
         print(f'warning: {expected - tracker} of {expected} tracker samples were not recorded '
               '(the nodes did not keep up)', file=err)
     for topic, count in outcome.gate_stalls.items():

@@ -138,8 +138,8 @@ def simulate_one(task: tuple) -> RunResult:
     """
     Run one seeded closed loop: task (scene, strategy, seed, delta, keep_path[, world]).
 
-    delta is in seconds, world a preset name or None (the scene's). A run that raises comes back as a RunResult with `error` set, so one bad seed does not
-    hide the others.
+    delta is in seconds, world a preset name or None (the scene's). A run that raises comes
+    back as a RunResult with `error` set, so one bad seed does not hide the others.
     """
     scene_file, strategy, seed, delta, keep_path, *rest = task
     world = rest[0] if rest else None

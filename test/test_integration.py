@@ -163,9 +163,12 @@ def clinical_run(tmp_path_factory):
     bag = tmp_path_factory.mktemp('integration-clinical') / 'bag'
     result = subprocess.run(
         [sys.executable, '-m', 'needle_steering.cli', 'run', str(SCENE), '--seed', str(SEED),
-         '--world', 'clinical', '--record', str(bag)],
-        capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)
+         '--world', 'clinical', '--record', str(bag), '--stall-timeout', '120'],
+        capture_output=True, text=True, timeout=3 * RUN_TIMEOUT_S, cwd=ROOT)
     assert result.returncode == 0, result.stdout + result.stderr
+    # An exact lockstep run (a gate that times out lets the clock go on without a node).
+    assert 'fell silent' not in result.stderr, result.stderr
+    assert 'were not recorded' not in result.stderr, result.stderr
     out = bag.parent / 'report.json'
     subprocess.run([sys.executable, '-m', 'needle_steering.cli', 'report', str(bag), '--json',
                     str(out)], check=True, capture_output=True, timeout=120, cwd=ROOT)
