@@ -341,7 +341,7 @@ def test_procedure_resumes_after_the_tracker_faults(faulty_tracker_run, tmp_path
     code, stderr, bag, contents = faulty_tracker_run
     assert code == 0, stderr
     assert 'procedure done' in stderr
-    assert 'warning: /needle/tip_pose fell silent' in stderr
+    assert 'warning: /needle/tracker_status fell silent' in stderr  # its gate
     after_gap = [c for _, c in commands(contents)
                  if c.stamp - DELTA > GAP_START + GAP_DURATION and c.kind == 'insert']
     assert after_gap, 'no insertion after the gap'
