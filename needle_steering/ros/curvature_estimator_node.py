@@ -188,7 +188,7 @@ class CurvatureEstimatorNode(Node):
         self._counts['poses_received'] += 1
         self._positions.append((stamp_ns, pose[:3, 3]))
         self._catch_up(stamp_ns)
-        if self._statuses:
+        if self._statuses or self._status_sub.get_publisher_count() > 0:
             self._close_delivered()
             return
         # Every interval that ended at or before this stamp has all its positions now.

@@ -52,6 +52,12 @@ ESTIMATE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10,
     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
+# The tracker's status: every one counts, and one published before a controller matched (the
+# first ticks) must still reach it.
+STATUS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=25,
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
 # Topics the project adds to the contract of topics.md.
 COMMAND_TOPIC = '/needle/command'
 PLAN_MARKERS_TOPIC = '/needle/plan_markers'
@@ -97,7 +103,7 @@ TOPIC_QOS = {
     KAPPA_TOPIC: ESTIMATE_QOS,
     JOINT_STATES_TOPIC: SENSOR_QOS,
     SCENE_TOPIC: LATCHED_QOS,
-    TRACKER_STATUS_TOPIC: ESTIMATE_QOS,
+    TRACKER_STATUS_TOPIC: STATUS_QOS,
 }
 
 RECORDING_DEPTH = 100

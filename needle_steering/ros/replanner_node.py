@@ -300,6 +300,8 @@ class ReplannerNode(Node):
     def _measured(self, t: int) -> bool:
         """Whether the measurements of boundary t [ns] are in (module docstring)."""
         if not self._statuses:
+            if self._status_sub.get_publisher_count() > 0:
+                return False  # a tracker that says when it is done: wait for it
             return self._seen['tip'] >= t and self._seen['anatomy'] >= t
         due = [s for s in self._statuses if s >= t]
         if not due:
