@@ -163,9 +163,12 @@ def clinical_run(tmp_path_factory):
     bag = tmp_path_factory.mktemp('integration-clinical') / 'bag'
     result = subprocess.run(
         [sys.executable, '-m', 'needle_steering.cli', 'run', str(SCENE), '--seed', str(SEED),
-         '--world', 'clinical', '--record', str(bag)],
-        capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)
+         '--world', 'clinical', '--record', str(bag), '--stall-timeout', '120'],
+        capture_output=True, text=True, timeout=3 * RUN_TIMEOUT_S, cwd=ROOT)
     assert result.returncode == 0, result.stdout + result.stderr
+    # An exact lockstep run (a gate that times out lets the clock go on without a node).
+    assert 'fell silent' not in result.stderr, result.stderr
+    assert 'were not recorded' not in result.stderr, result.stderr
     out = bag.parent / 'report.json'
     subprocess.run([sys.executable, '-m', 'needle_steering.cli', 'report', str(bag), '--json',
                     str(out)], check=True, capture_output=True, timeout=120, cwd=ROOT)
@@ -199,10 +202,11 @@ def test_a_clinical_ros_run_is_the_in_process_run(clinical_run):
     end = kept[-1] - 0.08
     np.testing.assert_allclose(ros_stamps[ros_stamps <= end + 1e-9], kept[kept <= end + 1e-9],
                                atol=1e-9)
-    # And the replanner issued the same commands.
+    # And the replanner issued the same commands (apart from the rounding of duty cycles
+    # through the command messages, which reaches 1e-9 here).
     got = [conv_command(m) for m in commands]
     assert len(got) >= len(record.commands) - 1
     for ros, sim in zip(got, record.commands):
         assert (ros.kind, ros.stamp) == (sim.kind, sim.stamp)
-        assert ros.length == pytest.approx(sim.length, abs=1e-12)
-        assert ros.phi == pytest.approx(sim.phi, abs=1e-12)
+        assert ros.length == pytest.approx(sim.length, abs=1e-8)
+        assert ros.phi == pytest.approx(sim.phi, abs=1e-8)

@@ -26,14 +26,13 @@ PACKAGE = Path(__file__).resolve().parent.parent / 'needle_steering'
 SCENES = PACKAGE.parent / 'config' / 'scenes'
 TRUTH_MODULES = {'needle_sim', 'tracker', 'world', 'anatomy', 'insertion_device_node',
                  'ultrasound_tracker_node'}
-# The lead's split of core/procedure.py moves the controller's motion model out of
-# needle_sim (issue 9); until then this one import is known. Nothing else may join it.
-PENDING = {('procedure.py', 'needle_sim')}
 
 
 def _controller_files():
     core = sorted((PACKAGE / 'core').glob('procedure*.py'))
-    core += [PACKAGE / 'core' / 'curvature_estimator.py']
+    core += [PACKAGE / 'core' / f'{name}.py' for name in (
+        'curvature_estimator', 'tip_estimation', 'target_motion', 'steering_law', 'torsion',
+        'duty_cycle')]
     nodes = [PACKAGE / 'ros' / name for name in ('replanner_node.py',
                                                  'curvature_estimator_node.py')]
     return core + nodes
@@ -57,7 +56,7 @@ def test_no_controller_module_imports_a_truth_module():
     for path in _controller_files():
         for module in _imported_modules(path) & TRUTH_MODULES:
             found.add((path.name, module))
-    assert found <= PENDING, f'controller modules import the truth: {sorted(found - PENDING)}'
+    assert not found, f'controller modules import the truth: {sorted(found)}'
 
 
 _TRUTH_TYPES = (World, Motion, Anatomy, NeedleInTissue, UltrasoundTracker)
