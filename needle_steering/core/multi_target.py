@@ -454,9 +454,10 @@ def _better(a: tuple, b: tuple) -> bool:
 def _tree_round(planner: _Planner, config: PlannerConfig, deadline=None,
                 nominal: bool = False) -> tuple[SearchTree, list[str]] | None:
     """
-    One round of the tree search: trunks to the farthest targets, cheapest attachment, local
-    search. Returns the tree and the names of the targets set aside; None when the deadline
-    came before the tree was whole.
+    Run one round of the tree search: trunks, cheapest attachment, local search.
+
+    Trunks go to the farthest targets left. Returns the tree and the names of the targets
+    set aside; None when the deadline came before the tree was whole.
 
     `nominal` (a scene with entry candidates or a region): the tree is grown from the
     nominal entry point, as from a single one, and then the local search may move every
