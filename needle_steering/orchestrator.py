@@ -70,6 +70,7 @@ NS_PER_S = 10**9
 EVENTS_TOPIC = '/needle/events'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 TRACKER_STATUS_TOPIC = '/needle/tracker_status'  # ros/qos.py's (no rclpy import here)
+DUTY_TOPIC = '/needle/duty_cycle'  # ros/qos.py's
 
 
 # --- The node graph -----------------------------------------------------------------------------
@@ -137,14 +138,15 @@ NODE_SPECS = (
              subscribes=('/sim/tip_pose', '/sim/targets'),
              gate=Gate(TRACKER_STATUS_TOPIC, 'tracking')),
     NodeSpec('curvature_estimator', 'needle_steering.ros.curvature_estimator_node',
-             publishes=('/needle/kappa_max', DIAGNOSTICS_TOPIC),
+             publishes=('/needle/kappa_max', DUTY_TOPIC, DIAGNOSTICS_TOPIC),
              subscribes=('/needle/tip_pose', '/needle/command', TRACKER_STATUS_TOPIC),
              gate=Gate('/needle/kappa_max', 'delta', at_zero=False)),
     NodeSpec('replanner', 'needle_steering.ros.replanner_node',
              publishes=('/needle/command', '/needle/plan', '/needle/plan_markers', EVENTS_TOPIC,
                         DIAGNOSTICS_TOPIC),
              subscribes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
-                         '/needle/kappa_max', '/needle/joint_states', TRACKER_STATUS_TOPIC),
+                         '/needle/kappa_max', DUTY_TOPIC, '/needle/joint_states',
+                         TRACKER_STATUS_TOPIC),
              gate=Gate('/needle/command', 'delta', ahead=True)),
 )
 

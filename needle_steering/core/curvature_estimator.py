@@ -494,6 +494,16 @@ class CurvatureEstimator:
         """The duty-cycle relation learnt so far (kappa_max is its value at alpha = 0)."""
         return self._duty.model if self._duty is not None else DutyCycleModel()
 
+    @property
+    def duty_power_std(self) -> float:
+        """The standard deviation of the learnt power (its prior's when nothing was learnt)."""
+        return self._duty.power_std if self._duty is not None else 0.0
+
+    @property
+    def duty_fits(self) -> int:
+        """How many curvature fits the duty-cycle relation rests on."""
+        return self._duty.count if self._duty is not None else 0
+
     def _bend(self, alpha: float) -> float:
         """Return the fraction of kappa_max that duty cycle alpha bends at."""
         return float(self.duty_model.bend(alpha))

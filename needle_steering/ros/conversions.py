@@ -28,6 +28,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.curvature_estimator import CurvatureEstimate
 from ..core.datatypes import IntervalCommand
+from ..core.duty_cycle import DutyCycleModel
 from ..core.kinematics import interval_profile, make_pose, Phase
 from ..core.scene import Obstacle
 from .interfaces import message_type, type_name  # noqa: F401 (re-exported)
@@ -639,6 +640,23 @@ def kappa_from_msg(msg: Any) -> CurvatureEstimate:
     """Return the estimate of a /needle/kappa_max message (variance = std^2, no measurement)."""
     return CurvatureEstimate(float(msg.vector.x), float(msg.vector.y) ** 2,
                              stamp_to_seconds(msg.header.stamp), msg.vector.z > 0.5, None)
+
+
+def duty_to_msg(model: DutyCycleModel, power_std: float, fits: int,
+                stamp: Any) -> Vector3Stamped:
+    """Return the learnt duty-cycle relation as a /needle/duty_cycle message (x p, y std, z n)."""
+    msg = Vector3Stamped()
+    msg.header.stamp = _time_msg(stamp)
+    msg.vector.x = float(model.power)
+    msg.vector.y = float(power_std)
+    msg.vector.z = float(fits)
+    return msg
+
+
+def duty_from_msg(msg: Any) -> DutyCycleModel | None:
+    """Return the duty-cycle relation of a /needle/duty_cycle message (None if malformed)."""
+    power = float(msg.vector.x)
+    return DutyCycleModel(power) if math.isfinite(power) and power > 0.0 else None
 
 
 def joint_state_to_msg(depth: float, rotation: float, stamp: Any) -> JointState:

@@ -45,11 +45,12 @@ from sensor_msgs.msg import TimeReference
 from trajectory_msgs.msg import JointTrajectory
 
 from .clock_ticks import create_ticks
-from .conversions import (diagnostics_to_msg, interval_command_from_msg, kappa_to_msg,
+from .conversions import (diagnostics_to_msg, duty_to_msg, interval_command_from_msg,
+                          kappa_to_msg,
                           nanoseconds_to_stamp, pose_from_msg, stamp_to_nanoseconds,
                           tracker_status_from_msg)
 from .node_main import declare_delta, declare_preoperative_scene, float_range, run_node
-from .qos import COMMAND_TOPIC, KAPPA_TOPIC, TOPIC_QOS, TRACKER_STATUS_TOPIC
+from .qos import COMMAND_TOPIC, DUTY_TOPIC, KAPPA_TOPIC, TOPIC_QOS, TRACKER_STATUS_TOPIC
 from ..core.curvature_estimator import CurvatureEstimate, CurvatureEstimator
 from ..core.datatypes import IntervalCommand
 
@@ -141,6 +142,8 @@ class CurvatureEstimatorNode(Node):
                         'commands_received': 0, 'commands_rejected': 0, 'intervals_closed': 0,
                         'estimates_accepted': 0}
 
+        self._duty_pub = self.create_publisher(Vector3Stamped, DUTY_TOPIC,
+                                               TOPIC_QOS[DUTY_TOPIC])
         self._kappa_pub = self.create_publisher(Vector3Stamped, KAPPA_TOPIC,
                                                 TOPIC_QOS[KAPPA_TOPIC])
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
@@ -286,6 +289,11 @@ class CurvatureEstimatorNode(Node):
         accepted = closed is not None and closed.accepted
         self._counts['estimates_accepted'] += int(accepted)
         estimate = self._estimator.estimate
+        # The duty-cycle relation first: the replanner takes both of a boundary together.
+        self._duty_pub.publish(duty_to_msg(self._estimator.duty_model,
+                                           self._estimator.duty_power_std,
+                                           self._estimator.duty_fits,
+                                           nanoseconds_to_stamp(end_ns)))
         self._kappa_pub.publish(kappa_to_msg(
             CurvatureEstimate(estimate.kappa, estimate.variance, end_ns / _NS_PER_S, accepted,
                               estimate.measurement, estimate.reason),

@@ -62,6 +62,10 @@ STATUS_QOS = QoSProfile(
 COMMAND_TOPIC = '/needle/command'
 PLAN_MARKERS_TOPIC = '/needle/plan_markers'
 KAPPA_TOPIC = '/needle/kappa_max'
+# The duty-cycle relation the estimator has learnt (geometry_msgs/Vector3Stamped: x = the
+# power p of kappa_max (1 - alpha)^p, y = its std, z = the fits it rests on), published at
+# every boundary just before kappa_max, with the same stamp.
+DUTY_TOPIC = '/needle/duty_cycle'
 JOINT_STATES_TOPIC = '/needle/joint_states'
 SCENE_TOPIC = '/sim/scene'
 # The tracker's progress (sensor_msgs/TimeReference): header.stamp the sample time it has
@@ -83,6 +87,7 @@ TOPIC_TYPES = {
     COMMAND_TOPIC: 'trajectory_msgs/msg/JointTrajectory',
     PLAN_MARKERS_TOPIC: 'visualization_msgs/msg/MarkerArray',
     KAPPA_TOPIC: 'geometry_msgs/msg/Vector3Stamped',
+    DUTY_TOPIC: 'geometry_msgs/msg/Vector3Stamped',
     JOINT_STATES_TOPIC: 'sensor_msgs/msg/JointState',
     SCENE_TOPIC: 'std_msgs/msg/String',
     TRACKER_STATUS_TOPIC: 'sensor_msgs/msg/TimeReference',
@@ -101,6 +106,7 @@ TOPIC_QOS = {
     COMMAND_TOPIC: COMMAND_QOS,
     PLAN_MARKERS_TOPIC: LATCHED_QOS,
     KAPPA_TOPIC: ESTIMATE_QOS,
+    DUTY_TOPIC: ESTIMATE_QOS,
     JOINT_STATES_TOPIC: SENSOR_QOS,
     SCENE_TOPIC: LATCHED_QOS,
     TRACKER_STATUS_TOPIC: STATUS_QOS,

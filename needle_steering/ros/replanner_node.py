@@ -57,14 +57,15 @@ from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
 from .clock_ticks import create_ticks
-from .conversions import (diagnostics_to_msg, event_to_msg, interval_command_to_msg,
-                          kappa_from_msg, markers_to_obstacles, nanoseconds_to_stamp,
-                          plan_tree_to_markers, pose_from_msg, positions_from_pose_array,
-                          positions_to_path, stamp_to_nanoseconds, tracker_status_from_msg)
+from .conversions import (diagnostics_to_msg, duty_from_msg, event_to_msg,
+                          interval_command_to_msg, kappa_from_msg, markers_to_obstacles,
+                          nanoseconds_to_stamp, plan_tree_to_markers, pose_from_msg,
+                          positions_from_pose_array, positions_to_path, stamp_to_nanoseconds,
+                          tracker_status_from_msg)
 from .node_main import (declare_delta, declare_preoperative_scene, declare_seed, float_range,
                         run_node)
-from .qos import (COMMAND_TOPIC, JOINT_STATES_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC,
-                  recording_qos, TOPIC_QOS, TRACKER_STATUS_TOPIC)
+from .qos import (COMMAND_TOPIC, DUTY_TOPIC, JOINT_STATES_TOPIC, KAPPA_TOPIC,
+                  PLAN_MARKERS_TOPIC, recording_qos, TOPIC_QOS, TRACKER_STATUS_TOPIC)
 from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
 from ..core.procedure import ProcedureConfig, ReplanningProcedure
 
@@ -154,11 +155,13 @@ class ReplannerNode(Node):
         self._queue: list[tuple[int, int, object]] = []  # (stamp, order, measurement) > next
         self._tip: TipMeasurement | None = None          # newest observed (valid) pose
         self._anatomy: AnatomyMeasurement | None = None  # newest observed anatomy
-        self._seen = {'tip': -math.inf, 'anatomy': -math.inf, 'kappa': -math.inf}
+        self._seen = {'tip': -math.inf, 'anatomy': -math.inf, 'kappa': -math.inf,
+                      'duty': -math.inf}
         self._statuses: dict[int, int | None] = {}  # tracker status: stamp -> delivered
         self._targets: dict[int, np.ndarray] = {}
         self._obstacles: dict[int, tuple] = {}
         self._kappa = self._scene.kappa0
+        self._duty = None
         self._in_flight: IntervalCommand | None = None
         self._depth = 0.0        # commanded insertion depth [m] (command trajectory positions)
         self._rotation = 0.0     # commanded shaft rotation [rad]
@@ -191,6 +194,8 @@ class ReplannerNode(Node):
             recording_qos(TOPIC_QOS['/needle/obstacles']))
         self._kappa_sub = self.create_subscription(
             Vector3Stamped, KAPPA_TOPIC, self._on_kappa, TOPIC_QOS[KAPPA_TOPIC])
+        self._duty_sub = self.create_subscription(
+            Vector3Stamped, DUTY_TOPIC, self._on_duty, TOPIC_QOS[DUTY_TOPIC])
         # The device's joint state (its encoders, not the simulation truth) says whether it
         # executed a command: one that came late it refused, and held.
         self._joints_sub = self.create_subscription(
@@ -274,6 +279,14 @@ class ReplannerNode(Node):
         self._kappa = estimate.kappa
         self._counts['kappa_received'] += 1
         self._seen['kappa'] = max(self._seen['kappa'], stamp_to_nanoseconds(msg.header.stamp))
+        self._advance()
+
+    def _on_duty(self, msg: Vector3Stamped) -> None:
+        model = duty_from_msg(msg)
+        if model is None:
+            return
+        self._duty = model
+        self._seen['duty'] = max(self._seen['duty'], stamp_to_nanoseconds(msg.header.stamp))
         self._advance()
 
     def _on_joints(self, msg: JointState) -> None:
@@ -364,7 +377,10 @@ class ReplannerNode(Node):
 
     def _ready(self) -> bool:
         t = self._next_ns
-        kappa_ok = self._updates == 0 or self._seen['kappa'] >= t
+        # kappa_max and the duty-cycle relation of boundary t (a bag or an estimator
+        # without the latter: the thesis' linear relation).
+        kappa_ok = self._updates == 0 or self._seen['kappa'] >= t and (
+            self._seen['duty'] >= t or self._duty_sub.get_publisher_count() == 0)
         # Whether the motion in flight was executed: the device's joint state at t, when a
         # device publishes one (a bag without it, or no device: taken as executed).
         moving = self._in_flight is not None and self._in_flight.kind != 'hold'
@@ -409,7 +425,7 @@ class ReplannerNode(Node):
                 'event': 'procedure_started', 'strategy': self._strategy, 'seed': self._seed,
                 'scene': self._scene.name, 'delta': self._delta, 'stamp': t}))
         command, events = self._procedure.update(t, self._tip, self._anatomy, self._kappa,
-                                                 self._in_flight)
+                                                 self._in_flight, self._duty)
         if self._delay_s > 0.0 and self._delay_from_ns <= t_ns < self._delay_to_ns:
             time.sleep(self._delay_s)  # fault injection: planning that overruns its deadline
         for event in events:
