@@ -296,6 +296,7 @@ class BagContents:
     types: dict[str, str]                # topic -> interface type
     recovered: bool = False              # True when read by crash recovery, see `loss`
     loss: LossReport | None = None
+    namespace: str = '/'                 # recorded under (without_namespace): '/', '/rig1'
     by_topic: dict[str, list[BagMessage]] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -313,6 +314,48 @@ class BagContents:
     def counts(self) -> dict[str, int]:
         """Messages per topic."""
         return {topic: len(messages) for topic, messages in self.by_topic.items()}
+
+
+# Topics every closed-loop bag has; their prefix is the namespace the run was recorded under.
+_NAMESPACE_MARKERS = ('/needle/events', '/sim/tip_pose', '/needle/tip_pose')
+
+
+def bag_namespace(topics) -> str:
+    """
+    Return the namespace a closed-loop bag was recorded under ('/' for none).
+
+    A run under `--namespace rig1` records /rig1/needle/events etc.: the prefix before the
+    first marker topic found (events, true or tracked tip pose) is the namespace.
+    """
+    topics = set(topics)
+    for marker in _NAMESPACE_MARKERS:
+        if marker in topics:
+            return '/'
+        for topic in sorted(topics):
+            if topic.endswith(marker) and len(topic) > len(marker):
+                return topic[:-len(marker)]
+    return '/'
+
+
+def without_namespace(contents: BagContents) -> BagContents:
+    """
+    Return the bag's contents under the contract's topic names, its namespace noted.
+
+    /NS/needle/tip_pose becomes /needle/tip_pose, /NS/clock becomes /clock; a topic outside
+    the namespace keeps its name. A bag without a namespace is returned as it is.
+    """
+    namespace = bag_namespace(contents.types)
+    if namespace == '/':
+        return contents
+    prefix = namespace + '/'
+
+    def strip(topic: str) -> str:
+        return topic[len(namespace):] if topic.startswith(prefix) else topic
+
+    messages = [BagMessage(strip(m.topic), m.msgtype, m.log_time_ns, m.message)
+                for m in contents.messages]
+    return BagContents(contents.path, messages, {strip(t): v for t, v in contents.types.items()},
+                       contents.recovered, contents.loss, namespace)
 
 
 def _mcap_file(path: Path) -> Path:

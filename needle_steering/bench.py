@@ -30,7 +30,7 @@ import zlib
 
 import numpy as np
 
-from .cli import int_arg, positive_float
+from .cmdline import int_arg, positive_float, scene_path
 from .core.kinematics import arc_transform
 from .core.multi_target import checker_for, default_config, entry_pose, plan_scene
 from .core.plan import write_json_atomic
@@ -85,26 +85,6 @@ THESIS_44 = {  # scene: strategy: cost mean, std; time mean, std
 }
 THESIS_412_TIME_RATIO_18 = {'workspace-small': 157.0, 'workspace-large': 145.0}
 THESIS_56_COST_RATIO = 0.64  # Fig. 5.6: the cost "drops by an average of 36%"
-
-
-def scene_path(name: str) -> Path:
-    """
-    Return the file of a packaged scene.
-
-    Looks in config/scenes of the source tree next to the package, then in
-    share/needle_steering/config/scenes of the install prefix.
-
-    :param name: scene name, with or without `.yaml`
-    :raises FileNotFoundError: when neither holds it
-    """
-    stem = name[:-5] if name.endswith('.yaml') else name
-    places = (Path(__file__).resolve().parent.parent / 'config' / 'scenes',
-              Path(sys.prefix) / 'share' / 'needle_steering' / 'config' / 'scenes')
-    for place in places:
-        path = place / f'{stem}.yaml'
-        if path.is_file():
-            return path
-    raise FileNotFoundError(f'scene {stem!r} not found in {" or ".join(map(str, places))}')
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,5 @@
 """
-The `needle-steering` command line (../contracts/cli.md).
+The `needle-steering` command line (docs/cli.md).
 
 Exit codes: 0 success, 2 bad input (one line naming what is wrong, nothing written),
 1 a failure of the run itself.
@@ -9,59 +9,10 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
-import math
-import os
-from pathlib import Path
 import sys
 
-EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
-
-
-class BadInput(Exception):
-    """Input the user can fix; reported on one line with exit code 2."""
-
-
-class RunFailure(Exception):
-    """A failure of the run itself (e.g. ROS 2 cannot start); one line, exit code 1."""
-
-
-def init_ros(context, domain_id: int) -> None:
-    """
-    Initialise an rclpy context; a failure (rmw, discovery or security settings) is RunFailure.
-
-    With ROS_SECURITY_STRATEGY=Enforce, for one, a process without valid keys cannot start.
-    """
-    import rclpy
-    try:
-        rclpy.init(context=context, domain_id=domain_id)
-    except Exception as exc:  # noqa: BLE001 - rclpy's RCLError lives in a private module
-        raise RunFailure(f'cannot start ROS 2: {" ".join(str(exc).split())}') from None
-
-
-def int_arg(low: int | None = None, high: int | None = None):
-    """Return an argparse type: an integer in [low, high] (None: unbounded on that side)."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f'not an integer: {text!r}') from None
-        if low is not None and value < low or high is not None and value > high:
-            bounds = f'at least {low}' if high is None else f'in {low}..{high}'
-            raise argparse.ArgumentTypeError(f'must be {bounds}, got {value}')
-        return value
-
-    return parse
-
-
-def positive_float(text: str) -> float:
-    """Argparse type: a positive, finite number."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'not a number: {text!r}') from None
-    if not (value > 0.0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f'must be a positive number, got {text}')
-    return value
+from .cmdline import (BadInput, check_output, EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK,
+                      resolve_scene, RunFailure)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -73,30 +24,15 @@ class _Parser(argparse.ArgumentParser):
 
 def _load_scene(path: str):
     from .core.scene import load_scene
-    return load_scene(path)
-
-
-def _check_output(path: str | None, what: str) -> None:
-    """Refuse an output path that cannot be written, before any work is done."""
-    if path is None:
-        return
-    p = Path(path)
-    if p.is_dir():
-        raise BadInput(f'{what} {path}: is a directory')
-    parent = p.parent if str(p.parent) else Path('.')
-    existing = parent
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir() or not os.access(existing, os.W_OK):
-        raise BadInput(f'{what} {path}: cannot write there')
+    return load_scene(resolve_scene(path))
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
     """Plan a scene preoperatively and write the plan (and its figure)."""
     from .core.multi_target import default_config, plan_scene
     from .core.plan import write_plan
-    _check_output(args.output, '-o')
-    _check_output(args.plot, '--plot')
+    check_output(args.output, '-o')
+    check_output(args.plot, '--plot')
     scene = _load_scene(args.scene)
     strategy = 'multi' if args.strategy == 'multi' else 'sequential'
     config = default_config(scene)

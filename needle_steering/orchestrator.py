@@ -53,97 +53,21 @@ from typing import IO
 
 import yaml
 
-from .cli import _check_output, BadInput, init_ros, int_arg, positive_float
+from .cmdline import BadInput, check_output, int_arg, positive_float, resolve_scene, speed_arg
+from .ros.graph import Gate, NODE_NAMES, NODE_SPECS, NodeSpec  # noqa: F401 (Gate: API)
+from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
+                     environment, init_ros, network_environment)
 
-NODE_NAMES = ('insertion_device', 'ultrasound_tracker', 'curvature_estimator', 'replanner')
-DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
 STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
-DOMAIN_ID_MAX = 232            # largest domain id Fast DDS accepts
 PROGRESS_PERIOD_S = 0.2        # wall [s] between progress line updates
 NS_PER_S = 10**9
 
-EVENTS_TOPIC = '/needle/events'
-DIAGNOSTICS_TOPIC = '/diagnostics'
 
-
-# --- The node graph -----------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Gate:
-    """
-    A topic a node publishes at every tick of its timer, which the clock waits for.
-
-    The message of tick t is stamped t (or t + delta with `ahead`): once its stamp has been
-    seen, the node has handled time t, and the clock may go on.
-
-    :ivar topic: the topic
-    :ivar period: where the tick period comes from: 'tracking' (1 / the scene's tracking
-        rate), 'delta' (the replanning interval) or the name of one of the node's parameters
-    :ivar default_s: that parameter's default [s], when the parameters file does not set it
-        (0: the tracking period)
-    :ivar catches_up: the node publishes every tick up to the clock's time, also when the
-        clock stepped over some (the insertion device does), so its period need not divide
-        the clock step
-    :ivar at_zero: the node has a tick at t = 0 (else its first is at one period)
-    :ivar ahead: the message of tick t is stamped t + delta (the replanner's command for the
-        interval after next)
-    """
-
-    topic: str
-    period: str
-    default_s: float = 0.0
-    catches_up: bool = False
-    at_zero: bool = True
-    ahead: bool = False
-
-
-@dataclass(frozen=True)
-class NodeSpec:
-    """
-    One node process of the closed loop and the endpoints the run waits for.
-
-    :ivar name: ROS node name, also the console script (`ros2 run needle_steering NAME`)
-    :ivar module: what `python -m` runs (or a script path ending in .py)
-    :ivar publishes: topics it must publish before the clock starts
-    :ivar subscribes: topics it must subscribe to (besides /clock)
-    :ivar gate: its timer's topic, which the clock waits for at every tick; None for a node
-        that only reacts to messages
-    """
-
-    name: str
-    module: str
-    publishes: tuple[str, ...]
-    subscribes: tuple[str, ...]
-    gate: Gate | None = None
-
-
-NODE_SPECS = (
-    NodeSpec('insertion_device', 'needle_steering.ros.insertion_device_node',
-             publishes=('/sim/tip_pose', '/sim/targets', '/sim/scene', '/needle/joint_states',
-                        EVENTS_TOPIC, DIAGNOSTICS_TOPIC),
-             subscribes=('/needle/command', EVENTS_TOPIC),
-             gate=Gate('/sim/tip_pose', 'publish_period', 0.0, catches_up=True)),
-    NodeSpec('ultrasound_tracker', 'needle_steering.ros.ultrasound_tracker_node',
-             publishes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
-                        DIAGNOSTICS_TOPIC),
-             subscribes=('/sim/tip_pose', '/sim/targets'),
-             gate=Gate('/needle/tip_pose', 'tracking')),
-    NodeSpec('curvature_estimator', 'needle_steering.ros.curvature_estimator_node',
-             publishes=('/needle/kappa_max', DIAGNOSTICS_TOPIC),
-             subscribes=('/needle/tip_pose', '/needle/command'),
-             gate=Gate('/needle/kappa_max', 'delta', at_zero=False)),
-    NodeSpec('replanner', 'needle_steering.ros.replanner_node',
-             publishes=('/needle/command', '/needle/plan', '/needle/plan_markers', EVENTS_TOPIC,
-                        DIAGNOSTICS_TOPIC),
-             subscribes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
-                         '/needle/kappa_max', '/needle/joint_states'),
-             gate=Gate('/needle/command', 'delta', ahead=True)),
-)
-
+# --- The node graph (ros/graph.py) -----------------------------------------------------------
 
 def node_specs(overrides: Mapping[str, str] | None = None) -> list[NodeSpec]:
     """
@@ -286,55 +210,6 @@ def timer_plan(scene, params: Mapping, delta_s: float | None,
 
 
 # --- Environment and processes ----------------------------------------------------------------
-
-def choose_domain_id(pid: int | None = None, caller: str | None = None) -> int:
-    """
-    Return a private ROS domain id for a run: from the process id, never the caller's own.
-
-    1..99: apart from the tests' 100-199 (test/conftest.py) and below the ids that can clash
-    with ephemeral ports on Linux.
-    """
-    pid = os.getpid() if pid is None else pid
-    caller_id = os.environ.get('ROS_DOMAIN_ID', '0') if caller is None else caller
-    domain = 1 + pid % 99
-    if str(domain) == str(caller_id).strip():
-        domain = 1 + domain % 99
-    return domain
-
-
-def network_environment(discovery_range: str = 'LOCALHOST',
-                        static_peers: str = '') -> dict[str, str | None]:
-    """
-    Return the discovery variables of the graph (None: unset).
-
-    An inherited ROS_STATIC_PEERS is dropped unless given here: static peers are contacted
-    whatever the discovery range, so they would take a LOCALHOST graph off the machine.
-    """
-    return {'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery_range,
-            'ROS_STATIC_PEERS': static_peers or None}
-
-
-def child_environment(domain_id: int, discovery_range: str = 'LOCALHOST',
-                      base: Mapping[str, str] | None = None,
-                      static_peers: str = '') -> dict[str, str]:
-    """
-    Return the environment of a node process.
-
-    Loopback discovery (unless told otherwise), no static peers (unless given), the run's
-    domain id, AMENT_PREFIX_PATH (the venv prefix when unset: the PyPI wheels do not set it),
-    unbuffered output for the logs.
-    """
-    env = dict(os.environ if base is None else base)
-    for key, value in network_environment(discovery_range, static_peers).items():
-        if value is None:
-            env.pop(key, None)
-        else:
-            env[key] = value
-    env['ROS_DOMAIN_ID'] = str(int(domain_id))
-    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
-    env['PYTHONUNBUFFERED'] = '1'
-    return env
-
 
 def node_command(spec: NodeSpec, parameters: Mapping[str, object],
                  params_file: Path | str) -> list[str]:
@@ -566,25 +441,6 @@ class Progress:
             self._stream.flush()
 
 
-@contextlib.contextmanager
-def _environment(values: Mapping[str, str | None]):
-    """Set (None: unset) variables for the block (rmw reads them at init), then restore them."""
-    saved = {key: os.environ.get(key) for key in values}
-    for key, value in values.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-
-
 class ClosedLoopRun:
     """
     One run: the node processes, the in-process clock driver and recorder, the stepping loop.
@@ -732,7 +588,7 @@ class ClosedLoopRun:
         wall0 = time.monotonic()
         outcome = RunOutcome('interrupted', 'interrupted')
         gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
-        with _environment(network_environment(config.discovery_range, config.static_peers)):
+        with environment(network_environment(config.discovery_range, config.static_peers)):
             init_ros(context, config.domain_id)
             # The events executor costs this process 2.5x less CPU per message than the
             # default one (measured in a run of the real nodes); spun with a timeout (_spin).
@@ -874,29 +730,11 @@ def _write_json(path: Path, data: object) -> None:
 
 # --- Command line -------------------------------------------------------------------------------
 
-def _speed_arg(text: str) -> float | None:
-    return None if text == 'max' else positive_float(text)
-
-
 def _node_arg(text: str) -> tuple[str, str]:
     name, sep, target = text.partition('=')
     if not sep or not name or not target:
         raise argparse.ArgumentTypeError(f'expected NAME=MODULE_OR_SCRIPT, got {text!r}')
     return name, target
-
-
-def add_network_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add --domain-id and --discovery-range (shared by `run` and `replay`)."""
-    parser.add_argument('--domain-id', type=int_arg(0, DOMAIN_ID_MAX), metavar='N',
-                        help='ROS_DOMAIN_ID of the graph (default: a private one from the '
-                        "process id, never the caller's)")
-    parser.add_argument('--discovery-range', choices=DISCOVERY_RANGES, default='LOCALHOST',
-                        help='ROS_AUTOMATIC_DISCOVERY_RANGE (default: LOCALHOST, nothing '
-                        'leaves the machine; SUBNET to reach other machines)')
-    parser.add_argument('--static-peers', default='', metavar='HOSTS',
-                        help='ROS_STATIC_PEERS: semicolon-separated addresses of other '
-                        'machines to discover, whatever the range (default: none; an '
-                        'inherited ROS_STATIC_PEERS is dropped)')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -909,7 +747,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--record', metavar='BAG_DIR',
                         help='keep the rosbag2 MCAP bag (and node logs) in BAG_DIR, which must '
                         'not exist or be empty (default: a temporary bag for the report)')
-    parser.add_argument('--speed', type=_speed_arg, default=None, metavar='X',
+    parser.add_argument('--speed', type=speed_arg, default=None, metavar='X',
                         help='at most X simulated seconds per wall second (1: real time; '
                         'default "max": as fast as every node keeps up, exact)')
     parser.add_argument('--delta', type=positive_float, metavar='S',
@@ -944,13 +782,12 @@ def _check_bag_dir(path: str | None, what: str = '--record') -> None:
         raise BadInput(f'{what} {path}: exists and is not a directory')
     if p.is_dir() and any(p.iterdir()):
         raise BadInput(f'{what} {path}: exists and is not empty')
-    _check_output(str(p / 'metadata.yaml'), what)
+    check_output(str(p / 'metadata.yaml'), what)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering run`: the closed loop as ROS 2 nodes; print the report."""
     from .core.scene import load_scene
-    from .simulate import resolve_scene
     scene_file = resolve_scene(args.scene)
     load_scene(scene_file)  # SceneError: exit 2 before anything is written
     _check_bag_dir(args.record)
@@ -1048,12 +885,13 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
 
 def _print_report(bag: Path, scene_file: Path) -> None:
     """Print the report of the recorded bag (report_cli), or why there is none."""
-    from .bagio import read_bag
+    from .bagio import read_bag, without_namespace
     from .core.report import format_report
     from .core.scene import load_scene
-    from .report_cli import extract_run, report_from_bag
+    from .bag_run import extract_run, report_from_bag
     try:
-        report = report_from_bag(extract_run(read_bag(bag), load_scene(scene_file)))
+        contents = without_namespace(read_bag(bag))
+        report = report_from_bag(extract_run(contents, load_scene(scene_file)))
     except (BadInput, OSError, ValueError) as exc:
         print(f'no report: {exc}')
         return

@@ -24,14 +24,15 @@ from pathlib import Path
 import sys
 import time
 
-from .cli import BadInput, init_ros
-from .orchestrator import (_environment, _speed_arg, add_network_arguments, choose_domain_id,
-                           network_environment, NS_PER_S)
+from .cmdline import BadInput, speed_arg
+from .rosenv import (add_network_arguments, choose_domain_id, environment, init_ros,
+                     network_environment)
 
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 WAIT_TIMEOUT_S = 60.0  # wall [s] for --wait-for nodes to appear and match
 ACK_TIMEOUT_S = 5.0    # wall [s] for subscribers to acknowledge the last reliable messages
+NS_PER_S = 10**9
 
 
 @dataclass(frozen=True)
@@ -178,7 +179,7 @@ def wait_for_nodes(node, replayer: Replayer, names: Sequence[str], timeout_s: fl
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering replay` to `parser`."""
     parser.add_argument('bag', metavar='BAG_DIR', help='rosbag2 bag directory (MCAP storage)')
-    parser.add_argument('--speed', type=_speed_arg, default=1.0, metavar='X',
+    parser.add_argument('--speed', type=speed_arg, default=1.0, metavar='X',
                         help='simulated seconds per wall second (default 1: as recorded; '
                         '"max": as fast as possible)')
     parser.add_argument('--topics', nargs='+', metavar='TOPIC',
@@ -195,7 +196,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering replay`; return the exit code."""
-    from .report_cli import open_bag
+    from .bag_run import open_bag
     bag = Path(args.bag)
     contents = open_bag(bag)
     items, types = replay_items(contents, args.topics, clock=not args.no_clock)
@@ -223,7 +224,7 @@ def _replay(items: Sequence[ReplayItem], types: Mapping[str, str], args: argpars
     from rclpy.node import Node
 
     context = Context()
-    with _environment(network_environment(args.discovery_range, args.static_peers)):
+    with environment(network_environment(args.discovery_range, args.static_peers)):
         init_ros(context, domain)
         node = None
         try:

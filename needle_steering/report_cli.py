@@ -16,198 +16,14 @@ needed: the message objects are rosbags', read by field name.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field
-import json
-import math
-from pathlib import Path
 
-import numpy as np
-import yaml
-
-from .bagio import BagContents, BagMessage, read_bag
-from .cli import _check_output, BadInput
+from .bag_run import (BagRun, extract_run, open_bag, report_from_bag,  # noqa: F401
+                      SCENE_TOPIC)
+from .bagio import BagContents
+from .cmdline import check_output
 from .core.plan import write_json_atomic
-from .core.report import (compute_report, cut_length, format_report, min_obstacle_clearance,
-                          nearest_indices)
-from .core.scene import load_scene, parse_scene, Scene
-
-TIP_TOPIC = '/sim/tip_pose'
-TARGETS_TOPIC = '/sim/targets'
-EVENTS_TOPIC = '/needle/events'
-SCENE_TOPIC = '/sim/scene'
-DIAGNOSTICS_TOPIC = '/diagnostics'
-LATENCY_STATUS = 'replanner'
-LATENCY_KEY = 'replan_latency_s'
-DEADLINE_MISSES_KEY = 'deadline_misses'
-
-
-@dataclass
-class BagRun:
-    """The series of one recorded run, in header-stamp order, SI units."""
-
-    tip_stamps: np.ndarray        # (T,) [s]
-    tip_positions: np.ndarray     # (T, 3) [m]
-    target_stamps: np.ndarray     # (S,) [s]
-    target_positions: np.ndarray  # (S, n, 3) [m]
-    events: list[dict]
-    scene: Scene | None
-    latencies: np.ndarray | None  # (K,) [s]; None when no replanner diagnostics were recorded
-    deadline_misses: int | None = None  # the replanner's count; None when not recorded
-    notes: list[str] = field(default_factory=list)  # what the reader had to work around
-
-
-def _seconds(stamp) -> float:
-    return int(stamp.sec) + int(stamp.nanosec) * 1e-9
-
-
-def _position(pose) -> list[float]:
-    return [pose.position.x, pose.position.y, pose.position.z]
-
-
-def _stamped(messages: list[BagMessage]) -> tuple[np.ndarray, list]:
-    """Return header stamps [s] and the messages, sorted by stamp (stable)."""
-    stamps = np.array([_seconds(m.message.header.stamp) for m in messages], dtype=float)
-    order = np.argsort(stamps, kind='stable')
-    return stamps[order], [messages[i].message for i in order]
-
-
-def _scene_from_bag(contents: BagContents) -> Scene | None:
-    messages = contents.topic(SCENE_TOPIC)
-    if not messages:
-        return None
-    try:
-        doc = yaml.safe_load(messages[-1].message.data)
-    except yaml.YAMLError as exc:
-        raise BadInput(f'{SCENE_TOPIC}: not YAML: {" ".join(str(exc).split())}') from None
-    return parse_scene(doc, SCENE_TOPIC)
-
-
-def _replanner_values(contents: BagContents, key: str) -> list[float]:
-    """Return the values of `key` in the replanner's /diagnostics statuses, in bag order."""
-    values = []
-    for message in contents.topic(DIAGNOSTICS_TOPIC):
-        for status in message.message.status:
-            if status.name != LATENCY_STATUS and not status.name.startswith(
-                    LATENCY_STATUS + ':'):
-                continue
-            for item in status.values:
-                if item.key == key:
-                    try:
-                        values.append(float(item.value))
-                    except ValueError:
-                        continue
-    return values
-
-
-def _latencies(contents: BagContents) -> np.ndarray | None:
-    values = _replanner_values(contents, LATENCY_KEY)
-    return np.array(values, dtype=float) if values else None
-
-
-def _deadline_misses(contents: BagContents) -> int | None:
-    """Return the replanner's count of missed deadlines (None: not recorded)."""
-    values = [v for v in _replanner_values(contents, DEADLINE_MISSES_KEY) if math.isfinite(v)]
-    return int(max(values)) if values else None
-
-
-def extract_run(contents: BagContents, scene: Scene | None = None) -> BagRun:
-    """
-    Return the series of a bag's run.
-
-    :param contents: from bagio.read_bag
-    :param scene: the scene to use when the bag has no `/sim/scene`
-    :raises BadInput: when the bag has no truth to report on
-    """
-    notes = []
-    tips = contents.topic(TIP_TOPIC)
-    if not tips:
-        raise BadInput(f'{contents.path}: no {TIP_TOPIC} messages (the simulation truth)')
-    targets = contents.topic(TARGETS_TOPIC)
-    if not targets:
-        raise BadInput(f'{contents.path}: no {TARGETS_TOPIC} messages (the simulation truth)')
-    tip_stamps, tip_msgs = _stamped(tips)
-    tip_positions = np.array([_position(m.pose) for m in tip_msgs], dtype=float).reshape(-1, 3)
-    target_stamps, target_msgs = _stamped(targets)
-    counts = {len(m.poses) for m in target_msgs}
-    if len(counts) != 1:
-        raise BadInput(f'{TARGETS_TOPIC}: the number of targets changes ({sorted(counts)})')
-    target_positions = np.array([[_position(p) for p in m.poses] for m in target_msgs],
-                                dtype=float).reshape(len(target_msgs), counts.pop(), 3)
-    events = []
-    for message in contents.topic(EVENTS_TOPIC):
-        try:
-            event = json.loads(message.message.data)
-        except ValueError:
-            event = None
-        if isinstance(event, dict) and isinstance(event.get('event'), str) and isinstance(
-                event.get('stamp'), (int, float)):
-            events.append(event)
-        else:
-            notes.append(f'{EVENTS_TOPIC}: skipped a message that is not an event: '
-                         f'{message.message.data[:60]!r}')
-    bag_scene = _scene_from_bag(contents)
-    if bag_scene is None:
-        if scene is None:
-            notes.append(f'no {SCENE_TOPIC} and no --scene: targets are named by index, '
-                         'obstacle clearance is not known')
-    else:
-        scene = bag_scene
-    if scene is not None and len(scene.targets) != target_positions.shape[1]:
-        raise BadInput(f'scene {scene.name} has {len(scene.targets)} targets, '
-                       f'{TARGETS_TOPIC} carries {target_positions.shape[1]}')
-    latencies = _latencies(contents)
-    if latencies is None:
-        notes.append(f'no {LATENCY_STATUS} {LATENCY_KEY} in {DIAGNOSTICS_TOPIC}: '
-                     'replanning latency is not known')
-    return BagRun(tip_stamps, tip_positions, target_stamps, target_positions, events, scene,
-                  latencies, _deadline_misses(contents), notes)
-
-
-def open_bag(path: str | Path) -> BagContents:
-    """
-    Read the bag a command was given (bagio.read_bag, recovering a truncated one).
-
-    :raises BadInput: no such bag, or one that cannot be read
-    """
-    bag = Path(path)
-    if not bag.exists():
-        raise BadInput(f'{bag}: no such bag')
-    try:
-        return read_bag(bag)
-    except (OSError, ValueError) as exc:
-        raise BadInput(f'{bag}: cannot read the bag: {" ".join(str(exc).split())}') from None
-
-
-def _started(events: list[dict]) -> dict | None:
-    return next((e for e in events if e['event'] == 'procedure_started'), None)
-
-
-def report_from_bag(run: BagRun) -> dict:
-    """
-    Return the report of a bag's run (contracts/topics.md).
-
-    Duration: from `procedure_started` (else the first tip sample) to `procedure_done`
-    (else the last tip sample). Insertion length: core.report.cut_length of the true tip path.
-    """
-    names = (run.scene.target_names() if run.scene is not None
-             else [str(k) for k in range(run.target_positions.shape[1])])
-    started = _started(run.events)
-    done = next((e for e in run.events if e['event'] == 'procedure_done'), None)
-    start = float(started['stamp']) if started else float(run.tip_stamps[0])
-    end = float(done['stamp']) if done else float(run.tip_stamps[-1])
-    clearance = None
-    if run.scene is not None:
-        clearance = min_obstacle_clearance(run.scene.obstacles, run.tip_stamps,
-                                           run.tip_positions)
-    strategy = started.get('strategy') if started else None
-    seed = started.get('seed') if started else None
-    return compute_report(
-        run.scene.name if run.scene is not None else None,
-        strategy if isinstance(strategy, str) else None,
-        seed if isinstance(seed, int) and not isinstance(seed, bool) else None,
-        run.tip_stamps, run.tip_positions, run.target_stamps, run.target_positions, names,
-        run.events, clearance, run.latencies, end - start,
-        deadline_misses=run.deadline_misses)
+from .core.report import cut_length, format_report, nearest_indices
+from .core.scene import load_scene
 
 
 def _loss_line(contents: BagContents) -> str:
@@ -220,7 +36,7 @@ def _loss_line(contents: BagContents) -> str:
 
 def plot_bag_run(path: str, run: BagRun, report: dict) -> None:
     """Draw the executed path, the targets and the retraction states of a bag's run."""
-    from .simulate import plot_run
+    from .run_figure import plot_run
 
     names = [t['name'] for t in report['targets']]
     final = run.target_positions[-1].copy()
@@ -251,8 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering report`; print the summary; return the exit code."""
-    _check_output(args.json, '--json')
-    _check_output(args.plot, '--plot')
+    check_output(args.json, '--json')
+    check_output(args.plot, '--plot')
     scene = load_scene(args.scene) if args.scene else None
     contents = open_bag(args.bag)
     if contents.recovered:

@@ -45,8 +45,6 @@ SPIN_MIN_TURN = 1.5 * math.pi
 _OBSTACLE_COLOR = ColorRGBA(r=0.85, g=0.2, b=0.2, a=0.5)
 _PLAN_COLOR = ColorRGBA(r=0.1, g=0.6, b=0.9, a=1.0)
 _NS_PER_S = 10**9
-_ORTHONORMAL_TOL = 1e-9  # max |R^T R - I| for the direct quaternion formula
-_SCALAR_MAX = 8          # up to this many rotations are converted in floats, not numpy
 
 
 # --- Interface types ---------------------------------------------------------------------------
@@ -114,75 +112,18 @@ def clock_msg(t_seconds: float) -> Clock:
 
 # --- Poses --------------------------------------------------------------------------------------
 
-def _shepperd(m: np.ndarray) -> np.ndarray:
-    """
-    Return canonical unit quaternions (x, y, z, w) of orthonormal matrices (n, 3, 3).
-
-    Shepperd's method (the branch of the largest of the diagonal and the trace, so no
-    cancellation), as scipy's from_matrix computes it for orthonormal input, without its
-    per-call overhead (a node converts every pose it sends or receives).
-    """
-    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    choice = np.argmax(np.column_stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], trace]), axis=1)
-    q = np.empty((m.shape[0], 4))
-    s = choice == 3
-    q[s, 0] = m[s, 2, 1] - m[s, 1, 2]
-    q[s, 1] = m[s, 0, 2] - m[s, 2, 0]
-    q[s, 2] = m[s, 1, 0] - m[s, 0, 1]
-    q[s, 3] = 1.0 + trace[s]
-    for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = choice == i
-        q[s, i] = 1.0 - trace[s] + 2.0 * m[s, i, i]
-        q[s, j] = m[s, j, i] + m[s, i, j]
-        q[s, k] = m[s, k, i] + m[s, i, k]
-        q[s, 3] = m[s, k, j] - m[s, j, k]
-    q /= np.linalg.norm(q, axis=1)[:, None]
-    # Canonical: w >= 0, and the first non-zero of (w, x, y, z) positive.
-    lead = np.column_stack([q[:, 3], q[:, :3]])
-    first = lead[np.arange(len(q)), np.argmax(lead != 0.0, axis=1)]
-    return np.where(first[:, None] < 0.0, -q, q)
-
-
-def _shepperd_one(m: list) -> list[float]:
-    """Return `_shepperd` of one matrix given as nested lists, in floats (same operations)."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
-    trace = m00 + m11 + m22
-    diagonal = (m00, m11, m22)
-    choice = max(range(4), key=lambda c: (diagonal + (trace,))[c])  # first of equal maxima
-    if choice == 3:
-        q = [m21 - m12, m02 - m20, m10 - m01, 1.0 + trace]
-    else:
-        i = choice
-        j, k = (i + 1) % 3, (i + 2) % 3
-        q = [0.0] * 4
-        q[i] = 1.0 - trace + 2.0 * m[i][i]
-        q[j] = m[j][i] + m[i][j]
-        q[k] = m[k][i] + m[i][k]
-        q[3] = m[k][j] - m[j][k]
-    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    q = [c / norm for c in q]
-    first = next((c for c in (q[3], q[0], q[1], q[2]) if c != 0.0), 0.0)
-    return [-c for c in q] if first < 0.0 else q
-
-
 def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
     """
-    Return unit quaternions (x, y, z, w) with w >= 0 for rotation matrices.
+    Return unit quaternions (x, y, z, w), canonical (w >= 0), for rotation matrices.
 
-    :param rotations: shape (..., 3, 3); nearly orthonormal input is tolerated (beyond
-        1e-9 from orthonormal, scipy's orthogonalization is used)
+    scipy's Rotation (Shepperd's method; a matrix that is not quite orthonormal is
+    orthogonalized first).
+
+    :param rotations: shape (..., 3, 3)
     :returns: shape (..., 4)
     """
     rotations = np.asarray(rotations, dtype=float)
-    flat = rotations.reshape(-1, 3, 3)
-    gram = np.einsum('nki,nkj->nij', flat, flat)
-    if np.all(np.abs(gram - np.eye(3)) <= _ORTHONORMAL_TOL):
-        # A few matrices (one pose per message) are faster in plain floats than in numpy.
-        quats = (np.array([_shepperd_one(m) for m in flat.tolist()]).reshape(-1, 4)
-                 if len(flat) <= _SCALAR_MAX else _shepperd(flat))
-    else:
-        quats = Rotation.from_matrix(flat).as_quat(canonical=True)
+    quats = Rotation.from_matrix(rotations.reshape(-1, 3, 3)).as_quat(canonical=True)
     return quats.reshape(rotations.shape[:-2] + (4,))
 
 

@@ -1,0 +1,35 @@
+"""The command modules import downward only: no two of them import each other (issue 10)."""
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / 'needle_steering'
+COMMANDS = {'cli', 'orchestrator', 'replay', 'report_cli', 'simulate', 'bench'}
+
+
+def _imported_commands(module: str) -> set[str]:
+    tree = ast.parse((PACKAGE / f'{module}.py').read_text(encoding='utf8'))
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            if node.module:
+                found.add(node.module.split('.')[0])
+            else:
+                found |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and (node.module or '').startswith(
+                'needle_steering.'):
+            found.add(node.module.split('.')[1])
+    return found & COMMANDS - {module}
+
+
+def test_only_cli_imports_other_commands():
+    imports = {module: _imported_commands(module) for module in COMMANDS}
+    assert imports['cli'] == COMMANDS - {'cli'}  # the top: it registers every subcommand
+    for module in COMMANDS - {'cli'}:
+        assert imports[module] == set(), (module, imports[module])
+
+
+def test_quaternions_through_scipy_rotation():
+    source = (PACKAGE / 'ros' / 'conversions.py').read_text(encoding='utf8')
+    assert 'Rotation.from_matrix' in source and 'Rotation.from_quat' in source
+    assert '_shepperd' not in source
