@@ -11,8 +11,12 @@
   <maintainer email="maintainers@needle-steering.dev">needle_steering maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every package the code imports, by its rosdep key (test/test_package_xml.py). -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
@@ -25,11 +29,17 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- Not packaged by the distributions: pip keys of the rosdep database. -->
+  <exec_depend>python3-filterpy-pip</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <!-- The database has no key of `mcap` alone; mcap-ros2-support installs it (pip). -->
+  <exec_depend>mcap-ros2-support</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-pytest-timeout</test_depend>
   <test_depend>python3-hypothesis</test_depend>
   <test_depend>python3-flake8</test_depend>
-  <test_depend>python3-pydocstyle</test_depend>
+  <test_depend>pydocstyle</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
