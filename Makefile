@@ -41,7 +41,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider
 
 test-core: $(STAMP)
-	$(PY) -m pytest -q -p no:cacheprovider -m 'not ros'
+	NEEDLE_STEERING_CORE_ONLY=1 $(PY) -m pytest -q -p no:cacheprovider -m 'not ros'
 
 bench: $(STAMP)
 	$(NS) bench --out $(OUT)/bench

@@ -1,17 +1,54 @@
 """
 Shared fixtures: an isolated ROS 2 graph per pytest process, contexts, spinning, polling.
 
-ROS imports happen inside the fixtures, so core tests collect and run without rclpy; ROS test
-modules start with `pytest.importorskip('rclpy')` and carry `@pytest.mark.ros`.
+The ROS 2 tests are part of the suite: when rclpy cannot be imported the session stops at
+once with an error naming it (exit code 4), instead of skipping them and passing. Only
+`make test-core` (NEEDLE_STEERING_CORE_ONLY=1, with `-m 'not ros'`) runs without it; it then
+leaves out the modules that import ROS 2 at their top.
 """
 
 import os
+from pathlib import Path
+import re
 import threading
 import time
 
 import pytest
 
 _DOMAIN_MARKER = 'NEEDLE_STEERING_TEST_DOMAIN_ID'
+CORE_ONLY = 'NEEDLE_STEERING_CORE_ONLY'
+_ROS_IMPORT = re.compile(r'^(from|import) (rclpy|needle_steering\.ros|\w+_msgs)\b', re.M)
+
+
+def _rclpy_error() -> str:
+    """Return why rclpy cannot be imported ('' when it can)."""
+    try:
+        import rclpy  # noqa: F401
+    except Exception as exc:  # noqa: BLE001 - ImportError, or the rmw's shared library
+        return f'{type(exc).__name__}: {exc}'
+    return ''
+
+
+_RCLPY_ERROR = _rclpy_error()
+
+
+def pytest_configure(config):
+    """Stop the session, naming the package, when rclpy is missing (unless core only)."""
+    if _RCLPY_ERROR and os.environ.get(CORE_ONLY) != '1':
+        raise pytest.UsageError(
+            f'rclpy cannot be imported ({_RCLPY_ERROR}): the ROS 2 tests are part of '
+            'make test. Install the ROS 2 wheels (make venv installs the ros extra: '
+            'ros-jazzy-rclpy, ros-jazzy-common-interfaces, ros-jazzy-rmw-fastrtps-cpp) or '
+            f'source a ROS 2 Jazzy; `make test-core` ({CORE_ONLY}=1) runs the core tests '
+            'alone.')
+
+
+def pytest_ignore_collect(collection_path, config):
+    """Without rclpy (core only), leave out test modules that import ROS 2 at their top."""
+    if not _RCLPY_ERROR or collection_path.suffix != '.py':
+        return None
+    text = Path(collection_path).read_text(encoding='utf8', errors='replace')
+    return True if _ROS_IMPORT.search(text) else None
 
 
 def _isolate_ros_graph() -> None:
@@ -38,7 +75,7 @@ def ros_context():
 
     Shuts down even if the test fails.
     """
-    rclpy = pytest.importorskip('rclpy')
+    import rclpy
     from rclpy.context import Context
 
     context = Context()

@@ -10,8 +10,6 @@ import sys
 
 import pytest
 
-pytest.importorskip('rclpy')
-
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402, I100
 from mcap.reader import make_reader  # noqa: E402
 import numpy as np  # noqa: E402

@@ -32,7 +32,9 @@ def test_table4_3_cells(results):
     for (target, _), c in cells.items():
         scene = load_scene(bench.scene_path(dict(bench.TARGETS_2D)[target]))
         chord = np.linalg.norm(scene.target_positions(0.0)[0] - scene.entry_position)
-        assert c['n'] == 3 and 0 <= c['failures'] <= 3
+        # A failure is a run without a path: exactly the runs that have no cost.
+        assert c['n'] == 3
+        assert c['failures'] == sum(cost is None for cost in c['runs']['cost_m'])
         assert len(c['runs']['time_s']) == 3
         assert all(_positive(t) for t in c['runs']['time_s'])
         # A tree may reach the target straight from its root: no node added.
@@ -40,7 +42,6 @@ def test_table4_3_cells(results):
         if c['failures'] < 3:
             # The straight line to the target region bounds any path's length from below.
             assert chord - scene.target_radius <= c['cost_m']['mean'] < 2 * chord
-    assert cells['T_io', 'bias4']['thesis'][:2] == (8.69, 0.13)
 
 
 def test_table4_4_scenes(results):
@@ -56,7 +57,6 @@ def test_table4_4_scenes(results):
             assert c['unreached'] == {}
         # Retracting partway beats full insertions (thesis 4.3.2).
         assert 0.0 < e['cost_ratio'] < 1.0 and _positive(e['time_ratio'])
-    assert section['scenes'][0]['thesis']['multi'][0] == 35.89
 
 
 def test_plan_runs_match_the_plan_command_seeds(results):

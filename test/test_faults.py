@@ -33,8 +33,6 @@ import numpy as np
 import pytest
 import yaml
 
-pytest.importorskip('rclpy')
-
 from needle_steering import orchestrator as orch  # noqa: E402, I100
 from needle_steering.bagio import read_bag  # noqa: E402
 from needle_steering.cli import main  # noqa: E402

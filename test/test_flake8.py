@@ -2,13 +2,11 @@
 
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_flake8():
-    legacy = pytest.importorskip('flake8.api.legacy')
+    from flake8.api import legacy
     style = legacy.get_style_guide(max_line_length=99, quiet=1)
     report = style.check_files([str(ROOT / name) for name in ('needle_steering', 'test',
                                                               'setup.py')])
@@ -16,7 +14,7 @@ def test_flake8():
 
 
 def test_pep257():
-    pydocstyle = pytest.importorskip('pydocstyle')
+    import pydocstyle
     # ament_pep257's choice: pep257 minus the missing-docstring and two layout checks.
     ignore = ['D100', 'D101', 'D102', 'D103', 'D104', 'D105', 'D106', 'D107', 'D203', 'D212',
               'D404']

@@ -18,8 +18,6 @@ import sys
 import numpy as np
 import pytest
 
-pytest.importorskip('rclpy')
-
 from rosbags.highlevel import AnyReader  # noqa: E402
 
 from needle_steering.core.closed_loop import run_closed_loop  # noqa: E402

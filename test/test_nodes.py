@@ -7,8 +7,6 @@ import sys
 
 import pytest
 
-pytest.importorskip('rclpy')
-
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402, I100
 from geometry_msgs.msg import PoseArray, PoseStamped, Vector3Stamped  # noqa: E402
 from nav_msgs.msg import Path as PathMsg  # noqa: E402

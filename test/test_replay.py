@@ -14,8 +14,6 @@ import sys
 
 import pytest
 
-pytest.importorskip('rclpy')
-
 from geometry_msgs.msg import Vector3Stamped  # noqa: E402, I100
 from rclpy.node import Node  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402

@@ -1,6 +1,5 @@
 """Run reports (contracts/topics.md): nearest-sample errors, cut length, clearance, latencies."""
 
-import importlib.util
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -194,7 +193,6 @@ def bag_tip(t):
 
 def record_bag(path, scene_topic=True, diagnostics=True, chunk_size=64 * 1024):
     """Write a 13 s run at 25 Hz; return (stamps, tip positions, target positions)."""
-    pytest.importorskip('rclpy')
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.serialization import serialize_message
     from std_msgs.msg import String
@@ -339,7 +337,6 @@ def test_report_of_a_truncated_bag(tmp_path, capsys):
 
 
 def test_report_refuses_a_missing_or_empty_bag(tmp_path):
-    pytest.importorskip('rosbags')
     from needle_steering.cli import BadInput
 
     with pytest.raises(BadInput, match='no such bag'):
@@ -366,11 +363,8 @@ def test_report_command_exits_two_on_bad_input(tmp_path, capsys):
 
 @pytest.mark.ros
 @pytest.mark.timeout(120)
-@pytest.mark.skipif(importlib.util.find_spec('needle_steering.core.closed_loop') is None,
-                    reason='core.closed_loop has not landed yet')
 def test_bag_of_a_closed_loop_run_reports_what_simulate_reports(tmp_path):
     """A run recorded as the truth topics gives the in-process report, cut length aside."""
-    pytest.importorskip('rclpy')
     from rclpy.serialization import serialize_message
     from std_msgs.msg import String
 

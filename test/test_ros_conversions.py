@@ -5,8 +5,6 @@ import math
 
 import pytest
 
-pytest.importorskip('rclpy')
-
 from builtin_interfaces.msg import Time  # noqa: E402, I100
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from hypothesis import given, settings, strategies as st  # noqa: E402

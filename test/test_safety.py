@@ -168,7 +168,6 @@ def _scenario(name):
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize('name', ['workspace', 'depth'])
 def test_device_node_keeps_its_limits_and_reports_refusals(name, ros_context, spin, wait_for):
-    pytest.importorskip('rclpy')
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped
     from rclpy.node import Node

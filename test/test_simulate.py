@@ -1,7 +1,6 @@
 """`needle-steering simulate`: options, bad input, the summary, JSON reports and figures."""
 
 import argparse
-import importlib.util
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -19,7 +18,6 @@ SCENES = ROOT / 'config' / 'scenes'
 SCENE = str(SCENES / 'homogeneous-3d-5-moving.yaml')
 REPORT_KEYS = ['scene', 'strategy', 'seed', 'targets', 'insertion_length_m',
                'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s', 'deadline_misses']
-HAVE_CLOSED_LOOP = importlib.util.find_spec('needle_steering.core.closed_loop') is not None
 
 
 def fake_errors(seed, n):
@@ -174,7 +172,6 @@ def test_cli_wiring_exits_two_on_bad_input(tmp_path, capsys):
     assert err.count('\n') == 2 and 'Traceback' not in err
 
 
-@pytest.mark.skipif(not HAVE_CLOSED_LOOP, reason='core.closed_loop has not landed yet')
 @pytest.mark.timeout(120)
 def test_one_real_run(monkeypatch, tmp_path, capsys):
     from needle_steering.core.closed_loop import targeting_errors
@@ -203,7 +200,6 @@ def test_one_real_run(monkeypatch, tmp_path, capsys):
     assert 'reach rate 5/5 (100.0 %)' in capsys.readouterr().out
 
 
-@pytest.mark.skipif(not HAVE_CLOSED_LOOP, reason='core.closed_loop has not landed yet')
 @pytest.mark.timeout(180)
 def test_real_runs_in_worker_processes_match_in_process_runs(tmp_path):
     """Both strategies, seed 0, in two spawned workers: the same reports as in process."""

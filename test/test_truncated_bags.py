@@ -21,8 +21,6 @@ import threading
 import numpy as np
 import pytest
 
-pytest.importorskip('rclpy')
-
 from mcap.reader import make_reader  # noqa: E402, I100
 from rclpy.serialization import serialize_message  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
