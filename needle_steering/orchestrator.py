@@ -56,10 +56,11 @@ import yaml
 from .cmdline import BadInput, check_output, int_arg, positive_float, resolve_scene, speed_arg
 from .ros.graph import Gate, NODE_NAMES, NODE_SPECS, NodeSpec  # noqa: F401 (Gate: API)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
-                     environment, init_ros, network_environment)
+                     clock_topic, environment, init_ros, network_environment, qualify)
 
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
+TRANSITION_TIMEOUT_S = 30.0    # wall [s] for a managed node to answer a lifecycle transition
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
 STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
@@ -212,16 +213,20 @@ def timer_plan(scene, params: Mapping, delta_s: float | None,
 # --- Environment and processes ----------------------------------------------------------------
 
 def node_command(spec: NodeSpec, parameters: Mapping[str, object],
-                 params_file: Path | str) -> list[str]:
+                 params_file: Path | str, namespace: str = '/') -> list[str]:
     """
     Return the argv of one node process.
 
     The parameters file comes first so that the run's own values (-p) win over it; the node
-    name is remapped to the spec's, so a stand-in module knows which node it is.
+    name is remapped to the spec's, so a stand-in module knows which node it is. Under a
+    namespace the node (with its relative topics) goes there, and so does its clock.
     """
     argv = [sys.executable]
     argv += [spec.module] if spec.module.endswith('.py') else ['-m', spec.module]
-    argv += ['--ros-args', '-r', f'__node:={spec.name}', '--params-file', str(params_file)]
+    argv += ['--ros-args', '-r', f'__node:={spec.name}']
+    if namespace != '/':
+        argv += ['-r', f'__ns:={namespace}', '-r', f'/clock:={clock_topic(namespace)}']
+    argv += ['--params-file', str(params_file)]
     for name, value in parameters.items():
         argv += ['-p', f'{name}:={_param_text(value)}']
     return argv
@@ -377,6 +382,7 @@ class RunConfig:
     domain_id: int = 0
     discovery_range: str = 'LOCALHOST'
     static_peers: str = ''          # ROS_STATIC_PEERS of the graph ('': none)
+    namespace: str = '/'            # every node and topic under it ('/': none)
     specs: tuple[NodeSpec, ...] = NODE_SPECS
     gated: bool = True
     startup_timeout_s: float = STARTUP_TIMEOUT_S
@@ -477,6 +483,15 @@ class ClosedLoopRun:
             values['budget_fraction'] = 0.0
         return values
 
+    def qualified(self, topic: str) -> str:
+        """Return a topic of ros/graph.py as it is named in this run's graph."""
+        return qualify(topic, self.config.namespace)
+
+    def present(self, driver) -> set[str]:
+        """Return the names of the nodes of this run's namespace in the graph."""
+        namespace = self.config.namespace
+        return {name for name, ns in driver.get_node_names_and_namespaces() if ns == namespace}
+
     def missing(self, driver) -> list[str]:
         """
         Return what the graph still lacks, from the orchestrator's view; [] when connected.
@@ -486,22 +501,26 @@ class ClosedLoopRun:
         by as many publishers as the specs promise.
         """
         from .ros.qos import TOPIC_TYPES
+        recorded = {self.qualified(t) for t in TOPIC_TYPES}
         missing = []
-        present = {name for name, _ in driver.get_node_names_and_namespaces()}
+        present = self.present(driver)
         publishers_of: dict[str, int] = {}
         for spec in self.config.specs:
             for topic in spec.publishes:
-                publishers_of[topic] = publishers_of.get(topic, 0) + 1
+                publishers_of[self.qualified(topic)] = (
+                    publishers_of.get(self.qualified(topic), 0) + 1)
             if spec.name not in present:
                 missing.append(f'node {spec.name} is not in the graph')
                 continue
             subs, pubs = self._endpoints(driver, spec.name)
+            clock = self.qualified('/clock')
             missing += [f'{spec.name} does not subscribe to {t}'
-                        for t in ('/clock',) + spec.subscribes if t not in subs]
-            missing += [f'{spec.name} does not publish {t}' for t in spec.publishes
-                        if t not in pubs]
+                        for t in [clock] + [self.qualified(t) for t in spec.subscribes]
+                        if t not in subs]
+            missing += [f'{spec.name} does not publish {t}'
+                        for t in map(self.qualified, spec.publishes) if t not in pubs]
             missing += [f'nobody publishes {t} ({spec.name} subscribes to it)'
-                        for t in sorted(subs) if t in TOPIC_TYPES and t != '/clock'
+                        for t in sorted(subs) if t in recorded and t != clock
                         and driver.count_publishers(t) == 0]
         if driver.clock_subscribers < len(self.config.specs):
             missing.append(f'/clock matched {driver.clock_subscribers} of '
@@ -512,11 +531,11 @@ class ClosedLoopRun:
                 missing.append(f'recording {topic}: matched {matched} of {expected} publishers')
         return missing
 
-    @staticmethod
-    def _endpoints(driver, name: str) -> tuple[set[str], set[str]]:
+    def _endpoints(self, driver, name: str) -> tuple[set[str], set[str]]:
+        namespace = self.config.namespace
         try:
-            subs = driver.get_subscriber_names_and_types_by_node(name, '/')
-            pubs = driver.get_publisher_names_and_types_by_node(name, '/')
+            subs = driver.get_subscriber_names_and_types_by_node(name, namespace)
+            pubs = driver.get_publisher_names_and_types_by_node(name, namespace)
         except Exception:  # noqa: BLE001 - the node left the graph between the two queries
             return set(), set()
         return {t for t, _ in subs}, {t for t, _ in pubs}
@@ -525,15 +544,77 @@ class ClosedLoopRun:
         """Add the live endpoints of every node to graph.json in the log directory."""
         graph = {}
         for spec in self.config.specs:
-            with contextlib.suppress(Exception):
-                graph[spec.name] = {
-                    'subscribes': {t: list(types) for t, types in
-                                   driver.get_subscriber_names_and_types_by_node(spec.name, '/')},
-                    'publishes': {t: list(types) for t, types in
-                                  driver.get_publisher_names_and_types_by_node(spec.name, '/')},
-                }
+            subs, pubs = self._endpoints(driver, spec.name)
+            if subs or pubs:
+                graph[spec.name] = {'subscribes': sorted(subs), 'publishes': sorted(pubs)}
         self._graph[when] = graph
         _write_json(self.config.log_dir / 'graph.json', self._graph)
+
+    # --- Managed nodes ------------------------------------------------------------------------
+
+    def _service(self, name: str, service: str) -> str:
+        return qualify(f'/{name}/{service}', self.config.namespace)
+
+    def is_managed(self, driver, spec: NodeSpec) -> bool | None:
+        """
+        Return whether a node of the run is a lifecycle node (None: not known yet).
+
+        A managed spec's node (the device) offers ~/change_state; a stand-in started in its
+        place (`--node`) is a plain node, whose endpoints are there from the start.
+        """
+        if not spec.managed:
+            return False
+        if spec.name not in self.present(driver):
+            return None
+        with contextlib.suppress(Exception):  # left the graph meanwhile
+            services = {n for n, _ in driver.get_service_names_and_types_by_node(
+                spec.name, self.config.namespace)}
+            if self._service(spec.name, 'change_state') in services:
+                return True
+            _, pubs = self._endpoints(driver, spec.name)
+            if all(self.qualified(t) in pubs for t in spec.publishes):
+                return False
+        return None
+
+    def bring_up(self, driver, spec: NodeSpec) -> None:
+        """
+        Configure and activate a managed node (lifecycle_msgs services), checking its state.
+
+        Its ~/transition_event is recorded: the bag's recorder is matched with it first.
+
+        :raises NodeDied: a node process exited meanwhile
+        :raises RuntimeError: a transition failed or was not answered
+        """
+        from lifecycle_msgs.msg import State, Transition
+        from lifecycle_msgs.srv import ChangeState, GetState
+
+        events = self.qualified(f'/{spec.name}/transition_event')
+        timeout = TRANSITION_TIMEOUT_S
+        if not self._wait(driver, lambda: driver.matched_publishers().get(events, 0) >= 1,
+                          timeout):
+            raise RuntimeError(f'{spec.name}: its transition_event did not match the recorder')
+        change = driver.create_client(ChangeState, self._service(spec.name, 'change_state'))
+        get = driver.create_client(GetState, self._service(spec.name, 'get_state'))
+        try:
+            if not self._wait(driver, lambda: change.service_is_ready() and
+                              get.service_is_ready(), timeout):
+                raise RuntimeError(f'{spec.name}: lifecycle services not available')
+            steps = ((Transition.TRANSITION_CONFIGURE, State.PRIMARY_STATE_INACTIVE),
+                     (Transition.TRANSITION_ACTIVATE, State.PRIMARY_STATE_ACTIVE))
+            for transition, goal in steps:
+                future = change.call_async(ChangeState.Request(
+                    transition=Transition(id=transition)))
+                if not self._wait(driver, future.done, timeout) or not future.result().success:
+                    raise RuntimeError(f'{spec.name}: lifecycle transition {transition} failed')
+                future = get.call_async(GetState.Request())
+                if not self._wait(driver, future.done, timeout):
+                    raise RuntimeError(f'{spec.name}: get_state not answered')
+                state = future.result().current_state
+                if state.id != goal:
+                    raise RuntimeError(f'{spec.name}: in state {state.label}, not {goal}')
+        finally:
+            driver.destroy_client(change)
+            driver.destroy_client(get)
 
     # --- Processes ----------------------------------------------------------------------------
 
@@ -541,7 +622,8 @@ class ClosedLoopRun:
         """Start every node process and write processes.json (name, pid, argv)."""
         parameters = self.node_parameters()
         for spec in self.config.specs:
-            argv = node_command(spec, parameters, self.config.params_file)
+            argv = node_command(spec, parameters, self.config.params_file,
+                                self.config.namespace)
             self.processes.append(
                 NodeProcess(spec, argv, env, self.config.log_dir / f'{spec.name}.log'))
         _write_json(self.config.log_dir / 'processes.json',
@@ -597,7 +679,8 @@ class ClosedLoopRun:
             stop_spinning = threading.Event()
             spinner = threading.Thread(target=_spin, args=(executor, stop_spinning), daemon=True)
             try:
-                driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context)
+                driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context,
+                                         namespace=config.namespace)
                 config.log_dir.mkdir(parents=True, exist_ok=True)
                 executor.add_node(driver)
                 spinner.start()
@@ -625,6 +708,23 @@ class ClosedLoopRun:
 
     def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
         config, plan = self.config, self.plan
+        # Managed nodes first: their endpoints come at configure, and the clock may only
+        # start once they are active.
+        deadline = time.monotonic() + config.startup_timeout_s
+        for spec in config.specs:
+            managed = None
+            while managed is None:
+                managed = self.is_managed(driver, spec)
+                if managed is None and not self._wait(
+                        driver, lambda: False, min(0.05, deadline - time.monotonic())):
+                    if time.monotonic() >= deadline:
+                        return RunOutcome('not_connected', f'node {spec.name} did not come up '
+                                          f'within {config.startup_timeout_s:g} s')
+            if managed:
+                try:
+                    self.bring_up(driver, spec)
+                except RuntimeError as exc:
+                    return RunOutcome('not_connected', str(exc))
         if not self._wait(driver, lambda: not self.missing(driver), config.startup_timeout_s):
             missing = self.missing(driver)
             return RunOutcome('not_connected', 'the graph did not connect within '
@@ -808,10 +908,11 @@ def run(args: argparse.Namespace) -> int:
         strategy=args.strategy, seed=args.seed, speed=args.speed, delta_s=args.delta,
         timeout_s=args.timeout, params_file=params_file, domain_id=domain,
         discovery_range=args.discovery_range, static_peers=args.static_peers,
-        specs=tuple(specs), gated=not args.free_run,
+        namespace=args.namespace, specs=tuple(specs), gated=not args.free_run,
         startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
-    print(f'scene {closed_loop.scene.name}: {len(specs)} nodes on ROS_DOMAIN_ID={domain} '
+    where = '' if args.namespace == '/' else f' under {args.namespace}'
+    print(f'scene {closed_loop.scene.name}: {len(specs)} nodes{where} on ROS_DOMAIN_ID={domain} '
           f'({args.discovery_range}'
           f'{f"; static peers {args.static_peers}" if args.static_peers else ""}), '
           f'clock step {closed_loop.plan.step_ns / 1e6:g} ms, '

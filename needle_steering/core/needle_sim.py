@@ -158,6 +158,17 @@ class NeedleInTissue:
         return self._depth
 
     @property
+    def motion(self) -> tuple[float, float, float]:
+        """
+        The latest interval's motion as the device's encoders see it: (start, stop, speed).
+
+        The insertion axis moves at `speed` [m/s] (negative: retracting) from `start` until
+        `stop` [s] (earlier than the interval's end when the workspace stopped it); the
+        duty-cycle spins run on the same schedule until `stop`.
+        """
+        return self._t0, self._t_stop, self._speed
+
+    @property
     def tip_pose(self) -> np.ndarray:
         """True tip pose (4, 4) at the end of the latest interval."""
         return self._pose_at_depth(np.array([self._depth]))[0]

@@ -37,6 +37,7 @@ from .conversions import event_from_msg, message_type
 from .qos import CLOCK_QOS
 from .recorder import BagRecorderNode
 from ..bagio import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S
+from ..rosenv import clock_topic, qualify
 
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
@@ -77,7 +78,7 @@ class ClockDriverNode(BagRecorderNode):
                  watched_topics: Iterable[str] = (), *,
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
                  chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 node_name: str = 'orchestrator', **kwargs) -> None:
+                 node_name: str = 'orchestrator', namespace: str = '/', **kwargs) -> None:
         """
         Open the bag, create the /clock publisher and subscribe to every other topic.
 
@@ -88,6 +89,8 @@ class ClockDriverNode(BagRecorderNode):
         :param flush_period_s: longest time a received message waits in memory [s] (wall)
         :param chunk_size: MCAP chunk size [bytes]
         :param node_name: ROS node name
+        :param namespace: the run's namespace (the node's, and its topics' and clock's: `topics`
+            and `watched_topics` are named as under the root, docs/topics.md)
         :param kwargs: passed to Node (context=, ...)
         """
         topics = dict(topics)
@@ -97,13 +100,16 @@ class ClockDriverNode(BagRecorderNode):
             raise ValueError(f'watched topic {unknown[0]} is not recorded')
         super().__init__(bag_path, topics, flush_period_s=flush_period_s, chunk_size=chunk_size,
                          self_written=[CLOCK_TOPIC], node_name=node_name,
-                         start_parameter_services=False, **kwargs)
+                         start_parameter_services=False, namespace=namespace, **kwargs)
+        # Recorded (qualified) name -> the name under the root, which the rest of the node uses.
+        self._contract = {qualify(topic, namespace): topic for topic in topics}
         self._condition = threading.Condition()
         self._now_ns = 0
         self._clock_started = False
         self._record_clock = CLOCK_TOPIC in topics
+        self._clock_name = clock_topic(namespace)
         self._clock_pub = self.create_publisher(
-            message_type(CLOCK_TYPE), CLOCK_TOPIC, CLOCK_QOS,
+            message_type(CLOCK_TYPE), self._clock_name, CLOCK_QOS,
             event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
         self._progress = {topic: _NEVER for topic in watched}
         self._arrivals = dict.fromkeys(self._progress, 0)
@@ -121,6 +127,7 @@ class ClockDriverNode(BagRecorderNode):
         if self._writer.closed:
             return
         super()._on_message(topic, data)
+        topic = self._contract.get(topic, topic)
         if topic in self._progress:
             stamp = header_stamp_ns(data)
             with self._condition:
@@ -160,7 +167,7 @@ class ClockDriverNode(BagRecorderNode):
         self._clock_started = True
         self._clock_pub.publish(data)
         if self._record_clock and not self._writer.closed:
-            self._writer.write(CLOCK_TOPIC, self._now_ns, data)
+            self._writer.write(self._clock_name, self._now_ns, data)
 
     def repeat_clock(self) -> None:
         """

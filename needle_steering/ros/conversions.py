@@ -29,6 +29,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.curvature_estimator import CurvatureEstimate
 from ..core.datatypes import IntervalCommand
+from ..core.encoders import SPIN_MIN_TURN
 from ..core.kinematics import interval_profile, make_pose, Phase
 from ..core.scene import Obstacle
 
@@ -39,9 +40,6 @@ PLAN_NS = 'plan'
 # Drawn x thickness of a 2D (x-unbounded) box, and the width of polygon and plan lines [m].
 PLANAR_THICKNESS = 1e-3
 LINE_WIDTH = 5e-4
-# A spin turns the shaft full turns (2 pi k); a bevel reorientation at most half a turn (phi
-# is wrapped to [-pi, pi]), so a turn above 1.5 pi in one phase tells the two apart.
-SPIN_MIN_TURN = 1.5 * math.pi
 _OBSTACLE_COLOR = ColorRGBA(r=0.85, g=0.2, b=0.2, a=0.5)
 _PLAN_COLOR = ColorRGBA(r=0.1, g=0.6, b=0.9, a=1.0)
 _NS_PER_S = 10**9
@@ -582,13 +580,31 @@ def joint_state_to_msg(depth: float, rotation: float, stamp: Any) -> JointState:
     Return the insertion device's joint state over ('insertion', 'rotation').
 
     :param depth: inserted depth along the needle path [m]
-    :param rotation: shaft rotation [rad]
+    :param rotation: shaft angle [rad]
     """
     msg = JointState()
     msg.header.stamp = _time_msg(stamp)
     msg.name = list(COMMAND_JOINTS)
     msg.position = [float(depth), float(rotation)]
     return msg
+
+
+def joint_reading(msg: Any) -> tuple[int, float, float, float, float] | None:
+    """
+    Return a joint state as an encoder reading (core.encoders.Reading), None if malformed.
+
+    (stamp [ns], depth [m], shaft angle [rad], insertion velocity [m/s], shaft velocity
+    [rad/s]); the joints are found by name ('insertion', 'rotation').
+    """
+    try:
+        index = [list(msg.name).index(joint) for joint in COMMAND_JOINTS]
+        values = ([float(msg.position[i]) for i in index]
+                  + [float(msg.velocity[i]) for i in index])
+    except (ValueError, IndexError):
+        return None
+    if not all(math.isfinite(v) for v in values):
+        return None
+    return (stamp_to_nanoseconds(msg.header.stamp), *values)
 
 
 DIAGNOSTIC_LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,

@@ -2,19 +2,24 @@
 Curvature estimator node: kappa_max online from the tracked tip (thesis appendix B, Fig. 5.1).
 
 A thin shell over core.curvature_estimator.CurvatureEstimator. Controller side: it sees the
-needle only through the tracker (`/needle/tip_pose`) and the commands the replanner sent
-(`/needle/command`: each interval's kind, duty cycle alpha and bevel rotation phi); it never
-subscribes to a simulation-truth topic.
+needle only through the tracker (`needle/tip_pose`) and the device's encoders
+(`needle/joint_states`: what the device executed in each interval, not what was asked); it
+never subscribes to a simulation-truth topic.
 
-Intervals are [k delta, (k + 1) delta) on the node clock, each run by the command stamped at
-its start (a hold when there was none: the device does nothing without a command). Interval k
-owns the tracked positions stamped in (k delta, (k + 1) delta]. It is closed when a position
-stamped at or after its end arrives (so every position of it is in, whatever the message
-timing), or, if the tracker is silent, by a timer `fallback_s` after its end. Closing it does
-what core.closed_loop does: an insertion adds its positions and ends an estimation interval
-every round(estimation_interval / delta) insertions (length-weighted mean alpha, summed phi);
-a retraction or hold ends the chain of arcs, and the next insertion restarts the window from
-the current estimate. At every boundary the estimate goes out on `/needle/kappa_max` as
+Intervals are [k delta, (k + 1) delta) on the node clock. The executed motion of interval k
+comes from the joint states stamped in it (the device publishes one at every change of the
+joint velocities, core.encoders.executed_interval): an insertion (the insertion joint moving
+forward, or the shaft spinning), its length (the encoder's travel), its duty cycle alpha (the
+time the shaft spun over the time it inserted) and its bevel rotation phi (the shaft's turn
+at the start, whole spins aside); a refused command is a hold, a shortened one the length it
+had. Interval k owns the tracked positions stamped in (k delta, (k + 1) delta]. It is closed
+when a position and a joint state stamped at or after its end have arrived (so every
+position and encoder reading of it is in, whatever the message timing), or, if they do not
+come, by a timer `fallback_s` after its end. Closing it does what core.closed_loop does: an
+insertion adds its positions and ends an estimation interval every
+round(estimation_interval / delta) insertions (length-weighted mean alpha, summed phi); a
+retraction or hold ends the chain of arcs, and the next insertion restarts the window from
+the current estimate. At every boundary the estimate goes out on `needle/kappa_max` as
 geometry_msgs/Vector3Stamped:
 
     header.stamp  the boundary (k + 1) delta: the estimate includes the intervals before it
@@ -23,6 +28,7 @@ geometry_msgs/Vector3Stamped:
     vector.z      1.0 if a measurement updated the filter at this boundary, else 0.0
 
 Poses with a non-finite position or orientation are rejected and counted (diagnostics).
+Parameters the estimator is built from are read-only; `fallback_s` takes effect at once.
 """
 
 from __future__ import annotations
@@ -30,33 +36,32 @@ from __future__ import annotations
 import math
 import sys
 
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped, Vector3Stamped
+from geometry_msgs.msg import PoseStamped
 import numpy as np
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
-from trajectory_msgs.msg import JointTrajectory
 
+from . import graph
 from .clock_ticks import create_ticks
-from .conversions import (diagnostics_to_msg, interval_command_from_msg, kappa_to_msg,
-                          nanoseconds_to_stamp, pose_from_msg, stamp_to_nanoseconds)
-from .node_main import declare_delta, declare_scene, float_range, run_node
-from .qos import COMMAND_TOPIC, KAPPA_TOPIC, TOPIC_QOS
+from .conversions import (diagnostics_to_msg, joint_reading, kappa_to_msg, nanoseconds_to_stamp,
+                          pose_from_msg, stamp_to_nanoseconds)
+from .node_main import declare_delta, declare_scene, Endpoints, float_range, read_only, run_node
 from ..core.curvature_estimator import CurvatureEstimate, CurvatureEstimator
-from ..core.datatypes import IntervalCommand
+from ..core.datatypes import AppliedInterval
+from ..core.encoders import executed_interval
 
 NODE_NAME = 'curvature_estimator'
 DIAGNOSTICS_PERIOD_S = 1.0
 _NS_PER_S = 10**9
-# Commands kept for intervals not yet closed (the replanner sends one interval ahead).
-_COMMAND_HISTORY = 16
+# Joint states kept (about 10 per interval): the intervals not yet closed and the one before.
+_JOINT_HISTORY = 200
 # Intervals closed one by one at most; a longer jump (clock or stamps from another time base)
 # restarts the chain at the new time instead of closing thousands of empty intervals.
 MAX_CATCH_UP = 10
 
 
 class CurvatureEstimatorNode(Node):
-    """Estimate kappa_max per interval from tracked tip positions and the commanded alpha/phi."""
+    """Estimate kappa_max per interval from tracked tip positions and the executed motion."""
 
     def __init__(self, **kwargs) -> None:
         """
@@ -68,47 +73,39 @@ class CurvatureEstimatorNode(Node):
         """
         super().__init__(NODE_NAME, **kwargs)
         _, scene = declare_scene(
-            self, 'scene YAML (contracts/scene.md): needle.kappa0 is the prior '
+            self, 'scene YAML (docs/scene.md): needle.kappa0 is the prior '
                   'kappa_max, tracking the tracker rate and noise')
         delta = declare_delta(
             self, 'interval Delta [s]; boundaries at k Delta on the node clock')
-        estimation_interval = self.declare_parameter(
-            'estimation_interval', 1.0, ParameterDescriptor(
-                description='length of one estimation interval [s] (appendix B: about 1 s, '
-                            '25 positions); round(estimation_interval / delta) insertion '
-                            'intervals each', floating_point_range=float_range(0.01, 60.0))
+        # Read once into the estimator: read-only.
+        estimation_interval = self.declare_parameter('estimation_interval', 1.0, read_only(
+            'length of one estimation interval [s] (appendix B: about 1 s, 25 positions); '
+            'round(estimation_interval / delta) insertion intervals each',
+            floating_point_range=float_range(0.01, 60.0))).value
+        window = self.declare_parameter('window_intervals', 6, read_only(
+            'estimation intervals per chain-of-arcs fit (1: the single sub-trajectory circle '
+            'fit of appendix B)', integer_range=[IntegerRange(from_value=1, to_value=50, step=1)])
         ).value
-        window = self.declare_parameter(
-            'window_intervals', 6, ParameterDescriptor(
-                description='estimation intervals per chain-of-arcs fit (1: the single '
-                            'sub-trajectory circle fit of appendix B)',
-                integer_range=[IntegerRange(from_value=1, to_value=50, step=1)])).value
-        prior_rel_std = self.declare_parameter(
-            'prior_rel_std', 0.25, ParameterDescriptor(
-                description='prior standard deviation of kappa_max, relative to kappa0',
-                floating_point_range=float_range(0.001, 10.0))).value
-        process_rel_std = self.declare_parameter(
-            'process_rel_std', 0.05, ParameterDescriptor(
-                description='random-walk standard deviation of kappa_max per estimation '
-                            'interval, relative to kappa0',
-                floating_point_range=float_range(0.0, 1.0))).value
-        gate_sigma = self.declare_parameter(
-            'gate_sigma', 3.0, ParameterDescriptor(
-                description='Mahalanobis gate on the innovation [sigma]',
-                floating_point_range=float_range(0.5, 100.0))).value
-        tissue_rel_std = self.declare_parameter(
-            'tissue_rel_std', 0.05, ParameterDescriptor(
-                description='relative per-interval variability of the tissue curvature',
-                floating_point_range=float_range(0.0, 1.0))).value
-        position_noise = self.declare_parameter(
-            'position_noise', 0.0, ParameterDescriptor(
-                description='tracker position noise per axis [m]; 0: the scene\'s '
-                            'tracking.position_noise (learnt from the fits if that is 0)',
-                floating_point_range=float_range(0.0, 0.01))).value
+        prior_rel_std = self.declare_parameter('prior_rel_std', 0.25, read_only(
+            'prior standard deviation of kappa_max, relative to kappa0',
+            floating_point_range=float_range(0.001, 10.0))).value
+        process_rel_std = self.declare_parameter('process_rel_std', 0.05, read_only(
+            'random-walk standard deviation of kappa_max per estimation interval, relative to '
+            'kappa0', floating_point_range=float_range(0.0, 1.0))).value
+        gate_sigma = self.declare_parameter('gate_sigma', 3.0, read_only(
+            'Mahalanobis gate on the innovation [sigma]',
+            floating_point_range=float_range(0.5, 100.0))).value
+        tissue_rel_std = self.declare_parameter('tissue_rel_std', 0.05, read_only(
+            'relative per-interval variability of the tissue curvature',
+            floating_point_range=float_range(0.0, 1.0))).value
+        position_noise = self.declare_parameter('position_noise', 0.0, read_only(
+            "tracker position noise per axis [m]; 0: the scene's tracking.position_noise "
+            '(learnt from the fits if that is 0)',
+            floating_point_range=float_range(0.0, 0.01))).value
         fallback_s = self.declare_parameter(
             'fallback_s', 0.08, ParameterDescriptor(
-                description='a silent tracker: close an interval this long after its end '
-                            '[s] with the positions received',
+                description='a silent tracker or device: close an interval this long after '
+                            'its end [s] with what was received; takes effect at once',
                 floating_point_range=float_range(0.0, 10.0))).value
         noise = position_noise or scene.tracking.position_noise or None
         self._estimator = CurvatureEstimator(
@@ -119,26 +116,26 @@ class CurvatureEstimatorNode(Node):
         self._delta_ns = round(delta * _NS_PER_S)
         self._fallback_ns = round(fallback_s * _NS_PER_S)
         self._group = max(1, round(estimation_interval / delta))
-        self._commands: dict[int, IntervalCommand] = {}
+        # Encoder readings, stamp order: (stamp [ns], depth [m], rotation [rad], v, omega).
+        self._joints: list[tuple[int, float, float, float, float]] = []
         self._positions: list[tuple[int, np.ndarray]] = []  # received, not yet used
         self._next_k: int | None = None     # the interval to close next
         self._last_stamp_ns = -1            # newest position stamp taken
-        self._pending: list[IntervalCommand] = []   # insertions of the open estimation group
+        self._pending: list[AppliedInterval] = []   # insertions of the open estimation group
         self._chain_broken = False
         self._poses_in_interval = 0
         self._last = {'poses_last_interval': 0, 'late_closes': 0}
         self._counts = {'poses_received': 0, 'poses_rejected': 0, 'poses_late': 0,
-                        'commands_received': 0, 'commands_rejected': 0, 'intervals_closed': 0,
+                        'joint_states_received': 0, 'joint_states_rejected': 0,
+                        'intervals_closed': 0, 'intervals_without_joints': 0,
                         'estimates_accepted': 0}
 
-        self._kappa_pub = self.create_publisher(Vector3Stamped, KAPPA_TOPIC,
-                                                TOPIC_QOS[KAPPA_TOPIC])
-        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
-                                               TOPIC_QOS['/diagnostics'])
-        self._tip_sub = self.create_subscription(
-            PoseStamped, '/needle/tip_pose', self._on_tip, TOPIC_QOS['/needle/tip_pose'])
-        self._command_sub = self.create_subscription(
-            JointTrajectory, COMMAND_TOPIC, self._on_command, TOPIC_QOS[COMMAND_TOPIC])
+        endpoints = Endpoints(self, NODE_NAME)
+        self._kappa_pub = endpoints.publisher(graph.KAPPA)
+        self._diag_pub = endpoints.publisher(graph.DIAGNOSTICS)
+        self._tip_sub = endpoints.subscription(graph.TIP_POSE, self._on_tip)
+        self._joints_sub = endpoints.subscription(graph.JOINT_STATES, self._on_joints)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self._fallback_ticks = create_ticks(self, 1.0 / scene.tracking.rate_hz,
                                             self._on_fallback)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
@@ -174,21 +171,35 @@ class CurvatureEstimatorNode(Node):
         self._counts['poses_received'] += 1
         self._positions.append((stamp_ns, pose[:3, 3]))
         self._catch_up(stamp_ns)
-        # Every interval that ended at or before this stamp has all its positions now.
-        while stamp_ns >= (self._next_k + 1) * self._delta_ns:
+        self._close_ready()
+
+    def _on_joints(self, msg) -> None:
+        reading = joint_reading(msg)
+        if reading is None or (self._joints and reading[0] <= self._joints[-1][0]):
+            self._counts['joint_states_rejected'] += 1  # malformed, or out of stamp order
+            return
+        self._counts['joint_states_received'] += 1
+        self._joints.append(reading)
+        del self._joints[:-_JOINT_HISTORY]
+        self._close_ready()
+
+    def _close_ready(self) -> None:
+        """Close every interval whose positions and encoder readings are all in."""
+        if self._next_k is None:
+            return
+        newest_tip = self._last_stamp_ns
+        # Without a device publishing joint states, the positions alone decide.
+        newest_joint = (self._joints[-1][0] if self._joints
+                        else -1 if self._joints_sub.get_publisher_count() else newest_tip)
+        while min(newest_tip, newest_joint) >= (self._next_k + 1) * self._delta_ns:
             self._close_next()
 
-    def _on_command(self, msg: JointTrajectory) -> None:
-        try:
-            command = interval_command_from_msg(msg)
-        except ValueError as exc:
-            self._counts['commands_rejected'] += 1
-            self.get_logger().warning(f'command rejected: {exc}')
-            return
-        self._counts['commands_received'] += 1
-        self._commands[stamp_to_nanoseconds(msg.header.stamp)] = command
-        for old in sorted(self._commands)[:-_COMMAND_HISTORY]:
-            del self._commands[old]
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        # Read-only ones never reach here (rclpy refuses them); fallback_s takes effect now.
+        for parameter in parameters:
+            if parameter.name == 'fallback_s':
+                self._fallback_ns = round(parameter.value * _NS_PER_S)
+        return SetParametersResult(successful=True)
 
     def _on_fallback(self) -> None:
         if self._next_k is None:
@@ -198,7 +209,7 @@ class CurvatureEstimatorNode(Node):
             # The clock went back by more than an interval (a replay restarted): start over.
             self.get_logger().warning('clock jumped back: estimator reset')
             self._estimator.reset()
-            self._commands.clear()
+            self._joints.clear()
             self._positions.clear()
             self._pending.clear()
             self._chain_broken, self._next_k, self._last_stamp_ns = False, None, -1
@@ -229,16 +240,18 @@ class CurvatureEstimatorNode(Node):
         inside = [(s, p) for s, p in self._positions if start_ns < s <= end_ns]
         self._positions = [(s, p) for s, p in self._positions if s > end_ns]
         self._last['poses_last_interval'] = len(inside)
-        command = self._commands.pop(start_ns, None)
+        applied = executed_interval(self._joints, start_ns, end_ns)
+        if applied is None:
+            self._counts['intervals_without_joints'] += 1
         closed = None
-        if command is not None and command.kind == 'insert':
+        if applied is not None and applied.kind == 'insert':
             if self._chain_broken:
                 estimate = self._estimator.estimate
                 self._estimator.reset(estimate.kappa, math.sqrt(estimate.variance))
                 self._chain_broken = False
             for stamp_ns, position in inside:
                 self._estimator.add_position(stamp_ns / _NS_PER_S, position)
-            self._pending.append(command)
+            self._pending.append(applied)
             if len(self._pending) >= self._group:
                 closed = self._close_group(end_ns)
         else:

@@ -1,30 +1,49 @@
 """
 Insertion device node: the simulated needle in tissue, the only node that knows the truth.
 
-A thin shell over core.needle_sim.NeedleInTissue. It executes each interval's command
-(`/needle/command`, a trajectory_msgs/JointTrajectory of the duty-cycled v/omega profile,
-conversions.interval_command_from_msg) on the simulated tissue, and publishes the truth:
-`/sim/tip_pose` and `/sim/targets` at every multiple of `publish_period` on the node clock
-(the tracking period by default), `/sim/scene` (the scene YAML, latched), its joint state
-(`/needle/joint_states`: insertion depth [m] and shaft rotation [rad], at every interval
-boundary) and `/diagnostics`.
+A managed (lifecycle) node and a thin shell over core.needle_sim.NeedleInTissue, as a ROS 2
+driver of real hardware is. `configure` loads the scene and the simulated tissue and starts
+publishing the truth and the encoders; `activate` starts executing commands; `deactivate`
+holds the needle where it is (commands are refused and counted); `cleanup` and `shutdown`
+release everything. The orchestrator drives the transitions (lifecycle_msgs services
+`~/change_state`, `~/get_state`) and starts the clock only once the device is active; every
+transition goes out on `~/transition_event`, which the bag records.
+
+It executes each interval's command (`needle/command`, a trajectory_msgs/JointTrajectory of
+the duty-cycled v/omega profile, conversions.interval_command_from_msg) on the simulated
+tissue, points the needle as `needle/entry_aim` says (geometry_msgs/PoseStamped: the entry
+point and the needle frame to enter with, applied at the first boundary at or after its
+stamp, before the needle is in the tissue), and publishes the truth: `sim/tip_pose` and
+`sim/targets` at every multiple of `publish_period` on the node clock (the tracking period by
+default), `sim/scene` (the scene YAML, latched), the encoders and `diagnostics`.
+
+Encoders: `needle/joint_states` (sensor_msgs/JointState over 'insertion' [m] and
+'rotation' [rad], the shaft angle with every duty-cycle spin) at every change of the joint
+velocities: each interval boundary (the bevel turn of an insertion is instantaneous, so the
+position there is after it), each start and end of a duty-cycle spin, and where a hard limit
+stopped the motion. Position is the encoder reading at the stamp, velocity the joint
+velocities from the stamp on (what ran, not what was asked). Each is published once the node
+clock has reached its stamp.
 
 Time. Intervals are [k delta, (k + 1) delta) on the node clock. At a boundary the device first
 publishes the truth there (the pose at the end of the previous interval), then points the
-needle if an `entry_aim` event (on `/needle/events`, from the replanner) is due, then executes
-the command stamped at that boundary. A command is only ever executed at its own boundary: a
-late one (arriving after its interval began), one off the interval grid or of another length
-is refused and counted, and an interval without a command is a hold. Truth ticks are caught
-up in order (a clock step above the period; on simulated time they run at every /clock step,
-clock_ticks), so every stamp of the grid is published. The tissue's randomness comes from
-np.random.default_rng([seed, 0]), as in the in-process loop (core.closed_loop).
+needle if an aim is due, then executes the command stamped at that boundary. A command is
+only ever executed at its own boundary: a late one (arriving after its interval began), one
+off the interval grid or of another length is refused and counted, and an interval without a
+command is a hold. Truth ticks are caught up in order (a clock step above the period; on
+simulated time they run at every /clock step, clock_ticks), so every stamp of the grid is
+published. The tissue's randomness comes from np.random.default_rng([seed, 0]), as in the
+in-process loop (core.closed_loop).
 
 Safety. The hard limits (workspace, max_depth, max_speed) are NeedleInTissue's: a command it
 refuses or shortens is reported in diagnostics (WARN) with what was applied. Watchdog: after
 `watchdog_intervals` intervals without a fresh command the device reports the stale state
 (WARN) and holds until a command arrives. When the true tip comes within the scene's
-safety_margin of an obstacle, a `safety_margin_violation` event goes out on `/needle/events`
+safety_margin of an obstacle, a `safety_margin_violation` event goes out on `needle/events`
 (once per approach; diagnostics ERROR while it lasts).
+
+Parameters: those the simulated device is built from at configure are read-only (a change
+could not take effect); `watchdog_intervals` takes effect at once (parameter callback).
 """
 
 from __future__ import annotations
@@ -32,119 +51,190 @@ from __future__ import annotations
 import math
 import sys
 
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
-from rclpy.node import Node
-from sensor_msgs.msg import JointState
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from std_msgs.msg import String
-from trajectory_msgs.msg import JointTrajectory
 
+from . import graph
 from .clock_ticks import create_ticks
-from .conversions import (diagnostics_to_msg, event_from_msg, event_to_msg,
+from .conversions import (command_from_msg, diagnostics_to_msg, event_to_msg,
                           interval_command_from_msg, joint_state_to_msg, nanoseconds_to_stamp,
-                          pose_to_msg, positions_to_pose_array, stamp_to_nanoseconds)
-from .node_main import declare_delta, declare_scene, declare_seed, float_range, run_node
-from .qos import COMMAND_TOPIC, JOINT_STATES_TOPIC, SCENE_TOPIC, TOPIC_QOS
+                          pose_from_msg, pose_to_msg, positions_to_pose_array,
+                          stamp_to_nanoseconds)
+from .node_main import (declare_delta, declare_seed, Endpoints, float_range, load_scene_file,
+                        read_only, run_node)
 from ..core.datatypes import IntervalCommand
 from ..core.needle_sim import NeedleInTissue
 
 NODE_NAME = 'insertion_device'
 DIAGNOSTICS_PERIOD_S = 1.0
 RNG_STREAM = 0  # np.random.default_rng([seed, 0]), as core.closed_loop
-EVENTS_TOPIC = '/needle/events'
 _NS_PER_S = 10**9
 _COMMAND_QUEUE = 8       # commands kept for future boundaries
 _LENGTH_TOL = 1e-12      # [m] an applied length this much shorter was limited
 
 
-class InsertionDeviceNode(Node):
-    """Execute interval commands on the simulated needle and publish the truth."""
+class InsertionDeviceNode(LifecycleNode):
+    """Execute interval commands on the simulated needle and publish the truth (managed)."""
 
     def __init__(self, **kwargs) -> None:
         """
-        Declare the parameters, create the simulated needle and start the truth timer.
+        Declare the parameters; the scene and the simulated needle come at configure.
 
-        :param kwargs: passed to Node (context=, parameter_overrides=, cli_args=, ...)
-        :raises SceneError: scene_file missing or malformed
+        :param kwargs: passed to LifecycleNode (context=, parameter_overrides=, cli_args=, ...)
         :raises ParameterException: a parameter of the wrong type or out of range
         """
         super().__init__(NODE_NAME, **kwargs)
-        scene_file, self._scene = declare_scene(
-            self, 'scene YAML (contracts/scene.md), including the tissue and the '
-                  'target and obstacle motions (the truth)')
-        seed = declare_seed(
-            self, 'random seed; the tissue perturbations come from '
-                  'default_rng([seed, 0])')
-        delta = declare_delta(
+        self._scene_file = self.declare_parameter('scene_file', '', read_only(
+            'scene YAML (docs/scene.md), including the tissue and the target and obstacle '
+            'motions (the truth); loaded at configure')).value
+        self._seed = declare_seed(
+            self, 'random seed; the tissue perturbations come from default_rng([seed, 0])')
+        self._delta = declare_delta(
             self, 'interval Delta [s]; commands run at k Delta on the node clock')
-        publish_period = self.declare_parameter(
-            'publish_period', 0.0, ParameterDescriptor(
-                description='period of /sim/tip_pose and /sim/targets [s]; 0: the scene\'s '
-                            'tracking period (the tracker samples each truth once); it should '
-                            'divide the tracking period and delta',
-                floating_point_range=float_range(0.0, 1.0))).value
-        max_depth = self.declare_parameter(
-            'max_depth', 0.0, ParameterDescriptor(
-                description='largest insertion depth along the needle [m]; 0: no limit '
-                            'beyond the workspace', floating_point_range=float_range(0.0, 10.0))
-        ).value
-        max_speed = self.declare_parameter(
-            'max_speed', 0.02, ParameterDescriptor(
-                description='largest insertion or retraction speed [m/s]',
+        self._publish_period = self.declare_parameter(
+            'publish_period', 0.0, read_only(
+                'period of sim/tip_pose and sim/targets [s]; 0: the scene\'s tracking period '
+                '(the tracker samples each truth once); it should divide the tracking period '
+                'and delta', floating_point_range=float_range(0.0, 1.0))).value
+        self._max_depth = self.declare_parameter(
+            'max_depth', 0.0, read_only(
+                'largest insertion depth along the needle [m]; 0: no limit beyond the '
+                'workspace', floating_point_range=float_range(0.0, 10.0))).value
+        self._max_speed = self.declare_parameter(
+            'max_speed', 0.02, read_only(
+                'largest insertion or retraction speed [m/s]',
                 floating_point_range=float_range(0.0001, 1.0))).value
         self._watchdog_intervals = self.declare_parameter(
             'watchdog_intervals', 2, ParameterDescriptor(
                 description='intervals without a fresh command before the watchdog reports '
-                            'the device stale (it holds meanwhile)',
+                            'the device stale (it holds meanwhile); takes effect at once',
                 integer_range=[IntegerRange(from_value=1, to_value=100, step=1)])).value
-        with open(scene_file, encoding='utf-8-sig') as stream:
-            scene_text = stream.read()
-        self._sim = NeedleInTissue(self._scene, np.random.default_rng([seed, RNG_STREAM]),
-                                   max_depth if max_depth > 0.0 else None, max_speed)
-        self._delta_ns = round(delta * _NS_PER_S)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._active = False
+        self._sim: NeedleInTissue | None = None
+        self._endpoints: list = []
+        self._counts = self._zero_counts()
+
+    @staticmethod
+    def _zero_counts() -> dict[str, int]:
+        return {'commands_received': 0, 'commands_executed': 0, 'commands_refused': 0,
+                'commands_limited': 0, 'commands_late': 0, 'commands_rejected': 0,
+                'commands_inactive': 0, 'aims_applied': 0, 'aims_refused': 0,
+                'safety_violations': 0}
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        # Read-only ones never reach here (rclpy refuses them); the rest take effect now.
+        for parameter in parameters:
+            if parameter.name == 'watchdog_intervals':
+                self._watchdog_intervals = parameter.value
+        return SetParametersResult(successful=True)
+
+    # -- lifecycle ----------------------------------------------------------------------------
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        """Load the scene and the simulated tissue; publish the truth and the encoders."""
+        try:
+            scene_file, self._scene = load_scene_file(self._scene_file)
+            with open(scene_file, encoding='utf-8-sig') as stream:
+                scene_text = stream.read()
+        except Exception as exc:  # noqa: BLE001 - SceneError, OSError: configure fails
+            self.get_logger().error(f'cannot configure: {exc}')
+            return TransitionCallbackReturn.FAILURE
+        max_depth = self._max_depth if self._max_depth > 0.0 else None
+        self._sim = NeedleInTissue(self._scene, np.random.default_rng([self._seed, RNG_STREAM]),
+                                   max_depth, self._max_speed)
+        self._delta_ns = round(self._delta * _NS_PER_S)
         tracker_ns = round(_NS_PER_S / self._scene.tracking.rate_hz)
+        publish_period = self._publish_period
         if publish_period <= 0.0:
             publish_period = tracker_ns / _NS_PER_S
         self._period_ns = round(publish_period * _NS_PER_S)
         if tracker_ns % self._period_ns or self._delta_ns % self._period_ns:
             self.get_logger().warning(
                 f'publish_period {publish_period:g} s does not divide the tracker period '
-                f'({tracker_ns / _NS_PER_S:g} s) and delta ({delta:g} s): the tracker will '
-                'measure older truth')
+                f'({tracker_ns / _NS_PER_S:g} s) and delta ({self._delta:g} s): the tracker '
+                'will measure older truth')
         # The truth grid starts at the clock's time now (0 on simulated time before /clock).
         now_ns = self.get_clock().now().nanoseconds
         self._next_tick_ns = now_ns // self._period_ns * self._period_ns
         self._last_boundary_ns: int | None = None
-        self._commands: dict[int, IntervalCommand] = {}
+        self._commands: dict[int, tuple[IntervalCommand, list]] = {}
         self._aims: dict[int, np.ndarray] = {}
-        self._rotation = 0.0            # shaft rotation: the bevel turns applied [rad]
+        self._rotation = 0.0            # shaft angle, every bevel turn and spin [rad]
+        self._encoder: list[tuple[int, float, float, float, float]] = []  # to publish
         self._commanded_once = False
         self._without_command = 0       # intervals in a row without a fresh command
         self._in_margin = False
         self._min_clearance = math.inf
-        self._counts = {'commands_received': 0, 'commands_executed': 0, 'commands_refused': 0,
-                        'commands_limited': 0, 'commands_late': 0, 'commands_rejected': 0,
-                        'aims_applied': 0, 'aims_refused': 0, 'safety_violations': 0}
+        self._counts = self._zero_counts()
 
-        self._tip_pub = self.create_publisher(PoseStamped, '/sim/tip_pose',
-                                              TOPIC_QOS['/sim/tip_pose'])
-        self._targets_pub = self.create_publisher(PoseArray, '/sim/targets',
-                                                  TOPIC_QOS['/sim/targets'])
-        self._scene_pub = self.create_publisher(String, SCENE_TOPIC, TOPIC_QOS[SCENE_TOPIC])
-        self._joints_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC,
-                                                 TOPIC_QOS[JOINT_STATES_TOPIC])
-        self._events_pub = self.create_publisher(String, EVENTS_TOPIC, TOPIC_QOS[EVENTS_TOPIC])
-        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
-                                               TOPIC_QOS['/diagnostics'])
-        self._command_sub = self.create_subscription(
-            JointTrajectory, COMMAND_TOPIC, self._on_command, TOPIC_QOS[COMMAND_TOPIC])
-        self._events_sub = self.create_subscription(
-            String, EVENTS_TOPIC, self._on_event, TOPIC_QOS[EVENTS_TOPIC])
+        endpoints = Endpoints(self, NODE_NAME)
+        self._tip_pub = endpoints.publisher(graph.SIM_TIP_POSE)
+        self._targets_pub = endpoints.publisher(graph.SIM_TARGETS)
+        self._scene_pub = endpoints.publisher(graph.SCENE)
+        self._joints_pub = endpoints.publisher(graph.JOINT_STATES)
+        self._events_pub = endpoints.publisher(graph.EVENTS)
+        self._diag_pub = endpoints.publisher(graph.DIAGNOSTICS)
+        self._command_sub = endpoints.subscription(graph.COMMAND, self._on_command)
+        self._aim_sub = endpoints.subscription(graph.ENTRY_AIM, self._on_aim)
+        self._endpoints = [self._tip_pub, self._targets_pub, self._scene_pub, self._joints_pub,
+                           self._events_pub, self._diag_pub, self._command_sub, self._aim_sub]
         self._scene_pub.publish(String(data=scene_text))
         self._ticks = create_ticks(self, publish_period, self._on_tick)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        """Execute commands from the next boundary on."""
+        self._active = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        """Hold the needle: later boundaries are holds, commands are refused."""
+        self._active = False
+        self._commands.clear()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        """Release the simulated tissue and every endpoint."""
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        """Release everything (from any state)."""
+        self._active = False
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        """Hold and release: back to unconfigured."""
+        self._active = False
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _release(self) -> None:
+        if self._sim is None:
+            return
+        if hasattr(self._ticks, 'unregister'):  # a clock jump callback (simulated time)
+            self._ticks.unregister()
+        else:
+            self.destroy_timer(self._ticks)
+        self._ticks = None
+        self.destroy_timer(self._diag_timer)
+        for endpoint in self._endpoints:
+            if hasattr(endpoint, 'publish'):
+                self.destroy_publisher(endpoint)
+            else:
+                self.destroy_subscription(endpoint)
+        self._endpoints = []
+        self._sim = None
+
+    @property
+    def active(self) -> bool:
+        """Whether the device executes commands (lifecycle state active)."""
+        return self._active
 
     @property
     def counts(self) -> dict[str, int]:
@@ -160,15 +250,20 @@ class InsertionDeviceNode(Node):
 
     # -- messages in ------------------------------------------------------------------------
 
-    def _on_command(self, msg: JointTrajectory) -> None:
+    def _on_command(self, msg) -> None:
         try:
             command = interval_command_from_msg(msg)
+            phases = command_from_msg(msg)
         except ValueError as exc:
             self._refuse('commands_rejected', f'command rejected: {exc}')
             return
         stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
         duration_ns = stamp_to_nanoseconds(msg.points[-1].time_from_start)
         self._counts['commands_received'] += 1
+        if not self._active:
+            self._refuse('commands_inactive', f'command for {stamp_ns / _NS_PER_S:g} s '
+                         'refused: the device is not active (holding)')
+            return
         if stamp_ns % self._delta_ns or abs(duration_ns - self._delta_ns) > 1:
             self._refuse('commands_rejected', f'command at {stamp_ns / _NS_PER_S:g} s for '
                          f'{duration_ns / _NS_PER_S:g} s is not one interval of the grid')
@@ -177,24 +272,21 @@ class InsertionDeviceNode(Node):
             self._refuse('commands_late', f'command for {stamp_ns / _NS_PER_S:g} s arrived '
                          'after its interval began: refused')
             return
-        self._commands[stamp_ns] = command
+        # The phase schedule in whole ns from the start, as the message gives it.
+        starts = [stamp_to_nanoseconds(p.time_from_start) for p in msg.points]
+        self._commands[stamp_ns] = (command, list(zip(starts, phases)))
         for extra in sorted(self._commands)[_COMMAND_QUEUE:]:
             del self._commands[extra]
 
-    def _on_event(self, msg: String) -> None:
+    def _on_aim(self, msg) -> None:
         try:
-            event = event_from_msg(msg)
-        except ValueError:
+            rotation = pose_from_msg(msg)[:3, :3]
+        except ValueError:  # zero or non-finite quaternion
+            rotation = None
+        if rotation is None or not np.all(np.isfinite(rotation)):
+            self._refuse('aims_refused', 'malformed entry aim: refused')
             return
-        if event['event'] != 'entry_aim':
-            return
-        try:
-            rotation = np.array(event['rotation'], dtype=float).reshape(3, 3)
-            stamp_ns = round(float(event['stamp']) * _NS_PER_S)
-        except (KeyError, TypeError, ValueError):
-            self._refuse('aims_refused', f'malformed entry_aim event: {msg.data[:80]}')
-            return
-        self._aims[stamp_ns] = rotation
+        self._aims[stamp_to_nanoseconds(msg.header.stamp)] = rotation
 
     def _refuse(self, counter: str, message: str) -> None:
         self._counts[counter] += 1
@@ -205,6 +297,8 @@ class InsertionDeviceNode(Node):
     # -- the truth timeline -----------------------------------------------------------------
 
     def _on_tick(self) -> None:
+        if self._sim is None:
+            return
         now_ns = self.get_clock().now().nanoseconds
         if now_ns - self._next_tick_ns > self._delta_ns:
             # More than an interval behind (the clock jumped): no point replaying it.
@@ -214,9 +308,11 @@ class InsertionDeviceNode(Node):
         while self._next_tick_ns <= now_ns:
             tick_ns = self._next_tick_ns
             self._next_tick_ns += self._period_ns
+            self._publish_encoder(tick_ns - 1)  # what happened before this tick
             self._publish_truth(tick_ns)
             if tick_ns % self._delta_ns == 0:
                 self._boundary(tick_ns)
+            self._publish_encoder(tick_ns)
 
     def _publish_truth(self, tick_ns: int) -> None:
         t = tick_ns / _NS_PER_S
@@ -262,14 +358,14 @@ class InsertionDeviceNode(Node):
                              'or the rotation is not one')
         for stale in [s for s in self._commands if s < tick_ns]:
             del self._commands[stale]
-        command = self._commands.pop(tick_ns, None)
-        if command is None:
+        command, schedule = self._commands.pop(tick_ns, (None, []))
+        if command is None or not self._active:
             self._without_command += 1
             if self._commanded_once and self._without_command == self._watchdog_intervals:
                 self.get_logger().warning(f'watchdog: no command for {self._without_command} '
                                           'intervals, holding')
-            command = IntervalCommand(t, self._delta_ns / _NS_PER_S, 'hold',
-                                      seq=tick_ns // self._delta_ns)
+            command, schedule = IntervalCommand(t, self._delta_ns / _NS_PER_S, 'hold',
+                                                seq=tick_ns // self._delta_ns), []
         else:
             if self.watchdog == 'stale':
                 self.get_logger().info('watchdog: commands are back')
@@ -284,11 +380,52 @@ class InsertionDeviceNode(Node):
             self._refuse('commands_limited', f'{command.kind} at {t:g} s limited to '
                          f'{applied.length * 1e3:.3f} of {command.length * 1e3:.3f} mm '
                          '(hard limits: speed, depth, workspace)')
-        self._rotation += applied.phi
-        joints = joint_state_to_msg(depth_before, self._rotation, nanoseconds_to_stamp(tick_ns))
-        speed = (applied.depth - depth_before) / applied.duration
-        joints.velocity = [speed, 0.0]
-        self._joints_pub.publish(joints)
+        self._encoder_readings(tick_ns, depth_before, applied,
+                               schedule if applied.kind == 'insert' else [])
+
+    def _encoder_readings(self, t0_ns: int, depth_before: float, applied,
+                          schedule: list) -> None:
+        """
+        Queue the joint states of the interval just started, one per change of velocity.
+
+        The interval's motion is what the device executed (NeedleInTissue.motion: the speed
+        after its limits, the time a limit stopped it); the duty-cycle spins follow the
+        command's schedule (whole ns from its start) until then.
+        """
+        _, stop, speed = self._sim.motion
+        stop_ns = min(round(stop * _NS_PER_S), t0_ns + self._delta_ns)
+        if applied.kind == 'insert':
+            self._rotation += applied.phi  # the bevel turn: instantaneous, at the start
+
+        def depth_at(t_ns: int) -> float:
+            moving = max(min(t_ns, stop_ns) - t0_ns, 0)
+            return depth_before + speed * moving / _NS_PER_S
+
+        readings = []
+        phases = [(start, phase) for start, phase in schedule if phase.duration > 0.0]
+        if not phases:  # a hold, a retraction or a refused command: one constant velocity
+            readings.append((t0_ns, depth_before, self._rotation,
+                             speed if stop_ns > t0_ns else 0.0, 0.0))
+        for index, (start, phase) in enumerate(phases):
+            at_ns = t0_ns + start
+            if at_ns >= stop_ns:
+                break
+            end_ns = (t0_ns + phases[index + 1][0] if index + 1 < len(phases)
+                      else t0_ns + self._delta_ns)
+            omega = phase.omega if phase.spinning else 0.0
+            readings.append((at_ns, depth_at(at_ns), self._rotation, speed, omega))
+            self._rotation += omega * (min(end_ns, stop_ns) - at_ns) / _NS_PER_S
+        if t0_ns < stop_ns < t0_ns + self._delta_ns:  # a hard limit stopped the motion
+            readings.append((stop_ns, depth_at(stop_ns), self._rotation, 0.0, 0.0))
+        self._encoder.extend(readings)
+
+    def _publish_encoder(self, until_ns: int) -> None:
+        """Publish the joint states stamped at or before `until_ns`, in stamp order."""
+        while self._encoder and self._encoder[0][0] <= until_ns:
+            stamp_ns, depth, rotation, speed, omega = self._encoder.pop(0)
+            msg = joint_state_to_msg(depth, rotation, nanoseconds_to_stamp(stamp_ns))
+            msg.velocity = [float(speed), float(omega)]
+            self._joints_pub.publish(msg)
 
     def _publish_diagnostics(self, refusal: str = '') -> None:
         level, message = 'OK', 'executing commands'

@@ -12,9 +12,42 @@ try:
 except ImportError:  # an older Jazzy rclpy than the wheels' 7.1.6
     EventsExecutor = None
 
+from . import graph
+from .conversions import message_type
+from .qos import TOPIC_QOS, TOPIC_TYPES
 from ..core.scene import load_scene, Scene, SceneError
 
 SPIN_TIMEOUT_S = 0.1  # how soon a spin notices shutdown (SIGINT, SIGTERM)
+
+
+class Endpoints:
+    """
+    Create a node's publishers and subscriptions as ros/graph.py declares them.
+
+    Types and QoS come from qos.py; names are relative, so the node's namespace (`-r __ns:=`)
+    moves every topic. A topic the node's NodeSpec does not list is refused: the table the
+    orchestrator waits on is the node's own.
+    """
+
+    def __init__(self, node, name: str) -> None:
+        """:param name: the node's name in ros/graph.py."""
+        self._node = node
+        self._spec = graph.SPECS[name]
+
+    def publisher(self, topic: str, **kwargs):
+        """Return a publisher of `topic` (a name of ros/graph.py); kwargs go to rclpy."""
+        if topic not in self._spec.publishes:
+            raise ValueError(f'{self._spec.name} does not publish {topic} (ros/graph.py)')
+        return self._node.create_publisher(message_type(TOPIC_TYPES[topic]),
+                                           graph.relative(topic), TOPIC_QOS[topic], **kwargs)
+
+    def subscription(self, topic: str, callback, qos=None, **kwargs):
+        """Return a subscription to `topic` with its QoS of qos.py (or `qos`)."""
+        if topic not in self._spec.subscribes:
+            raise ValueError(f'{self._spec.name} does not subscribe to {topic} (ros/graph.py)')
+        return self._node.create_subscription(
+            message_type(TOPIC_TYPES[topic]), graph.relative(topic), callback,
+            TOPIC_QOS[topic] if qos is None else qos, **kwargs)
 
 
 def float_range(low: float, high: float) -> list[FloatingPointRange]:
@@ -22,32 +55,50 @@ def float_range(low: float, high: float) -> list[FloatingPointRange]:
     return [FloatingPointRange(from_value=low, to_value=high)]
 
 
-def declare_scene(node, description: str) -> tuple[str, Scene]:
+def read_only(description: str, **kwargs) -> ParameterDescriptor:
     """
-    Declare `scene_file` and load the scene it names.
+    Return the descriptor of a parameter read once, when the node starts or is configured.
 
-    :param description: what this node reads of the scene
-    :returns: the path and the scene
+    Read-only: `ros2 param set` (a SetParameters request) is refused rather than accepted
+    without effect; the value comes from the command line or a parameters file.
+    """
+    return ParameterDescriptor(description=description, read_only=True, **kwargs)
+
+
+def load_scene_file(path: str) -> tuple[str, Scene]:
+    """
+    Load the scene a node's `scene_file` names.
+
     :raises SceneError: the parameter is not set, or the scene is malformed
     """
-    path = node.declare_parameter('scene_file', '', ParameterDescriptor(
-        description=description)).value
     if not path:
         raise SceneError('scene_file', 'parameter not set: give the path of a scene YAML')
     return path, load_scene(path)
 
 
+def declare_scene(node, description: str) -> tuple[str, Scene]:
+    """
+    Declare `scene_file` (read-only) and load the scene it names.
+
+    :param description: what this node reads of the scene
+    :returns: the path and the scene
+    :raises SceneError: the parameter is not set, or the scene is malformed
+    """
+    path = node.declare_parameter('scene_file', '', read_only(description)).value
+    return load_scene_file(path)
+
+
 def declare_seed(node, description: str) -> int:
-    """Declare `seed` (0 .. 2^31 - 1; `description` says which stream the node draws)."""
-    return node.declare_parameter('seed', 0, ParameterDescriptor(
-        description=description,
-        integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)])).value
+    """Declare `seed` (read-only, 0 .. 2^31 - 1; `description` says which stream it draws)."""
+    return node.declare_parameter('seed', 0, read_only(
+        description, integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)])
+    ).value
 
 
 def declare_delta(node, description: str) -> float:
-    """Declare the interval `delta` [s] (0.01 .. 60 s, default 1 s)."""
-    return node.declare_parameter('delta', 1.0, ParameterDescriptor(
-        description=description, floating_point_range=float_range(0.01, 60.0))).value
+    """Declare the interval `delta` [s] (read-only, 0.01 .. 60 s, default 1 s)."""
+    return node.declare_parameter('delta', 1.0, read_only(
+        description, floating_point_range=float_range(0.01, 60.0))).value
 
 
 def spin(node) -> None:

@@ -10,6 +10,8 @@ late) with a deeper queue.
 from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from . import graph
+
 # Tip poses at 25 Hz: best effort (a lost one is replaced 40 ms later), but with a queue of
 # 2 s of samples: the estimator fits every sample of an interval, and at 10x simulated speed a
 # replanner busy planning for 100 ms would otherwise drop the 25 samples that arrive meanwhile.
@@ -52,46 +54,65 @@ ESTIMATE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10,
     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
-# Topics the project adds to the contract of topics.md.
-COMMAND_TOPIC = '/needle/command'
-PLAN_MARKERS_TOPIC = '/needle/plan_markers'
-KAPPA_TOPIC = '/needle/kappa_max'
-JOINT_STATES_TOPIC = '/needle/joint_states'
-SCENE_TOPIC = '/sim/scene'
+# Joint states: reliable, since the replanner and the estimator take from them whether and how
+# far a motion ran (a lost one would read as a motion that did not happen); the device
+# publishes one at each change of the joint velocities (about 10 per interval).
+JOINT_STATE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=100,
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
-# Every topic of topics.md (plus the project's own) and its interface type.
+# rcl_lifecycle's transition_event publisher: reliable, volatile, keep last 10.
+TRANSITION_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10,
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+# Topics the project adds to the contract of topics.md (names: ros/graph.py).
+COMMAND_TOPIC = graph.COMMAND
+PLAN_MARKERS_TOPIC = graph.PLAN_MARKERS
+KAPPA_TOPIC = graph.KAPPA
+JOINT_STATES_TOPIC = graph.JOINT_STATES
+SCENE_TOPIC = graph.SCENE
+ENTRY_AIM_TOPIC = graph.ENTRY_AIM
+
+# Every topic of topics.md (plus the project's own) and its interface type, by the name it
+# has under the root namespace (under --namespace NS each is /NS/...).
 TOPIC_TYPES = {
-    '/needle/tip_pose': 'geometry_msgs/msg/PoseStamped',
-    '/needle/targets': 'geometry_msgs/msg/PoseArray',
-    '/needle/obstacles': 'visualization_msgs/msg/MarkerArray',
-    '/needle/plan': 'nav_msgs/msg/Path',
-    '/needle/events': 'std_msgs/msg/String',
-    '/sim/tip_pose': 'geometry_msgs/msg/PoseStamped',
-    '/sim/targets': 'geometry_msgs/msg/PoseArray',
-    '/clock': 'rosgraph_msgs/msg/Clock',
-    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
-    COMMAND_TOPIC: 'trajectory_msgs/msg/JointTrajectory',
-    PLAN_MARKERS_TOPIC: 'visualization_msgs/msg/MarkerArray',
-    KAPPA_TOPIC: 'geometry_msgs/msg/Vector3Stamped',
-    JOINT_STATES_TOPIC: 'sensor_msgs/msg/JointState',
-    SCENE_TOPIC: 'std_msgs/msg/String',
+    graph.TIP_POSE: 'geometry_msgs/msg/PoseStamped',
+    graph.TARGETS: 'geometry_msgs/msg/PoseArray',
+    graph.OBSTACLES: 'visualization_msgs/msg/MarkerArray',
+    graph.PLAN: 'nav_msgs/msg/Path',
+    graph.EVENTS: 'std_msgs/msg/String',
+    graph.SIM_TIP_POSE: 'geometry_msgs/msg/PoseStamped',
+    graph.SIM_TARGETS: 'geometry_msgs/msg/PoseArray',
+    graph.CLOCK: 'rosgraph_msgs/msg/Clock',
+    graph.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
+    graph.COMMAND: 'trajectory_msgs/msg/JointTrajectory',
+    graph.ENTRY_AIM: 'geometry_msgs/msg/PoseStamped',
+    graph.PLAN_MARKERS: 'visualization_msgs/msg/MarkerArray',
+    graph.KAPPA: 'geometry_msgs/msg/Vector3Stamped',
+    graph.JOINT_STATES: 'sensor_msgs/msg/JointState',
+    graph.SCENE: 'std_msgs/msg/String',
+    graph.DEVICE_TRANSITIONS: 'lifecycle_msgs/msg/TransitionEvent',
 }
 
 TOPIC_QOS = {
-    '/needle/tip_pose': SENSOR_QOS,
-    '/needle/targets': LATCHED_QOS,
-    '/needle/obstacles': LATCHED_QOS,
-    '/needle/plan': LATCHED_QOS,
-    '/needle/events': EVENT_QOS,
-    '/sim/tip_pose': SENSOR_QOS,
-    '/sim/targets': LATCHED_QOS,
-    '/clock': CLOCK_QOS,
-    '/diagnostics': DIAGNOSTICS_QOS,
-    COMMAND_TOPIC: COMMAND_QOS,
-    PLAN_MARKERS_TOPIC: LATCHED_QOS,
-    KAPPA_TOPIC: ESTIMATE_QOS,
-    JOINT_STATES_TOPIC: SENSOR_QOS,
-    SCENE_TOPIC: LATCHED_QOS,
+    graph.TIP_POSE: SENSOR_QOS,
+    graph.TARGETS: LATCHED_QOS,
+    graph.OBSTACLES: LATCHED_QOS,
+    graph.PLAN: LATCHED_QOS,
+    graph.EVENTS: EVENT_QOS,
+    graph.SIM_TIP_POSE: SENSOR_QOS,
+    graph.SIM_TARGETS: LATCHED_QOS,
+    graph.CLOCK: CLOCK_QOS,
+    graph.DIAGNOSTICS: DIAGNOSTICS_QOS,
+    graph.COMMAND: COMMAND_QOS,
+    # The entry aim is a command as well: reliable, never dropped.
+    graph.ENTRY_AIM: COMMAND_QOS,
+    graph.PLAN_MARKERS: LATCHED_QOS,
+    graph.KAPPA: ESTIMATE_QOS,
+    graph.JOINT_STATES: JOINT_STATE_QOS,
+    graph.SCENE: LATCHED_QOS,
+    graph.DEVICE_TRANSITIONS: TRANSITION_QOS,
 }
 
 RECORDING_DEPTH = 100

@@ -19,6 +19,7 @@ from rclpy.qos import QoSProfile
 from .conversions import message_type
 from .qos import ANY_QOS, qos_to_rosbag2, recording_qos, TOPIC_QOS, TOPIC_TYPES
 from ..bagio import BagWriter, DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S
+from ..rosenv import qualify
 
 
 class BagRecorderNode(Node):
@@ -34,7 +35,8 @@ class BagRecorderNode(Node):
                  qos: Mapping[str, QoSProfile] | None = None,
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
                  chunk_size: int = DEFAULT_CHUNK_SIZE, self_written: Iterable[str] = (),
-                 node_name: str = 'bag_recorder', **kwargs) -> None:
+                 node_name: str = 'bag_recorder', namespace: str | None = None,
+                 **kwargs) -> None:
         """
         Open the bag and subscribe.
 
@@ -48,24 +50,36 @@ class BagRecorderNode(Node):
         :param chunk_size: MCAP chunk size [bytes]
         :param self_written: topics of the bag the node writes itself (`_writer.write`), not
             subscribed to
+        :param namespace: the run's namespace: `topics` are named as under the root
+            (docs/topics.md) and recorded under it (rosenv.qualify: /NS/needle/..., /NS/clock);
+            None: topics are resolved as the node resolves names
         :param kwargs: passed to Node (context=, parameter_overrides=, cli_args=, ...)
         """
+        if namespace is not None:
+            kwargs['namespace'] = namespace
         super().__init__(node_name, **kwargs)
+
+        def resolve(topic: str) -> str:
+            if namespace is None:
+                return self.resolve_topic_name(topic)
+            return qualify(topic, namespace)
+
         topics = TOPIC_TYPES if topics is None else topics
         pairs = list(topics.items()) if isinstance(topics, Mapping) else list(topics)
         overrides = dict(qos or {})
         resolved: dict[str, str] = {}
         profiles: dict[str, QoSProfile] = {}
         for topic, msgtype in pairs:
-            name = self.resolve_topic_name(topic)
+            name = resolve(topic)
             resolved[name] = msgtype
-            profiles[name] = overrides.get(topic, TOPIC_QOS.get(name, ANY_QOS))
+            default = TOPIC_QOS.get(topic, TOPIC_QOS.get(name, ANY_QOS))
+            profiles[name] = overrides.get(topic, default)
         self._writer = BagWriter(
             bag_path, resolved, chunk_size=chunk_size, flush_period_s=flush_period_s,
             offered_qos={name: [qos_to_rosbag2(profile)] for name, profile in profiles.items()},
             trim=False)  # wire bytes are exact CDR payloads
         # No QoS event handlers: fewer entities for the executor on every message.
-        skip = {self.resolve_topic_name(topic) for topic in self_written}
+        skip = {resolve(topic) for topic in self_written}
         self._recording = {
             name: self.create_subscription(
                 message_type(msgtype), name, partial(self._on_message, name),

@@ -38,27 +38,25 @@ import math
 import sys
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped, Vector3Stamped
-from nav_msgs.msg import Path
 import numpy as np
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
-from std_msgs.msg import String
-from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
+from . import graph
 from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, event_to_msg, interval_command_to_msg,
                           kappa_from_msg, markers_to_obstacles, nanoseconds_to_stamp,
-                          plan_tree_to_markers, pose_from_msg, positions_from_pose_array,
-                          positions_to_path, stamp_to_nanoseconds)
-from .node_main import declare_delta, declare_scene, declare_seed, float_range, run_node
-from .qos import (COMMAND_TOPIC, JOINT_STATES_TOPIC, KAPPA_TOPIC, PLAN_MARKERS_TOPIC,
-                  recording_qos, TOPIC_QOS)
+                          plan_tree_to_markers, pose_from_msg, pose_to_msg,
+                          positions_from_pose_array, positions_to_path, seconds_to_stamp,
+                          stamp_to_nanoseconds)
+from .node_main import (declare_delta, declare_scene, declare_seed, Endpoints, float_range,
+                        read_only, run_node)
+from .qos import recording_qos, TOPIC_QOS
 from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
+from ..core.kinematics import make_pose
 from ..core.procedure import ProcedureConfig, ReplanningProcedure
 
 NODE_NAME = 'replanner'
@@ -98,24 +96,24 @@ class ReplannerNode(Node):
             self, 'interval Delta [s]; one update at every k Delta of the node '
                   'clock')
         self._strategy = self.declare_parameter(
-            'strategy', 'multi', ParameterDescriptor(
-                description='multi: MT-RRT_3D multi-target tree; sequential: one insertion '
-                            'and retraction per target')).value
+            'strategy', 'multi', read_only(
+                'multi: MT-RRT_3D multi-target tree; sequential: one insertion and retraction '
+                'per target')).value
         budget_fraction = self.declare_parameter(
-            'budget_fraction', 0.25, ParameterDescriptor(
-                description='ST-IRRT time budget of an insertion update, as a fraction of '
-                            'delta (wall time); 0: none, the planners\' iteration limits bound '
-                            'it (as in process; the orchestrator\'s lockstep runs)',
-                floating_point_range=float_range(0.0, 1.0))
+            'budget_fraction', 0.25, read_only(
+                'ST-IRRT time budget of an insertion update, as a fraction of delta (wall '
+                'time); 0: none, the planners\' iteration limits bound it (as in process; the '
+                'orchestrator\'s lockstep runs)', floating_point_range=float_range(0.0, 1.0))
         ).value
         speed = self.declare_parameter(
-            'speed', 0.005, ParameterDescriptor(
-                description='insertion speed v [m/s]; an interval inserts v delta',
+            'speed', 0.005, read_only(
+                'insertion speed v [m/s]; an interval inserts v delta',
                 floating_point_range=float_range(0.0001, 0.02))).value
         fallback_s = self.declare_parameter(
             'fallback_s', 0.08, ParameterDescriptor(
                 description='update this long after a boundary [s] when its measurements '
-                            'have not all come (the procedure then holds on stale data)',
+                            'have not all come (the procedure then holds on stale data); '
+                            'takes effect at once',
                 floating_point_range=float_range(0.0, 10.0))).value
         self._delay_s = self.declare_parameter(
             'fault_delay_s', 0.0, ParameterDescriptor(
@@ -142,6 +140,7 @@ class ReplannerNode(Node):
         self._delta = delta
         self._delta_ns = round(delta * _NS_PER_S)
         self._fallback_ns = round(fallback_s * _NS_PER_S)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._next_ns: int | None = None     # the boundary of the next update
         self._queue: list[tuple[int, int, object]] = []  # (stamp, order, measurement) > next
@@ -160,36 +159,44 @@ class ReplannerNode(Node):
                         'poses_received': 0, 'poses_rejected': 0, 'anatomy_received': 0,
                         'anatomy_rejected': 0, 'kappa_received': 0, 'kappa_rejected': 0,
                         'commands_not_executed': 0}
-        # boundary [ns] -> (insertion depth there [m], insertion speed after it [m/s])
+        # boundary [ns] -> (insertion depth there [m], insertion speed from it on [m/s])
         self._joints: dict[int, tuple[float, float]] = {}
         self._sent: dict[int, IntervalCommand] = {}  # boundary [ns] -> the command sent for it
 
-        self._command_pub = self.create_publisher(JointTrajectory, COMMAND_TOPIC,
-                                                  TOPIC_QOS[COMMAND_TOPIC])
-        self._plan_pub = self.create_publisher(Path, '/needle/plan', TOPIC_QOS['/needle/plan'])
-        self._markers_pub = self.create_publisher(MarkerArray, PLAN_MARKERS_TOPIC,
-                                                  TOPIC_QOS[PLAN_MARKERS_TOPIC])
-        self._events_pub = self.create_publisher(String, EVENTS_TOPIC, TOPIC_QOS[EVENTS_TOPIC])
-        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
-                                               TOPIC_QOS['/diagnostics'])
-        self._tip_sub = self.create_subscription(
-            PoseStamped, '/needle/tip_pose', self._on_tip, TOPIC_QOS['/needle/tip_pose'])
+        endpoints = Endpoints(self, NODE_NAME)
+        self._command_pub = endpoints.publisher(graph.COMMAND)
+        self._aim_pub = endpoints.publisher(graph.ENTRY_AIM)
+        self._plan_pub = endpoints.publisher(graph.PLAN)
+        self._markers_pub = endpoints.publisher(graph.PLAN_MARKERS)
+        self._events_pub = endpoints.publisher(graph.EVENTS)
+        self._diag_pub = endpoints.publisher(graph.DIAGNOSTICS)
+        self._tip_sub = endpoints.subscription(graph.TIP_POSE, self._on_tip)
         # Targets and obstacles are latched (depth 1): a deeper queue keeps every sample.
-        self._targets_sub = self.create_subscription(
-            PoseArray, '/needle/targets', self._on_targets,
-            recording_qos(TOPIC_QOS['/needle/targets']))
-        self._obstacles_sub = self.create_subscription(
-            MarkerArray, '/needle/obstacles', self._on_obstacles,
-            recording_qos(TOPIC_QOS['/needle/obstacles']))
-        self._kappa_sub = self.create_subscription(
-            Vector3Stamped, KAPPA_TOPIC, self._on_kappa, TOPIC_QOS[KAPPA_TOPIC])
+        self._targets_sub = endpoints.subscription(
+            graph.TARGETS, self._on_targets, recording_qos(TOPIC_QOS[graph.TARGETS]))
+        self._obstacles_sub = endpoints.subscription(
+            graph.OBSTACLES, self._on_obstacles, recording_qos(TOPIC_QOS[graph.OBSTACLES]))
+        self._kappa_sub = endpoints.subscription(graph.KAPPA, self._on_kappa)
         # The device's joint state (its encoders, not the simulation truth) says whether it
         # executed a command: one that came late it refused, and held.
-        self._joints_sub = self.create_subscription(
-            JointState, JOINT_STATES_TOPIC, self._on_joints, TOPIC_QOS[JOINT_STATES_TOPIC])
+        self._joints_sub = endpoints.subscription(graph.JOINT_STATES, self._on_joints)
         self._fallback_ticks = create_ticks(self, 1.0 / self._scene.tracking.rate_hz,
                                             self._on_fallback)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_tick)
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        # Read-only ones never reach here (rclpy refuses them); these take effect at once.
+        values = {p.name: p.value for p in parameters}
+        if 'fallback_s' in values:
+            self._fallback_ns = round(values['fallback_s'] * _NS_PER_S)
+        if 'fault_delay_s' in values:
+            self._delay_s = values['fault_delay_s']
+        start = values.get('fault_delay_start', self._delay_from_ns / _NS_PER_S)
+        duration = values.get('fault_delay_duration',
+                              (self._delay_to_ns - self._delay_from_ns) / _NS_PER_S)
+        self._delay_from_ns = round(start * _NS_PER_S)
+        self._delay_to_ns = self._delay_from_ns + round(duration * _NS_PER_S)
+        return SetParametersResult(successful=True)
 
     @property
     def procedure(self) -> ReplanningProcedure:
@@ -265,11 +272,13 @@ class ReplannerNode(Node):
         self._seen['kappa'] = max(self._seen['kappa'], stamp_to_nanoseconds(msg.header.stamp))
         self._advance()
 
-    def _on_joints(self, msg: JointState) -> None:
+    def _on_joints(self, msg) -> None:
         if len(msg.velocity) < 1 or len(msg.position) < 1 or not (
                 math.isfinite(msg.velocity[0]) and math.isfinite(msg.position[0])):
             return
         stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
+        if stamp_ns % self._delta_ns:
+            return  # within an interval (a duty-cycle spin): only the boundaries count here
         self._joints[stamp_ns] = (float(msg.position[0]), float(msg.velocity[0]))
         for old in sorted(self._joints)[:-_JOINT_HISTORY]:
             del self._joints[old]
@@ -381,6 +390,10 @@ class ReplannerNode(Node):
             time.sleep(self._delay_s)  # fault injection: planning that overruns its deadline
         for event in events:
             self._events_pub.publish(event_to_msg(event.to_dict()))
+            if event.event == 'entry_aim':  # the device's typed command; the log keeps JSON
+                aim = make_pose(np.array(event.extra['rotation'], dtype=float),
+                                self._scene.entry_position)
+                self._aim_pub.publish(pose_to_msg(aim, seconds_to_stamp(event.stamp)))
         self._command_pub.publish(interval_command_to_msg(command, self._depth, self._rotation))
         if command.kind == 'insert':
             self._depth += command.length

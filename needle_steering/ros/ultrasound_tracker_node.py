@@ -31,17 +31,16 @@ from collections import deque
 import math
 import sys
 
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.node import Node
-from visualization_msgs.msg import MarkerArray
 
 from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_markers,
                           pose_from_msg, pose_to_msg, positions_from_pose_array,
                           positions_to_pose_array, stamp_to_nanoseconds)
-from .node_main import declare_scene, declare_seed, run_node
+from . import graph
+from .node_main import declare_scene, declare_seed, Endpoints, run_node
 from .qos import recording_qos, TOPIC_QOS
 from ..core.closed_loop import DEFAULT_ORIENTATION_NOISE
 from ..core.tracker import TrackerConfig, UltrasoundTracker
@@ -85,20 +84,16 @@ class UltrasoundTrackerNode(Node):
         self._counts = {'samples': 0, 'samples_skipped': 0, 'truth_rejected': 0,
                         'fault_gap_samples': 0, 'fault_nan_poses': 0, 'fault_outlier_poses': 0}
 
-        self._tip_pub = self.create_publisher(PoseStamped, '/needle/tip_pose',
-                                              TOPIC_QOS['/needle/tip_pose'])
-        self._targets_pub = self.create_publisher(PoseArray, '/needle/targets',
-                                                  TOPIC_QOS['/needle/targets'])
-        self._obstacles_pub = self.create_publisher(MarkerArray, '/needle/obstacles',
-                                                    TOPIC_QOS['/needle/obstacles'])
-        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
-                                               TOPIC_QOS['/diagnostics'])
-        self._tip_sub = self.create_subscription(
-            PoseStamped, '/sim/tip_pose', self._on_truth_tip, TOPIC_QOS['/sim/tip_pose'])
+        endpoints = Endpoints(self, NODE_NAME)
+        self._tip_pub = endpoints.publisher(graph.TIP_POSE)
+        self._targets_pub = endpoints.publisher(graph.TARGETS)
+        self._obstacles_pub = endpoints.publisher(graph.OBSTACLES)
+        self._diag_pub = endpoints.publisher(graph.DIAGNOSTICS)
+        self._tip_sub = endpoints.subscription(graph.SIM_TIP_POSE, self._on_truth_tip)
         # /sim/targets is latched (depth 1): a deeper queue keeps every sample of a burst.
-        self._targets_sub = self.create_subscription(
-            PoseArray, '/sim/targets', self._on_truth_targets,
-            recording_qos(TOPIC_QOS['/sim/targets']))
+        self._targets_sub = endpoints.subscription(
+            graph.SIM_TARGETS, self._on_truth_targets,
+            recording_qos(TOPIC_QOS[graph.SIM_TARGETS]))
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
 
     def _declare_faults(self) -> None:

@@ -1,0 +1,77 @@
+"""
+What the insertion device executed in one interval, from its encoder readings.
+
+The device reports its two joints, insertion depth [m] and shaft angle [rad], at every
+change of their velocities (docs/topics.md, `needle/joint_states`): each interval boundary,
+each start and end of a duty-cycle spin (section 3.4), and where a hard limit stopped the
+motion. Between two readings the velocities are constant, so the readings are the executed
+motion exactly: the interval's kind, its length, its duty cycle alpha = spin time / insertion
+time (eq. 4.3) and its bevel rotation phi (the shaft's turn at the start; duty-cycle spins
+are whole turns). The curvature estimator fits these, as the in-process loop fits the
+device's AppliedInterval: a refused command is a hold, a shortened one the length it had.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+import math
+
+from .datatypes import AppliedInterval
+
+# A spin turns the shaft full turns (2 pi k); a bevel reorientation at most half a turn (phi
+# is wrapped to [-pi, pi]), so a turn above 1.5 pi in one phase tells the two apart [rad].
+SPIN_MIN_TURN = 1.5 * math.pi
+_NS_PER_S = 10**9
+
+# (stamp [ns], depth [m], shaft angle [rad], insertion velocity [m/s], shaft velocity [rad/s])
+Reading = tuple[int, float, float, float, float]
+
+
+def _wrap(angle: float) -> float:
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
+def executed_interval(readings: Sequence[Reading], start_ns: int,
+                      end_ns: int) -> AppliedInterval | None:
+    """
+    Return the motion the device executed in [start_ns, end_ns), from its readings.
+
+    :param readings: encoder readings in stamp order, the interval's and those before it
+    :returns: None without a reading at the interval's start (no device, or it was not
+        running then)
+    """
+    inside = [r for r in readings if start_ns <= r[0] < end_ns]
+    if not inside or inside[0][0] != start_ns:
+        return None
+    before = [r for r in readings if r[0] < start_ns]
+    stamp, duration = start_ns / _NS_PER_S, (end_ns - start_ns) / _NS_PER_S
+    first = inside[0]
+    # The shaft's angle just before the start: the last reading's, carried on at its velocity.
+    if before:
+        last = before[-1]
+        angle_before = last[2] + last[4] * (start_ns - last[0]) / _NS_PER_S
+    else:
+        angle_before = 0.0
+    stops = [r[0] for r in inside if r[3] == 0.0 and r[4] == 0.0]
+    stop_ns = stops[0] if stops and stops[0] > start_ns else end_ns
+    spinning, spin_parts = False, []
+    for index, reading in enumerate(inside):
+        upto = inside[index + 1][0] if index + 1 < len(inside) else end_ns
+        part = (min(upto, stop_ns) - reading[0]) / _NS_PER_S
+        if part > 0.0 and abs(reading[4]) * part > SPIN_MIN_TURN:
+            spin_parts.append(part)
+            spinning = True
+    spin_time = math.fsum(spin_parts)
+    last = inside[-1]
+    depth_end = last[1] + last[3] * (end_ns - last[0]) / _NS_PER_S
+    velocity = first[3]
+    if velocity < 0.0:
+        return AppliedInterval(stamp, duration, 'retract', first[1] - depth_end, 0.0, 0.0,
+                               depth_end)
+    if velocity == 0.0 and not spinning:
+        return AppliedInterval(stamp, duration, 'hold', 0.0, 0.0, 0.0, first[1])
+    insert_time = (stop_ns - start_ns) / _NS_PER_S
+    alpha = min(spin_time / insert_time, 1.0) if insert_time > 0.0 else 0.0
+    phi = _wrap(first[2] - angle_before)
+    return AppliedInterval(stamp, duration, 'insert', depth_end - first[1], phi, alpha,
+                           depth_end)
