@@ -27,6 +27,7 @@ from needle_steering.core.curvature_estimator import (  # noqa: E402
     CurvatureEstimate, CurvatureEstimator)
 from needle_steering.core.datatypes import (  # noqa: E402
     AnatomyMeasurement, IntervalCommand, TipMeasurement)
+from needle_steering.core.encoders import encoder_readings  # noqa: E402
 from needle_steering.core.multi_target import entry_pose  # noqa: E402
 from needle_steering.core.needle_sim import NeedleInTissue  # noqa: E402
 from needle_steering.core.procedure import ProcedureConfig, ReplanningProcedure  # noqa: E402
@@ -241,7 +242,7 @@ def test_parameters_file_values_reach_every_node(name, ros_context, monkeypatch)
         node.destroy_node()
 
 
-@pytest.mark.parametrize('name', sorted(NODE_CLASSES))
+@pytest.mark.parametrize('name', sorted(set(NODE_CLASSES) - {'insertion_device'}))
 def test_bad_scene_raises_scene_error(name, ros_context):
     with pytest.raises(SceneError, match='scene_file'):
         NODE_CLASSES[name](context=ros_context)
@@ -251,8 +252,22 @@ def test_bad_scene_raises_scene_error(name, ros_context):
             Parameter('scene_file', value=str(bad))])
 
 
+def test_a_bad_scene_fails_the_devices_configure(ros_context):
+    from lifecycle_msgs.msg import State
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    bad = REPO / 'test' / 'scenes_bad' / 'empty.yaml'
+    for overrides in ([], [Parameter('scene_file', value=str(bad))]):
+        device = InsertionDeviceNode(context=ros_context, parameter_overrides=overrides)
+        try:
+            assert device.trigger_configure() == TransitionCallbackReturn.FAILURE
+            assert device._state_machine.current_state[0] == State.PRIMARY_STATE_UNCONFIGURED
+        finally:
+            device.destroy_node()
+
+
 @pytest.mark.parametrize('module, args', [
-    ('insertion_device_node', ['-p', 'scene_file:=test/scenes_bad/empty.yaml']),
+    ('insertion_device_node', ['-p', 'max_speed:=5.0']),  # out of its range
     ('replanner_node', ['-p', 'scene_file:=config/scenes/prostate-10.yaml', '-p',
                         'strategy:=greedy']),
 ])
@@ -385,6 +400,27 @@ def _insertion(rng, kappa, intervals, noise):
     return commands, samples
 
 
+def _joint_states(commands):
+    """Return the device's joint states of full insertions (core.encoders), stamp order."""
+    msgs, depth, angle = [], 0.0, 0.0
+    for cmd in commands:
+        msg = conv.interval_command_to_msg(cmd)
+        schedule = list(zip([conv.stamp_to_nanoseconds(p.time_from_start) for p in msg.points],
+                            conv.command_from_msg(msg)))
+        t0 = round(cmd.stamp * NS)
+        readings, angle = encoder_readings(t0, NS, depth, angle, 'insert', cmd.phi,
+                                           (cmd.stamp, cmd.stamp + 1.0, cmd.length), schedule)
+        depth += cmd.length
+        for stamp_ns, d, a, v, omega in readings:
+            state = conv.joint_state_to_msg(d, a, conv.nanoseconds_to_stamp(stamp_ns))
+            state.velocity = [v, omega]
+            msgs.append(state)
+    end = round((commands[-1].stamp + 1.0) * NS)
+    last = conv.joint_state_to_msg(depth, angle, conv.nanoseconds_to_stamp(end))
+    last.velocity = [0.0, 0.0]
+    return msgs + [last]
+
+
 def test_estimator_node_reproduces_the_core_estimator(ros_context, spin, wait_for, scene_file,
                                                       sim_params):
     scene = load_scene(scene_file)
@@ -393,16 +429,17 @@ def test_estimator_node_reproduces_the_core_estimator(ros_context, spin, wait_fo
     estimator = CurvatureEstimatorNode(context=ros_context, parameter_overrides=sim_params())
     probe = Probe(ros_context, [(KAPPA_TOPIC, Vector3Stamped, TOPIC_QOS[KAPPA_TOPIC])])
     tip_pub = probe.publisher(PoseStamped, '/needle/tip_pose')
-    command_pub = probe.publisher(JointTrajectory, COMMAND_TOPIC)
+    joints_pub = probe.publisher(JointState, JOINT_STATES_TOPIC)
     spin(estimator, probe.node)
     assert wait_for(lambda: tip_pub.get_subscription_count() == 1
-                    and command_pub.get_subscription_count() == 1
+                    and joints_pub.get_subscription_count() == 1
                     and len(probe.node.get_subscriptions_info_by_topic(KAPPA_TOPIC)) == 1,
                     timeout_s=DISCOVERY_S)
     probe.set_clock(wait_for, [estimator], 0)
-    for cmd in commands:
-        command_pub.publish(conv.interval_command_to_msg(cmd))
-    assert wait_for(lambda: estimator.counts['commands_received'] == len(commands))
+    states = _joint_states(commands)
+    for msg in states:
+        joints_pub.publish(msg)
+    assert wait_for(lambda: estimator.counts['joint_states_received'] == len(states))
     # A NaN pose is rejected and changes nothing.
     bad = conv.pose_to_msg(np.eye(4), conv.nanoseconds_to_stamp(10_000_000))
     bad.pose.position.x = math.nan
@@ -426,9 +463,10 @@ def test_estimator_node_reproduces_the_core_estimator(ros_context, spin, wait_fo
         expected.append(core.close_interval(float(k + 1), cmd.alpha, cmd.phi))
     assert [conv.stamp_to_nanoseconds(m.header.stamp) for m in kappas] == [
         (k + 1) * NS for k in range(len(commands))]
+    # The bevel turns come from differences of the shaft angle: exact to its rounding.
     for msg, estimate in zip(kappas, expected):
-        assert msg.vector.x == estimate.kappa
-        assert msg.vector.y == math.sqrt(estimate.variance)
+        assert msg.vector.x == pytest.approx(estimate.kappa, rel=1e-12)
+        assert msg.vector.y == pytest.approx(math.sqrt(estimate.variance), rel=1e-12)
         assert msg.vector.z == (1.0 if estimate.accepted else 0.0)
     assert sum(e.accepted for e in expected) >= 4  # the filter did update
     assert abs(expected[-1].kappa - 17.0) < 0.15 * 17.0
@@ -449,6 +487,8 @@ def test_device_executes_commands_and_its_watchdog_holds(ros_context, spin, wait
         ('/diagnostics', DiagnosticArray, TOPIC_QOS['/diagnostics'])])
     command_pub = probe.publisher(JointTrajectory, COMMAND_TOPIC)
     spin(device, probe.node)
+    device.trigger_configure()
+    device.trigger_activate()
     assert wait_for(lambda: command_pub.get_subscription_count() == 1
                     and len(probe.node.get_subscriptions_info_by_topic('/sim/tip_pose')) == 1,
                     timeout_s=DISCOVERY_S)
@@ -618,7 +658,7 @@ def test_controller_nodes_never_subscribe_to_the_truth(ros_context, spin, wait_f
     replanner = ReplannerNode(context=ros_context, parameter_overrides=sim_params())
     probe = Probe(ros_context)
     spin(estimator, replanner, probe.node)
-    expected = {'curvature_estimator': ['/clock', COMMAND_TOPIC, '/needle/tip_pose'],
+    expected = {'curvature_estimator': ['/clock', '/needle/joint_states', '/needle/tip_pose'],
                 'replanner': ['/clock', '/needle/joint_states', KAPPA_TOPIC, '/needle/obstacles',
                               '/needle/targets', '/needle/tip_pose']}
     assert wait_for(lambda: controller_subscriptions(probe.node) == expected,

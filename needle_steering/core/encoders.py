@@ -31,6 +31,46 @@ def _wrap(angle: float) -> float:
     return math.atan2(math.sin(angle), math.cos(angle))
 
 
+def encoder_readings(t0_ns: int, duration_ns: int, depth_before: float, angle_before: float,
+                     kind: str, phi: float, motion: tuple[float, float, float],
+                     schedule: Sequence[tuple[int, object]]) -> tuple[list[Reading], float]:
+    """
+    Return the readings of an interval the device executes, and the shaft angle at its end.
+
+    :param t0_ns: the interval's start [ns]; `duration_ns` its length
+    :param depth_before: insertion depth at the start [m]; `angle_before` the shaft angle
+    :param kind: what the device executed ('insert', 'retract', 'hold'); `phi` the bevel
+        turn of an insertion at the start [rad]
+    :param motion: NeedleInTissue.motion after executing it: (start [s], stop [s], speed)
+    :param schedule: an insertion's phases (kinematics.Phase) with their start [ns from t0],
+        as the command gave them ([] for any other kind)
+    """
+    _, stop, speed = motion
+    end_ns = t0_ns + duration_ns
+    stop_ns = min(round(stop * _NS_PER_S), end_ns)
+    angle = angle_before + (phi if kind == 'insert' else 0.0)
+
+    def depth_at(t_ns: int) -> float:
+        return depth_before + speed * max(min(t_ns, stop_ns) - t0_ns, 0) / _NS_PER_S
+
+    readings: list[Reading] = []
+    phases = [(start, p) for start, p in schedule if p.duration > 0.0] if kind == 'insert' \
+        else []
+    if not phases:  # a hold, a retraction or a refused command: one constant velocity
+        readings.append((t0_ns, depth_before, angle, speed if stop_ns > t0_ns else 0.0, 0.0))
+    for index, (start, phase) in enumerate(phases):
+        at_ns = t0_ns + start
+        if at_ns >= stop_ns:
+            break
+        upto = t0_ns + phases[index + 1][0] if index + 1 < len(phases) else end_ns
+        omega = phase.omega if phase.spinning else 0.0
+        readings.append((at_ns, depth_at(at_ns), angle, speed, omega))
+        angle += omega * (min(upto, stop_ns) - at_ns) / _NS_PER_S
+    if t0_ns < stop_ns < end_ns:  # a hard limit stopped the motion
+        readings.append((stop_ns, depth_at(stop_ns), angle, 0.0, 0.0))
+    return readings, angle
+
+
 def executed_interval(readings: Sequence[Reading], start_ns: int,
                       end_ns: int) -> AppliedInterval | None:
     """

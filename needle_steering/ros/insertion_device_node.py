@@ -65,6 +65,7 @@ from .conversions import (command_from_msg, diagnostics_to_msg, event_to_msg,
 from .node_main import (declare_delta, declare_seed, Endpoints, float_range, load_scene_file,
                         read_only, run_node)
 from ..core.datatypes import IntervalCommand
+from ..core.encoders import encoder_readings
 from ..core.needle_sim import NeedleInTissue
 
 NODE_NAME = 'insertion_device'
@@ -380,43 +381,9 @@ class InsertionDeviceNode(LifecycleNode):
             self._refuse('commands_limited', f'{command.kind} at {t:g} s limited to '
                          f'{applied.length * 1e3:.3f} of {command.length * 1e3:.3f} mm '
                          '(hard limits: speed, depth, workspace)')
-        self._encoder_readings(tick_ns, depth_before, applied,
-                               schedule if applied.kind == 'insert' else [])
-
-    def _encoder_readings(self, t0_ns: int, depth_before: float, applied,
-                          schedule: list) -> None:
-        """
-        Queue the joint states of the interval just started, one per change of velocity.
-
-        The interval's motion is what the device executed (NeedleInTissue.motion: the speed
-        after its limits, the time a limit stopped it); the duty-cycle spins follow the
-        command's schedule (whole ns from its start) until then.
-        """
-        _, stop, speed = self._sim.motion
-        stop_ns = min(round(stop * _NS_PER_S), t0_ns + self._delta_ns)
-        if applied.kind == 'insert':
-            self._rotation += applied.phi  # the bevel turn: instantaneous, at the start
-
-        def depth_at(t_ns: int) -> float:
-            moving = max(min(t_ns, stop_ns) - t0_ns, 0)
-            return depth_before + speed * moving / _NS_PER_S
-
-        readings = []
-        phases = [(start, phase) for start, phase in schedule if phase.duration > 0.0]
-        if not phases:  # a hold, a retraction or a refused command: one constant velocity
-            readings.append((t0_ns, depth_before, self._rotation,
-                             speed if stop_ns > t0_ns else 0.0, 0.0))
-        for index, (start, phase) in enumerate(phases):
-            at_ns = t0_ns + start
-            if at_ns >= stop_ns:
-                break
-            end_ns = (t0_ns + phases[index + 1][0] if index + 1 < len(phases)
-                      else t0_ns + self._delta_ns)
-            omega = phase.omega if phase.spinning else 0.0
-            readings.append((at_ns, depth_at(at_ns), self._rotation, speed, omega))
-            self._rotation += omega * (min(end_ns, stop_ns) - at_ns) / _NS_PER_S
-        if t0_ns < stop_ns < t0_ns + self._delta_ns:  # a hard limit stopped the motion
-            readings.append((stop_ns, depth_at(stop_ns), self._rotation, 0.0, 0.0))
+        readings, self._rotation = encoder_readings(
+            tick_ns, self._delta_ns, depth_before, self._rotation, applied.kind, applied.phi,
+            self._sim.motion, schedule)
         self._encoder.extend(readings)
 
     def _publish_encoder(self, until_ns: int) -> None:
