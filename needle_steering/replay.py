@@ -26,7 +26,7 @@ import time
 
 from .cmdline import BadInput, speed_arg
 from .rosenv import (add_network_arguments, choose_domain_id, environment, init_ros,
-                     network_environment)
+                     network_environment, qualify)
 
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
@@ -90,21 +90,24 @@ def replay_items(contents, topics: Iterable[str] | None = None,
 class Replayer:
     """Publishers for a bag's topics and the paced publishing loop (no node of its own)."""
 
-    def __init__(self, node, types: Mapping[str, str]) -> None:
+    def __init__(self, node, types: Mapping[str, str], namespace: str = '/') -> None:
         """
         Create one publisher per topic, with the profile of qos.TOPIC_QOS.
 
         A topic outside TOPIC_QOS gets reliable, volatile, depth 10: a reliable publisher
-        matches reliable and best-effort subscribers alike.
+        matches reliable and best-effort subscribers alike. Topics are named as under the
+        root namespace (bag_run.open_bag) and published under `namespace` (/NS/..., the clock
+        on /NS/clock), as `run --namespace` records them.
         """
         from rclpy.qos import QoSProfile
         from .ros.conversions import message_type
         from .ros.qos import TOPIC_QOS
         self.publishers = {
-            topic: node.create_publisher(message_type(msgtype), topic,
+            topic: node.create_publisher(message_type(msgtype), qualify(topic, namespace),
                                          TOPIC_QOS.get(topic, QoSProfile(depth=10)))
             for topic, msgtype in types.items()
         }
+        self.namespace = namespace
 
     def play(self, items: Sequence[ReplayItem], speed: float | None,
              should_stop: Callable[[], bool] = lambda: False) -> int:
@@ -146,18 +149,21 @@ def wait_for_nodes(node, replayer: Replayer, names: Sequence[str], timeout_s: fl
     :returns: what is still missing after `timeout_s` [s] ([] when all is connected)
     """
     def missing() -> list[str]:
-        present = {name for name, _ in node.get_node_names_and_namespaces()}
+        namespace = replayer.namespace
+        present = {name for name, ns in node.get_node_names_and_namespaces() if ns == namespace}
         out, need = [], {}
         for name in names:
             if name not in present:
                 out.append(f'node {name} is not in the graph')
                 continue
             try:
-                subs = {t for t, _ in node.get_subscriber_names_and_types_by_node(name, '/')}
+                found = node.get_subscriber_names_and_types_by_node(name, namespace)
+                subs = {t for t, _ in found}
             except Exception:  # noqa: BLE001 - it left between the two queries
                 subs = set()
-            for topic in subs & set(replayer.publishers):
-                need[topic] = need.get(topic, 0) + 1
+            for topic in replayer.publishers:
+                if qualify(topic, namespace) in subs:
+                    need[topic] = need.get(topic, 0) + 1
             if not subs:
                 out.append(f'node {name} has no subscriptions yet')
         for topic, count in sorted(need.items()):
@@ -211,8 +217,9 @@ def run(args: argparse.Namespace) -> int:
     domain = args.domain_id if args.domain_id is not None else choose_domain_id()
     duration = (items[-1].t_ns - items[0].t_ns) / NS_PER_S
     speed_text = 'max' if args.speed is None else f'{args.speed:g}x'
-    print(f'replaying {len(items)} messages on {len(types)} topics ({duration:.2f} s at '
-          f'{speed_text}) on ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE='
+    where = '' if args.namespace == '/' else f' under {args.namespace}'
+    print(f'replaying {len(items)} messages on {len(types)} topics{where} ({duration:.2f} s '
+          f'at {speed_text}) on ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE='
           f'{args.discovery_range}', file=sys.stderr, flush=True)
     return _replay(items, types, args, domain)
 
@@ -228,8 +235,9 @@ def _replay(items: Sequence[ReplayItem], types: Mapping[str, str], args: argpars
         init_ros(context, domain)
         node = None
         try:
-            node = Node('bag_replay', context=context, start_parameter_services=False)
-            replayer = Replayer(node, types)
+            node = Node('bag_replay', context=context, start_parameter_services=False,
+                        namespace=args.namespace)
+            replayer = Replayer(node, types, args.namespace)
             if args.wait_for:
                 missing = wait_for_nodes(node, replayer, args.wait_for, WAIT_TIMEOUT_S)
                 if missing:

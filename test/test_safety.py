@@ -20,6 +20,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from needle_steering.core.datatypes import IntervalCommand
+from needle_steering.core.kinematics import make_pose
 from needle_steering.core.needle_sim import NeedleInTissue
 from needle_steering.core.scene import load_scene
 
@@ -193,7 +194,8 @@ def test_device_node_keeps_its_limits_and_reports_refusals(name, ros_context, sp
     clock_pub = probe.create_publisher(Clock, '/clock', CLOCK_QOS)
     command_pub = probe.create_publisher(JointTrajectory, COMMAND_TOPIC,
                                          TOPIC_QOS[COMMAND_TOPIC])
-    events_pub = probe.create_publisher(String, '/needle/events', TOPIC_QOS['/needle/events'])
+    aim_pub = probe.create_publisher(PoseStamped, '/needle/entry_aim',
+                                     TOPIC_QOS['/needle/entry_aim'])
     received = {}
     for topic, msg_type in (('/sim/tip_pose', PoseStamped), (JOINT_STATES_TOPIC, JointState),
                             ('/diagnostics', DiagnosticArray), ('/needle/events', String)):
@@ -201,8 +203,10 @@ def test_device_node_keeps_its_limits_and_reports_refusals(name, ros_context, sp
         probe.create_subscription(msg_type, topic, received[topic].append,
                                   recording_qos(TOPIC_QOS[topic]))
     spin(device, probe)
+    device.trigger_configure()
+    device.trigger_activate()
     assert wait_for(lambda: command_pub.get_subscription_count() == 1
-                    and events_pub.get_subscription_count() == 2  # the device and the probe
+                    and aim_pub.get_subscription_count() == 1
                     and probe.count_publishers('/sim/tip_pose') == 1, timeout_s=DISCOVERY_S)
     truth = received['/sim/tip_pose']
 
@@ -215,8 +219,8 @@ def test_device_node_keeps_its_limits_and_reports_refusals(name, ros_context, sp
 
     if aim is not None:
         rotation = Rotation.align_vectors([aim], [[0.0, 0.0, 1.0]])[0].as_matrix()
-        events_pub.publish(conv.event_to_msg({'event': 'entry_aim', 'stamp': 1.0,
-                                              'rotation': rotation.tolist()}))
+        aim_pub.publish(conv.pose_to_msg(make_pose(rotation, scene.entry_position),
+                                         conv.seconds_to_stamp(1.0)))
     received_before = 0
     for t_ns in range(TICK_NS, 11 * NS + TICK_NS, TICK_NS):
         step_to(t_ns)
