@@ -1,9 +1,11 @@
 """
 `needle-steering replay`: a recorded bag published again on its own clock.
 
-The main test replays the sample bag's tracked tip poses and commands (bags/, made by
-`make bags` from a real run) into a fresh curvature_estimator process started with
-use_sim_time, and expects the very kappa_max estimates recorded in the bag.
+The main test replays the sample bag's tracked tip poses and the device's joint states (bags/,
+made by `make bags` from a real run) into a fresh curvature_estimator process started with
+use_sim_time, and expects the very kappa_max estimates recorded in the bag. It replays them
+under a namespace (`--namespace rig1`, into an estimator started under /rig1 with its clock
+on /rig1/clock), as a second rig on the same domain would.
 """
 
 import os
@@ -28,7 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 BAG = ROOT / 'bags' / 'short-3d-2'
 SCENE = ROOT / 'config' / 'scenes' / 'short-3d-2.yaml'
 PARAMS = ROOT / 'config' / 'needle_steering.yaml'
-REPLAYED = ['/needle/tip_pose', '/needle/command']
+REPLAYED = ['/needle/tip_pose', '/needle/joint_states']
+NAMESPACE = '/rig1'
 STARTUP_S = 60.0  # wall, a node process on a loaded 2-core machine
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(240)]
@@ -42,7 +45,7 @@ def test_replay_items_follow_the_recorded_clock():
     contents = read_bag(BAG)
     items, types = replay_items(contents, REPLAYED)
     assert types == {'/needle/tip_pose': 'geometry_msgs/msg/PoseStamped',
-                     '/needle/command': 'trajectory_msgs/msg/JointTrajectory',
+                     '/needle/joint_states': 'sensor_msgs/msg/JointState',
                      '/clock': 'rosgraph_msgs/msg/Clock'}
     times = [item.t_ns for item in items]
     assert times == sorted(times)
@@ -78,7 +81,7 @@ def test_replay_into_a_fresh_estimator_reproduces_its_estimates(ros_context, spi
     assert len(recorded) >= 10
     probe = Node('replay_probe', context=ros_context)
     received = []
-    sub = probe.create_subscription(Vector3Stamped, KAPPA_TOPIC, received.append,
+    sub = probe.create_subscription(Vector3Stamped, NAMESPACE + KAPPA_TOPIC, received.append,
                                     TOPIC_QOS[KAPPA_TOPIC])
     spin(probe)
     env = dict(os.environ)  # conftest: this test run's domain, loopback discovery
@@ -86,14 +89,15 @@ def test_replay_into_a_fresh_estimator_reproduces_its_estimates(ros_context, spi
     estimator = subprocess.Popen(
         [sys.executable, '-m', 'needle_steering.ros.curvature_estimator_node', '--ros-args',
          '--params-file', str(PARAMS), '-p', 'use_sim_time:=true', '-p', f'scene_file:={SCENE}',
-         '-p', 'delta:=1.0'], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+         '-p', 'delta:=1.0', '-r', f'__ns:={NAMESPACE}', '-r', f'/clock:={NAMESPACE}/clock'],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         text=True)
     try:
         assert wait_for(lambda: sub.get_publisher_count() == 1, timeout_s=STARTUP_S)
         replay = subprocess.run(
             [sys.executable, '-m', 'needle_steering.cli', 'replay', str(BAG), '--topics',
              *REPLAYED, '--speed', '4', '--wait-for', 'curvature_estimator',
-             '--domain-id', os.environ['ROS_DOMAIN_ID']],
+             '--domain-id', os.environ['ROS_DOMAIN_ID'], '--namespace', NAMESPACE],
             capture_output=True, text=True, timeout=180, cwd=ROOT)
         assert replay.returncode == 0, replay.stderr
         assert wait_for(lambda: len(received) >= len(recorded), timeout_s=30.0)

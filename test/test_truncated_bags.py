@@ -21,7 +21,8 @@ import threading
 import numpy as np
 import pytest
 
-from mcap.reader import make_reader  # noqa: E402, I100
+from lifecycle_msgs.msg import State, TransitionEvent  # noqa: E402, I100
+from mcap.reader import make_reader  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
@@ -105,6 +106,10 @@ def interval_messages(scene, t: float, stamp, pose: np.ndarray, t1: np.ndarray) 
         ('/needle/joint_states', t_ns + 11, conv.joint_state_to_msg(
             float(np.linalg.norm(pose[:3, 3])), 0.0, stamp)),
         ('/diagnostics', t_ns + 12, latency),
+        ('/needle/entry_aim', t_ns + 13, conv.pose_to_msg(pose, stamp)),
+        ('/insertion_device/transition_event', t_ns + 14,
+         TransitionEvent(timestamp=t_ns, start_state=State(id=3, label='active'),
+                         goal_state=State(id=3, label='active'))),
     ]
 
 

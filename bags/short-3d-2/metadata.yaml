@@ -7,7 +7,7 @@ rosbag2_bagfile_information:
     nanoseconds: 27000000000
   starting_time:
     nanoseconds_since_epoch: 0
-  message_count: 4310
+  message_count: 4370
   topics_with_message_count:
   - topic_metadata:
       name: /needle/tip_pose
@@ -206,7 +206,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 109
+    message_count: 108
   - topic_metadata:
       name: /needle/command
       type: trajectory_msgs/msg/JointTrajectory
@@ -229,6 +229,28 @@ rosbag2_bagfile_information:
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
     message_count: 28
+  - topic_metadata:
+      name: /needle/entry_aim
+      type: geometry_msgs/msg/PoseStamped
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: keep_last
+        depth: 10
+        reliability: reliable
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: system_default
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8
+    message_count: 1
   - topic_metadata:
       name: /needle/plan_markers
       type: visualization_msgs/msg/MarkerArray
@@ -279,9 +301,9 @@ rosbag2_bagfile_information:
       serialization_format: cdr
       offered_qos_profiles:
       - history: keep_last
-        depth: 50
-        reliability: best_effort
-        durability: volatile
+        depth: 100
+        reliability: reliable
+        durability: transient_local
         deadline:
           sec: 9223372036
           nsec: 854775807
@@ -294,7 +316,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-    message_count: 28
+    message_count: 84
   - topic_metadata:
       name: /sim/scene
       type: std_msgs/msg/String
@@ -317,6 +339,28 @@ rosbag2_bagfile_information:
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
     message_count: 1
+  - topic_metadata:
+      name: /insertion_device/transition_event
+      type: lifecycle_msgs/msg/TransitionEvent
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: keep_last
+        depth: 10
+        reliability: reliable
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: system_default
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_d5f8873a2f0146498f812d7885c7327ce27e463d36811d8792f35ee38c0d6c38
+    message_count: 4
   compression_format: ''
   compression_mode: ''
   files:
@@ -325,6 +369,6 @@ rosbag2_bagfile_information:
       nanoseconds_since_epoch: 0
     duration:
       nanoseconds: 27000000000
-    message_count: 4310
+    message_count: 4370
   custom_data: {}
   ros_distro: jazzy

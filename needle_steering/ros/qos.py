@@ -56,10 +56,12 @@ ESTIMATE_QOS = QoSProfile(
 
 # Joint states: reliable, since the replanner and the estimator take from them whether and how
 # far a motion ran (a lost one would read as a motion that did not happen); the device
-# publishes one at each change of the joint velocities (about 10 per interval).
+# publishes one at each change of the joint velocities (about 10 per interval). Transient
+# local: a subscriber that matches late (discovery takes up to seconds) still gets the last
+# 100 readings instead of fitting its first intervals without them.
 JOINT_STATE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=100,
-    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 # rcl_lifecycle's transition_event publisher: reliable, volatile, keep last 10.
 TRANSITION_QOS = QoSProfile(
