@@ -188,7 +188,7 @@ def _started(events: list[dict]) -> dict | None:
 
 def report_from_bag(run: BagRun) -> dict:
     """
-    Return the report of a bag's run (contracts/topics.md).
+    Return the report of a bag's run (docs/topics.md).
 
     Duration: from `procedure_started` (else the first tip sample) to `procedure_done`
     (else the last tip sample). Insertion length: core.report.cut_length of the true tip path.

@@ -65,8 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog='needle-steering',
                      description='Bevel-tip needle steering: planning, closed loop, bags.')
     sub = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
-    p = sub.add_parser('plan', help='preoperative plan of a scene (2D or 3D), as plan.md')
-    p.add_argument('scene', help='scene YAML file (contracts/scene.md)')
+    p = sub.add_parser('plan', help='preoperative plan of a scene (2D or 3D), as docs/plan.md')
+    p.add_argument('scene', help='scene YAML file (docs/scene.md)')
     p.add_argument('--strategy', choices=['multi', 'sequential'], default='multi',
                    help='multi-target tree (MT-RRT) or one insertion per target')
     p.add_argument('--seed', type=int, default=0, help='random seed (same seed, same plan)')
@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser('simulate', help='closed-loop runs in one process (Monte Carlo)')
     simulate.add_arguments(r)
     r.set_defaults(func=simulate.run)
-    r = sub.add_parser('report', help='state what happened in a recorded bag (topics.md)')
+    r = sub.add_parser('report', help='state what happened in a recorded bag (docs/topics.md)')
     report_cli.add_arguments(r)
     r.set_defaults(func=report_cli.run)
     from . import orchestrator, replay

@@ -839,7 +839,7 @@ def _node_arg(text: str) -> tuple[str, str]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering run` to `parser`."""
-    parser.add_argument('scene', help='scene YAML file (contracts/scene.md) or packaged name')
+    parser.add_argument('scene', help='scene YAML file (docs/scene.md) or packaged name')
     parser.add_argument('--strategy', choices=['multi', 'sequential'], default='multi',
                         help='multi-target tree (MT-RRT) or one insertion per target')
     parser.add_argument('--seed', type=int_arg(0), default=0,

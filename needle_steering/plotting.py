@@ -65,7 +65,7 @@ def _tree(plan: Plan) -> _Tree:
 
     A trunk is what a full insertion drives from the entry up to its first `reach`; the
     retraction states are the segment ends a branch leaves from after a retraction, or that
-    have more than one child (contracts/plan.md).
+    have more than one child (docs/plan.md).
     """
     index = {s.id: i for i, s in enumerate(plan.segments)}
     parent_of = {s.id: s.parent for s in plan.segments}

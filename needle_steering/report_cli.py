@@ -1,5 +1,5 @@
 """
-`needle-steering report BAG_DIR`: what happened in a recorded closed-loop run (topics.md).
+`needle-steering report BAG_DIR`: what happened in a recorded closed-loop run (docs/topics.md).
 
 Reads the bag with bagio (rosbags; a bag whose recorder died is recovered chunk by chunk,
 and the loss is stated), takes the truth from `/sim/tip_pose` and `/sim/targets`, the events
@@ -59,7 +59,7 @@ def plot_bag_run(path: str, run: BagRun, report: dict) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering report` to `parser`."""
     parser.add_argument('bag', metavar='BAG_DIR', help='rosbag2 bag directory (MCAP storage)')
-    parser.add_argument('--json', metavar='FILE', help='write the report (topics.md) as JSON')
+    parser.add_argument('--json', metavar='FILE', help='write the report (docs/topics.md) as JSON')
     parser.add_argument('--plot', metavar='FILE.png', help='draw the executed path and targets')
     parser.add_argument('--scene', metavar='SCENE.yaml',
                         help=f'the run\'s scene, for a bag without {SCENE_TOPIC}')

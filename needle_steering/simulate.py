@@ -2,7 +2,7 @@
 `needle-steering simulate`: seeded closed-loop runs in one process, no ROS transport.
 
 Each run is core.closed_loop.run_closed_loop on the scene with seed s (seeds seed..seed+N-1),
-reported as contracts/topics.md says (core.report). Runs go to worker processes (spawned, so
+reported as docs/topics.md says (core.report). Runs go to worker processes (spawned, so
 no state leaks between runs) and come back in seed order, so the numbers repeat for a seed
 whatever the number of jobs; only wall times and latencies vary. The figures are the
 thesis' section 5.5: Fig. 5.3 (one run: the executed tree, targets where they started and
@@ -41,7 +41,7 @@ class RunResult:
     """
     One seeded run, reduced to its report and what the figures need.
 
-    :ivar report: the run's report (contracts/topics.md)
+    :ivar report: the run's report (docs/topics.md)
     :ivar latencies: every replanning latency [s], shape (K,)
     :ivar kappa: per interval [stamp [s], tip depth z [m], kappa_max estimate [1/m], true
         natural curvature [1/m], index of the target being steered to (-1: none)], (K, 5)
@@ -399,7 +399,7 @@ def plot_comparison(path: str | os.PathLike, multi: Sequence[RunResult],
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering simulate` to `parser`."""
-    parser.add_argument('scene', help='scene YAML file (contracts/scene.md) or packaged name')
+    parser.add_argument('scene', help='scene YAML file (docs/scene.md) or packaged name')
     parser.add_argument('--strategy', choices=STRATEGIES, default='multi',
                         help='multi-target tree (MT-RRT) or one insertion per target')
     parser.add_argument('--runs', type=int, default=1, help='number of seeded runs (N)')
@@ -410,7 +410,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--jobs', type=int, default=None, metavar='J',
                         help='worker processes (default: min(2, runs))')
     parser.add_argument('--json', metavar='FILE',
-                        help='write {"scene", "strategy", "runs": [REPORT, ...]} (topics.md)')
+                        help='write {"scene", "strategy", "runs": [REPORT, ...]} (docs/topics.md)')
     parser.add_argument('--plot', metavar='FILE.png',
                         help='draw Fig. 5.3 (one run), Fig. 5.5 (N > 1), Fig. 5.6 (--compare)')
     parser.add_argument('--compare', action='store_true',

@@ -1,4 +1,4 @@
-"""The command line: outputs, exit codes and one-line errors (contracts/cli.md)."""
+"""The command line: outputs, exit codes and one-line errors (docs/cli.md)."""
 
 import json
 from pathlib import Path

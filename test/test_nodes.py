@@ -96,7 +96,7 @@ def controller_subscriptions(node, names=CONTROLLER_NODES, namespace='/'):
     """
     Return the topics the controller nodes subscribe to, as the live graph shows them.
 
-    Asserts that none of them is simulation truth (`/sim/...`, contracts/topics.md).
+    Asserts that none of them is simulation truth (`/sim/...`, docs/topics.md).
 
     :param node: any node of the graph (its graph view is used)
     :returns: node name -> sorted topic names

@@ -1,4 +1,4 @@
-"""Planners: valid plans (plan.md rules) for every scene, determinism, RRT behaviour."""
+"""Planners: valid plans (docs/plan.md rules) for every scene, determinism, RRT behaviour."""
 
 from dataclasses import replace
 import json
@@ -73,7 +73,7 @@ def test_plan_json_round_trip(tmp_path, plans):
 
 
 def test_validator_finds_broken_plans(plans):
-    """The checks can fail: each rule of plan.md catches its own kind of damage."""
+    """The checks can fail: each rule of docs/plan.md catches its own kind of damage."""
     scene, plan = plans['prostate-10', 'multi']
     doc = plan_to_dict(plan)
 

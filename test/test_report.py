@@ -1,4 +1,4 @@
-"""Run reports (contracts/topics.md): nearest-sample errors, cut length, clearance, latencies."""
+"""Run reports (docs/topics.md): nearest-sample errors, cut length, clearance, latencies."""
 
 import json
 from pathlib import Path

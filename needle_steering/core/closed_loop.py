@@ -49,7 +49,7 @@ _EPS_T = 1e-9
 @dataclass
 class RunRecord:
     """
-    Everything one closed-loop run did, for reports and plots (contracts/topics.md).
+    Everything one closed-loop run did, for reports and plots (docs/topics.md).
 
     :ivar stamps: (T,) tracker sample times [s], from 0
     :ivar true_tip: (T, 4, 4) true tip pose at each stamp
@@ -99,7 +99,7 @@ class RunRecord:
 
 def targeting_errors(record: RunRecord) -> dict[str, float]:
     """
-    Return the targeting error of each reached target (contracts/topics.md).
+    Return the targeting error of each reached target (docs/topics.md).
 
     The distance between the true tip and the true target at the tracker sample nearest to
     the target_reached stamp.

@@ -69,7 +69,7 @@ class AnatomyMeasurement:
 
 @dataclass(frozen=True)
 class Event:
-    """A procedure event for /needle/events (topics.md)."""
+    """A procedure event for /needle/events (docs/topics.md)."""
 
     event: str                 # 'target_reached' | 'target_unreachable' | 'procedure_done' | ...
     stamp: float
@@ -77,7 +77,7 @@ class Event:
     extra: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        """Return the JSON object of topics.md."""
+        """Return the JSON object of docs/topics.md."""
         out = {'event': self.event, 'stamp': self.stamp}
         if self.target is not None:
             out['target'] = self.target

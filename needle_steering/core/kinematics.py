@@ -5,7 +5,7 @@ The unicycle model of thesis chapter 3 (eqs. 3.12-3.16) and its geometric form o
 a path is a chain of circular arcs C_i = (l, r, phi) (eqs. 5.5, 5.6), each reachable from the
 previous tip frame when r >= 1/kappa0 and 0 <= theta <= 90 deg (eqs. 5.1-5.4, 5.7).
 
-Conventions (../contracts/plan.md): a pose is a 4x4 homogeneous matrix of the tip frame in
+Conventions (docs/plan.md): a pose is a 4x4 homogeneous matrix of the tip frame in
 `world`; its z axis is the needle tangent, and with a fixed bevel the tip bends toward its own
 -y axis. Arcs are parameterized by curvature kappa = 1/r [1/m] so that a straight segment is
 kappa = 0 with no special case. All functions broadcast over leading axes.

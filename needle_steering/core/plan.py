@@ -1,10 +1,10 @@
 """
-Motion plans: the tree of arcs and the action list of ../contracts/plan.md.
+Motion plans: the tree of arcs and the action list of docs/plan.md.
 
 A plan is a tree of arc segments (id, parent, start, length, radius, phi, end) and the
 procedure that drives the needle over it: `insert S`, `retract_to S`, `reach T`. This module
 builds plans (PlanBuilder), writes and reads them as JSON, executes the actions, and checks a
-plan against its scene by the four rules of plan.md (validate_plan).
+plan against its scene by the four rules of docs/plan.md (validate_plan).
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ class PlanBuilder:
         """
         Add a chain of arcs, each split into equal pieces no longer than `spacing`.
 
-        Splitting places the retraction states equally along each arc (4.3, 5.4): plan.md
+        Splitting places the retraction states equally along each arc (4.3, 5.4): docs/plan.md
         lets a branch leave only at a segment end. Only the first piece turns the bevel.
 
         :param arcs: objects with start, length, curvature, phi (e.g. rrt.PathArc)
@@ -186,7 +186,7 @@ def _matrix(m: np.ndarray) -> list[list[float]]:
 
 
 def plan_to_dict(plan: Plan) -> dict:
-    """Return the plan as the JSON object of plan.md."""
+    """Return the plan as the JSON object of docs/plan.md."""
     doc = {
         'format': FORMAT,
         'scene': plan.scene,
@@ -307,7 +307,7 @@ def segment_points(plan: Plan, step: float = 1e-4) -> np.ndarray:
 
 def validate_plan(plan: Plan, scene) -> list[str]:
     """
-    Check a plan against its scene by the four rules of plan.md; return the problems found.
+    Check a plan against its scene by the four rules of docs/plan.md; return the problems found.
 
     :param scene: a core.scene.Scene
     """

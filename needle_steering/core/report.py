@@ -1,14 +1,14 @@
 """
-The report of one closed-loop run (contracts/topics.md), from its true time series.
+The report of one closed-loop run (docs/topics.md), from its true time series.
 
 Shared by `needle-steering simulate` (a RunRecord of the in-process loop) and
 `needle-steering report` (the topics of a recorded bag), so both state the same numbers the
 same way. Pure functions over numpy arrays; SI units (m, s) in, SI units in the report.
 
-Targeting error (topics.md): for a `target_reached` event at time t, the distance between the
+Targeting error (docs/topics.md): for a `target_reached` event at time t, the distance between the
 true tip and the true target, each from its sample nearest to t (on a tie, the earlier one).
 
-Insertion length (topics.md: tissue cut, forward insertion only) is given when the source
+Insertion length (docs/topics.md: tissue cut, forward insertion only) is given when the source
 knows it (the simulation truth counts every forward increment of the inserted length). From
 tip positions alone `cut_length` tells insertion from retraction geometrically: retraction
 retraces the path the needle cut (thesis 4.3.1), so a sample lying back on the current
@@ -153,7 +153,7 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
                    duration_s: float, insertion_length_m: float | None = None,
                    deadline_misses: int | None = None) -> dict:
     """
-    Return the report of one run, as contracts/topics.md lays it out.
+    Return the report of one run, as docs/topics.md lays it out.
 
     :param scene_name: the scene's name (None when unknown)
     :param strategy: 'multi' or 'sequential' (None when unknown)
@@ -163,7 +163,7 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
     :param target_stamps: true target sample times, shape (S >= 1,) [s]
     :param target_positions: true target positions, shape (S, n, 3) [m], scene order
     :param target_names: the n target names, scene order
-    :param events: event objects of topics.md ({'event', 'stamp', 'target', ...}); the first
+    :param events: event objects of docs/topics.md ({'event', 'stamp', 'target', ...}); the first
         `target_reached` of a target counts; events of other targets are ignored
     :param obstacle_clearance: smallest signed tip-to-obstacle distance [m], or None
     :param replan_latencies: one latency per replanning [s], or None when not recorded
@@ -171,7 +171,7 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
     :param insertion_length_m: tissue cut [m] when known; else `cut_length` of the tip path
     :param deadline_misses: replannings whose command came later than delta / 2 (None when
         not known, as in process where there is no wall deadline); an optional field beyond
-        topics.md, so a run that could not keep its deadline says so
+        docs/topics.md, so a run that could not keep its deadline says so
     :returns: a JSON-ready dict (Python floats, None for null)
     """
     tip_stamps = np.asarray(tip_stamps, dtype=float).reshape(-1)

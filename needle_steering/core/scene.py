@@ -1,7 +1,7 @@
 """
 Scene files: loading, validation, and the collision geometry of obstacles.
 
-A scene (contracts/scene.md) is one procedure: workspace, needle, entry point, targets and
+A scene (docs/scene.md) is one procedure: workspace, needle, entry point, targets and
 obstacles, and for closed-loop runs the tissue and the tracker. `load_scene` reads a YAML file
 and refuses any broken rule with one `SceneError` naming the key path, before anything runs.
 
@@ -32,7 +32,7 @@ _CHUNK_NUMBERS = 1 << 21
 
 class SceneError(ValueError):
     """
-    A scene that breaks a rule of contracts/scene.md.
+    A scene that breaks a rule of docs/scene.md.
 
     `str(e)` is one line, `'{key_path}: {message}'`. For problems with the file itself
     (missing, not UTF-8, YAML syntax, empty, not a mapping) `key_path` is the file path.
@@ -58,7 +58,7 @@ def _frozen_vector(value, shape: tuple[int, ...], what: str) -> np.ndarray:
 @dataclass(frozen=True, eq=False)
 class Motion:
     """
-    Prescribed motion of a target or obstacle (contracts/scene.md).
+    Prescribed motion of a target or obstacle (docs/scene.md).
 
     `linear` moves by velocity * t; `sinusoid` adds amplitude * sin(2 pi t / period + phase)
     per axis, so at t = 0 it is already amplitude * sin(phase) from the given position.

@@ -3,7 +3,7 @@ Conversions between ROS messages and the core's numpy types: the only place that
 
 Pure functions, no node. The `*_from_msg` direction reads fields by name only, so it accepts
 rclpy messages and the message objects `rosbags` decodes from a bag alike.
-Frames are `world`, lengths metres, angles radians (REP 103, contracts/topics.md).
+Frames are `world`, lengths metres, angles radians (REP 103, docs/topics.md).
 """
 
 from __future__ import annotations
@@ -250,7 +250,7 @@ def _json_default(value: Any) -> Any:
 
 def event_to_msg(event: Mapping[str, Any]) -> String:
     """
-    Return the /needle/events message of one event, compact JSON (contracts/topics.md).
+    Return the /needle/events message of one event, compact JSON (docs/topics.md).
 
     :param event: at least 'event' (str) and 'stamp' (node clock time [s]); e.g.
         {'event': 'target_reached', 'target': 'T3', 'stamp': 41.0}

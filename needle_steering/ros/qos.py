@@ -68,7 +68,7 @@ TRANSITION_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10,
     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
-# Topics the project adds to the contract of topics.md (names: ros/graph.py).
+# Topics the project adds to the contract of docs/topics.md (names: ros/graph.py).
 COMMAND_TOPIC = graph.COMMAND
 PLAN_MARKERS_TOPIC = graph.PLAN_MARKERS
 KAPPA_TOPIC = graph.KAPPA
@@ -76,7 +76,7 @@ JOINT_STATES_TOPIC = graph.JOINT_STATES
 SCENE_TOPIC = graph.SCENE
 ENTRY_AIM_TOPIC = graph.ENTRY_AIM
 
-# Every topic of topics.md (plus the project's own) and its interface type, by the name it
+# Every topic of docs/topics.md (plus the project's own) and its interface type, by the name it
 # has under the root namespace (under --namespace NS each is /NS/...).
 TOPIC_TYPES = {
     graph.TIP_POSE: 'geometry_msgs/msg/PoseStamped',

@@ -87,7 +87,7 @@ class ReplannerNode(Node):
         """
         super().__init__(NODE_NAME, **kwargs)
         _, self._scene = declare_scene(
-            self, 'scene YAML (contracts/scene.md); the procedure reads its '
+            self, 'scene YAML (docs/scene.md); the procedure reads its '
                   'geometry, entry, needle, target names and tracking spec, never '
                   'the motions')
         self._seed = declare_seed(

@@ -17,7 +17,8 @@ samples, and the tracker publishes nothing until it has truth. The noise draws p
 those of the in-process loop (core.closed_loop): tip, one vector per obstacle, then targets,
 from np.random.default_rng([seed, 1]).
 
-Fault injection (all off by default; for the fault tests): `fault_gap_start` and
+Fault injection (all off by default; for the fault tests; each takes effect at once when
+set, `ros2 param set` style): `fault_gap_start` and
 `fault_gap_duration` silence the tracker for the samples stamped in that window (no tip pose,
 targets or obstacles); `fault_nan_rate` and `fault_outlier_rate` are the fractions of the
 published tip poses whose position is NaN or moved by `fault_outlier_distance` in a random
@@ -33,7 +34,7 @@ import sys
 
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 
 from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_markers,
@@ -66,7 +67,7 @@ class UltrasoundTrackerNode(Node):
         """
         super().__init__(NODE_NAME, **kwargs)
         _, self._scene = declare_scene(
-            self, 'scene YAML (contracts/scene.md): tracking rate and noise, '
+            self, 'scene YAML (docs/scene.md): tracking rate and noise, '
                   'obstacles and their motion')
         seed = declare_seed(
             self, 'random seed; the noise comes from default_rng([seed, 1])')
@@ -120,6 +121,20 @@ class UltrasoundTrackerNode(Node):
                 description='fault injection: how far an outlier is from the measurement [m]',
                 floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)])
         ).value
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        # Read-only ones never reach here (rclpy refuses them); the faults start at once.
+        values = {p.name: p.value for p in parameters}
+        start = values.get('fault_gap_start', self._gap_start_ns / _NS_PER_S)
+        duration = values.get('fault_gap_duration',
+                              (self._gap_end_ns - self._gap_start_ns) / _NS_PER_S)
+        self._gap_start_ns = round(_NS_PER_S * start)
+        self._gap_end_ns = self._gap_start_ns + round(_NS_PER_S * duration)
+        self._nan_rate = values.get('fault_nan_rate', self._nan_rate)
+        self._outlier_rate = values.get('fault_outlier_rate', self._outlier_rate)
+        self._outlier_distance = values.get('fault_outlier_distance', self._outlier_distance)
+        return SetParametersResult(successful=True)
 
     @property
     def counts(self) -> dict[str, int]:
