@@ -26,6 +26,11 @@ drops the gates: the clock then runs at `--speed` regardless, the nodes may fall
 run counts the tracker samples that went unrecorded) and the replanner may miss deadlines,
 which it reports in /diagnostics and this command repeats.
 
+The node graph is ros/graph.py's table. Managed nodes (the insertion device) are configured
+and activated first, through their lifecycle services; the clock starts only once they are
+active. `--namespace NS` starts every node under /NS with its clock remapped to /NS/clock, and
+the orchestrator's own node, recording and clock there too (rosenv.qualify).
+
 Waiting for the graph is by counts (nodes, endpoints, matched publishers and subscriptions),
 never by sleeping. A node that exits during the run stops the others; the bag is closed (so it
 reads up to the fault) and the command exits 1 naming the node and its exit code.
@@ -710,22 +715,20 @@ class ClosedLoopRun:
         config, plan = self.config, self.plan
         # Managed nodes first: their endpoints come at configure, and the clock may only
         # start once they are active.
+        # (A node that does not come up is reported with the rest of the graph below.)
         deadline = time.monotonic() + config.startup_timeout_s
         for spec in config.specs:
-            managed = None
-            while managed is None:
+            managed = self.is_managed(driver, spec)
+            while managed is None and time.monotonic() < deadline:
+                self._wait(driver, lambda: False, 0.05)
                 managed = self.is_managed(driver, spec)
-                if managed is None and not self._wait(
-                        driver, lambda: False, min(0.05, deadline - time.monotonic())):
-                    if time.monotonic() >= deadline:
-                        return RunOutcome('not_connected', f'node {spec.name} did not come up '
-                                          f'within {config.startup_timeout_s:g} s')
             if managed:
                 try:
                     self.bring_up(driver, spec)
                 except RuntimeError as exc:
                     return RunOutcome('not_connected', str(exc))
-        if not self._wait(driver, lambda: not self.missing(driver), config.startup_timeout_s):
+        remaining = max(deadline - time.monotonic(), 0.0)
+        if not self._wait(driver, lambda: not self.missing(driver), remaining):
             missing = self.missing(driver)
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))

@@ -377,8 +377,12 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
     sent = commands(contents)
     late = [c for arrival, c in sent if arrival > c.stamp + step]
     assert len(late) >= DELAY_FOR
+    # The device's joint state at each interval boundary (it also reports each change of the
+    # joint velocities inside an interval: the duty-cycle spins).
     joints = {round(seconds(m.message.header.stamp), 6): m.message.velocity[0]
-              for m in contents.topic('/needle/joint_states')}
+              for m in contents.topic('/needle/joint_states')
+              if abs(seconds(m.message.header.stamp) / DELTA
+                     - round(seconds(m.message.header.stamp) / DELTA)) < 1e-9}
     truth_stamps, truth = tip_series(contents)
     # The device held in every interval whose command came late ...
     for command in late:

@@ -202,9 +202,13 @@ class CurvatureEstimatorNode(Node):
         return SetParametersResult(successful=True)
 
     def _on_fallback(self) -> None:
-        if self._next_k is None:
-            return
         now_ns = self.get_clock().now().nanoseconds
+        if self._next_k is None:
+            # The first interval is the one the clock starts in, also when the first tracked
+            # positions are lost (a subscription still matching as the clock starts): its
+            # boundary estimate goes out on time, as the in-process loop's does.
+            self._next_k = now_ns // self._delta_ns
+            return
         if now_ns < (self._next_k - 1) * self._delta_ns:
             # The clock went back by more than an interval (a replay restarted): start over.
             self.get_logger().warning('clock jumped back: estimator reset')
