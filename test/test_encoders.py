@@ -19,7 +19,7 @@ SCENE = parse_scene({
 
 
 def _schedule(cmd):
-    """The phases of an insertion with their starts in whole ns, as a command message has."""
+    """Return the phases of an insertion with their starts in whole ns, as a command has them."""
     phases = interval_profile(cmd.length, cmd.alpha, cmd.phi, cmd.duration)
     starts = np.concatenate([[0], np.cumsum([round(p.duration * NS) for p in phases])])
     return list(zip(starts[:-1].tolist(), phases))

@@ -1,7 +1,9 @@
 """
-The ROS 2 interface of issue 10, node by node in process: the insertion device's lifecycle,
-read-only and changeable parameters through a parameter client, and the curvature estimator
-fitting what the device executed (its joint states), not what it was asked.
+The ROS 2 interface of issue 10, node by node in process.
+
+The insertion device's lifecycle, read-only and changeable parameters through a parameter
+client, and the curvature estimator fitting what the device executed (its joint states), not
+what it was asked.
 """
 
 import math
@@ -228,7 +230,7 @@ def test_estimator_fits_what_the_device_executed(ros_context, spin, wait_for):
                  for m in probe.truth]
 
     def fit(intervals):
-        """The node's estimates at boundaries 1..6 for given executed intervals (closed_loop)."""
+        """Return the node's estimates at boundaries 1..6 for executed intervals (closed_loop)."""
         core = CurvatureEstimator(scene.kappa0, prior_std=0.25 * scene.kappa0,
                                   process_std=0.05 * scene.kappa0,
                                   position_noise=scene.tracking.position_noise or None)
