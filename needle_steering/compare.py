@@ -12,7 +12,7 @@ get the tolerance too. Fields can be left out by path (`ignore`).
 Per topic the comparison counts the pairs that agree (matched) and that do not (differing),
 the expected messages without a partner (missing) and the actual ones without (extra), and
 keeps the first difference: its stamp, field and both values. Bags are read as `report` reads
-them (report_cli.open_bag): a truncated bag is recovered chunk by chunk and the comparison
+them (bag_run.open_bag): a truncated bag is recovered chunk by chunk and the comparison
 states what was lost. No ROS client library is needed.
 """
 
@@ -33,7 +33,7 @@ import numpy as np
 import yaml
 
 from .bagio import BagContents, BagMessage
-from .cli import BadInput, EXIT_FAILURE, EXIT_OK
+from .cmdline import BadInput, EXIT_FAILURE, EXIT_OK
 
 DEFAULT_TOLERANCE = 1e-9      # absolute, on floating-point fields
 DEFAULT_REL_TOLERANCE = 1e-9  # relative to the larger magnitude of the two
@@ -443,7 +443,7 @@ def compare_bags(expected: Path | str, actual: Path | str,
         'status.values'); fnmatch patterns allowed
     :raises BadInput: a bag that does not exist or cannot be read, an unknown topic
     """
-    from .report_cli import open_bag
+    from .bag_run import open_bag
     for value, name in ((tolerance, 'tolerance'), (rel_tolerance, 'rel_tolerance')):
         if not (value >= 0.0 and math.isfinite(value)):
             raise BadInput(f'{name} must be a finite number >= 0, got {value}')

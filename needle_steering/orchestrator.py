@@ -26,6 +26,11 @@ drops the gates: the clock then runs at `--speed` regardless, the nodes may fall
 run counts the tracker samples that went unrecorded) and the replanner may miss deadlines,
 which it reports in /diagnostics and this command repeats.
 
+The node graph is ros/graph.py's table. Managed nodes (the insertion device) are configured
+and activated first, through their lifecycle services; the clock starts only once they are
+active. `--namespace NS` starts every node under /NS with its clock remapped to /NS/clock, and
+the orchestrator's own node, recording and clock there too (rosenv.qualify).
+
 Waiting for the graph is by counts (nodes, endpoints, matched publishers and subscriptions),
 never by sleeping. A node that exits during the run stops the others; the bag is closed (so it
 reads up to the fault) and the command exits 1 naming the node and its exit code.
@@ -53,103 +58,23 @@ from typing import IO
 
 import yaml
 
-from .cli import _check_output, BadInput, init_ros, int_arg, positive_float
+from .cmdline import BadInput, check_output, int_arg, positive_float, resolve_scene, speed_arg
+from .ros.graph import (Gate, NODE_NAMES, NODE_SPECS, NodeSpec,  # noqa: F401 (Gate: API)
+                        TRACKER_STATUS, TRUTH_NODES)
+from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
+                     clock_topic, environment, init_ros, network_environment, qualify)
 
-NODE_NAMES = ('insertion_device', 'ultrasound_tracker', 'curvature_estimator', 'replanner')
-TRUTH_NODES = ('insertion_device', 'ultrasound_tracker')  # the simulated hardware: the world
-DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
+TRANSITION_TIMEOUT_S = 30.0    # wall [s] for a managed node to answer a lifecycle transition
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
 STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
-DOMAIN_ID_MAX = 232            # largest domain id Fast DDS accepts
 PROGRESS_PERIOD_S = 0.2        # wall [s] between progress line updates
 NS_PER_S = 10**9
 
-EVENTS_TOPIC = '/needle/events'
-DIAGNOSTICS_TOPIC = '/diagnostics'
-TRACKER_STATUS_TOPIC = '/needle/tracker_status'  # ros/qos.py's (no rclpy import here)
-DUTY_TOPIC = '/needle/duty_cycle'  # ros/qos.py's
 
-
-# --- The node graph -----------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Gate:
-    """
-    A topic a node publishes at every tick of its timer, which the clock waits for.
-
-    The message of tick t is stamped t (or t + delta with `ahead`): once its stamp has been
-    seen, the node has handled time t, and the clock may go on.
-
-    :ivar topic: the topic
-    :ivar period: where the tick period comes from: 'tracking' (1 / the scene's tracking
-        rate), 'delta' (the replanning interval) or the name of one of the node's parameters
-    :ivar default_s: that parameter's default [s], when the parameters file does not set it
-        (0: the tracking period)
-    :ivar catches_up: the node publishes every tick up to the clock's time, also when the
-        clock stepped over some (the insertion device does), so its period need not divide
-        the clock step
-    :ivar at_zero: the node has a tick at t = 0 (else its first is at one period)
-    :ivar ahead: the message of tick t is stamped t + delta (the replanner's command for the
-        interval after next)
-    """
-
-    topic: str
-    period: str
-    default_s: float = 0.0
-    catches_up: bool = False
-    at_zero: bool = True
-    ahead: bool = False
-
-
-@dataclass(frozen=True)
-class NodeSpec:
-    """
-    One node process of the closed loop and the endpoints the run waits for.
-
-    :ivar name: ROS node name, also the console script (`ros2 run needle_steering NAME`)
-    :ivar module: what `python -m` runs (or a script path ending in .py)
-    :ivar publishes: topics it must publish before the clock starts
-    :ivar subscribes: topics it must subscribe to (besides /clock)
-    :ivar gate: its timer's topic, which the clock waits for at every tick; None for a node
-        that only reacts to messages
-    """
-
-    name: str
-    module: str
-    publishes: tuple[str, ...]
-    subscribes: tuple[str, ...]
-    gate: Gate | None = None
-
-
-NODE_SPECS = (
-    NodeSpec('insertion_device', 'needle_steering.ros.insertion_device_node',
-             publishes=('/sim/tip_pose', '/sim/targets', '/sim/scene', '/needle/joint_states',
-                        EVENTS_TOPIC, DIAGNOSTICS_TOPIC),
-             subscribes=('/needle/command', EVENTS_TOPIC),
-             gate=Gate('/sim/tip_pose', 'publish_period', 0.0, catches_up=True)),
-    # Its gate is its status, not its samples: with latency or dropouts (docs/world.md) a
-    # tick need not publish the sample of that tick.
-    NodeSpec('ultrasound_tracker', 'needle_steering.ros.ultrasound_tracker_node',
-             publishes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
-                        TRACKER_STATUS_TOPIC, DIAGNOSTICS_TOPIC),
-             subscribes=('/sim/tip_pose', '/sim/targets'),
-             gate=Gate(TRACKER_STATUS_TOPIC, 'tracking')),
-    NodeSpec('curvature_estimator', 'needle_steering.ros.curvature_estimator_node',
-             publishes=('/needle/kappa_max', DUTY_TOPIC, DIAGNOSTICS_TOPIC),
-             subscribes=('/needle/tip_pose', '/needle/command', TRACKER_STATUS_TOPIC),
-             gate=Gate('/needle/kappa_max', 'delta', at_zero=False)),
-    NodeSpec('replanner', 'needle_steering.ros.replanner_node',
-             publishes=('/needle/command', '/needle/plan', '/needle/plan_markers', EVENTS_TOPIC,
-                        DIAGNOSTICS_TOPIC),
-             subscribes=('/needle/tip_pose', '/needle/targets', '/needle/obstacles',
-                         '/needle/kappa_max', DUTY_TOPIC, '/needle/joint_states',
-                         TRACKER_STATUS_TOPIC),
-             gate=Gate('/needle/command', 'delta', ahead=True)),
-)
-
+# --- The node graph (ros/graph.py) -----------------------------------------------------------
 
 def node_specs(overrides: Mapping[str, str] | None = None) -> list[NodeSpec]:
     """
@@ -293,66 +218,21 @@ def timer_plan(scene, params: Mapping, delta_s: float | None,
 
 # --- Environment and processes ----------------------------------------------------------------
 
-def choose_domain_id(pid: int | None = None, caller: str | None = None) -> int:
-    """
-    Return a private ROS domain id for a run: from the process id, never the caller's own.
-
-    1..99: apart from the tests' 100-199 (test/conftest.py) and below the ids that can clash
-    with ephemeral ports on Linux.
-    """
-    pid = os.getpid() if pid is None else pid
-    caller_id = os.environ.get('ROS_DOMAIN_ID', '0') if caller is None else caller
-    domain = 1 + pid % 99
-    if str(domain) == str(caller_id).strip():
-        domain = 1 + domain % 99
-    return domain
-
-
-def network_environment(discovery_range: str = 'LOCALHOST',
-                        static_peers: str = '') -> dict[str, str | None]:
-    """
-    Return the discovery variables of the graph (None: unset).
-
-    An inherited ROS_STATIC_PEERS is dropped unless given here: static peers are contacted
-    whatever the discovery range, so they would take a LOCALHOST graph off the machine.
-    """
-    return {'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery_range,
-            'ROS_STATIC_PEERS': static_peers or None}
-
-
-def child_environment(domain_id: int, discovery_range: str = 'LOCALHOST',
-                      base: Mapping[str, str] | None = None,
-                      static_peers: str = '') -> dict[str, str]:
-    """
-    Return the environment of a node process.
-
-    Loopback discovery (unless told otherwise), no static peers (unless given), the run's
-    domain id, AMENT_PREFIX_PATH (the venv prefix when unset: the PyPI wheels do not set it),
-    unbuffered output for the logs.
-    """
-    env = dict(os.environ if base is None else base)
-    for key, value in network_environment(discovery_range, static_peers).items():
-        if value is None:
-            env.pop(key, None)
-        else:
-            env[key] = value
-    env['ROS_DOMAIN_ID'] = str(int(domain_id))
-    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
-    env['PYTHONUNBUFFERED'] = '1'
-    return env
-
-
 def node_command(spec: NodeSpec, parameters: Mapping[str, object],
-                 params_file: Path | str) -> list[str]:
+                 params_file: Path | str, namespace: str = '/') -> list[str]:
     """
     Return the argv of one node process.
 
     The parameters file comes first so that the run's own values (-p) win over it; the node
-    name is remapped to the spec's, so a stand-in module knows which node it is.
+    name is remapped to the spec's, so a stand-in module knows which node it is. Under a
+    namespace the node (with its relative topics) goes there, and so does its clock.
     """
     argv = [sys.executable]
     argv += [spec.module] if spec.module.endswith('.py') else ['-m', spec.module]
-    argv += ['--ros-args', '-r', f'__node:={spec.name}', '--params-file', str(params_file)]
+    argv += ['--ros-args', '-r', f'__node:={spec.name}']
+    if namespace != '/':
+        argv += ['-r', f'__ns:={namespace}', '-r', f'/clock:={clock_topic(namespace)}']
+    argv += ['--params-file', str(params_file)]
     for name, value in parameters.items():
         argv += ['-p', f'{name}:={_param_text(value)}']
     return argv
@@ -508,6 +388,7 @@ class RunConfig:
     domain_id: int = 0
     discovery_range: str = 'LOCALHOST'
     static_peers: str = ''          # ROS_STATIC_PEERS of the graph ('': none)
+    namespace: str = '/'            # every node and topic under it ('/': none)
     specs: tuple[NodeSpec, ...] = NODE_SPECS
     gated: bool = True
     startup_timeout_s: float = STARTUP_TIMEOUT_S
@@ -573,25 +454,6 @@ class Progress:
             self._stream.flush()
 
 
-@contextlib.contextmanager
-def _environment(values: Mapping[str, str | None]):
-    """Set (None: unset) variables for the block (rmw reads them at init), then restore them."""
-    saved = {key: os.environ.get(key) for key in values}
-    for key, value in values.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-
-
 class ClosedLoopRun:
     """
     One run: the node processes, the in-process clock driver and recorder, the stepping loop.
@@ -628,6 +490,15 @@ class ClosedLoopRun:
             values['budget_fraction'] = 0.0
         return values
 
+    def qualified(self, topic: str) -> str:
+        """Return a topic of ros/graph.py as it is named in this run's graph."""
+        return qualify(topic, self.config.namespace)
+
+    def present(self, driver) -> set[str]:
+        """Return the names of the nodes of this run's namespace in the graph."""
+        namespace = self.config.namespace
+        return {name for name, ns in driver.get_node_names_and_namespaces() if ns == namespace}
+
     def missing(self, driver) -> list[str]:
         """
         Return what the graph still lacks, from the orchestrator's view; [] when connected.
@@ -637,22 +508,26 @@ class ClosedLoopRun:
         by as many publishers as the specs promise.
         """
         from .ros.qos import TOPIC_TYPES
+        recorded = {self.qualified(t) for t in TOPIC_TYPES}
         missing = []
-        present = {name for name, _ in driver.get_node_names_and_namespaces()}
+        present = self.present(driver)
         publishers_of: dict[str, int] = {}
         for spec in self.config.specs:
             for topic in spec.publishes:
-                publishers_of[topic] = publishers_of.get(topic, 0) + 1
+                publishers_of[self.qualified(topic)] = (
+                    publishers_of.get(self.qualified(topic), 0) + 1)
             if spec.name not in present:
                 missing.append(f'node {spec.name} is not in the graph')
                 continue
             subs, pubs = self._endpoints(driver, spec.name)
+            clock = self.qualified('/clock')
             missing += [f'{spec.name} does not subscribe to {t}'
-                        for t in ('/clock',) + spec.subscribes if t not in subs]
-            missing += [f'{spec.name} does not publish {t}' for t in spec.publishes
-                        if t not in pubs]
+                        for t in [clock] + [self.qualified(t) for t in spec.subscribes]
+                        if t not in subs]
+            missing += [f'{spec.name} does not publish {t}'
+                        for t in map(self.qualified, spec.publishes) if t not in pubs]
             missing += [f'nobody publishes {t} ({spec.name} subscribes to it)'
-                        for t in sorted(subs) if t in TOPIC_TYPES and t != '/clock'
+                        for t in sorted(subs) if t in recorded and t != clock
                         and driver.count_publishers(t) == 0]
         if driver.clock_subscribers < len(self.config.specs):
             missing.append(f'/clock matched {driver.clock_subscribers} of '
@@ -663,11 +538,11 @@ class ClosedLoopRun:
                 missing.append(f'recording {topic}: matched {matched} of {expected} publishers')
         return missing
 
-    @staticmethod
-    def _endpoints(driver, name: str) -> tuple[set[str], set[str]]:
+    def _endpoints(self, driver, name: str) -> tuple[set[str], set[str]]:
+        namespace = self.config.namespace
         try:
-            subs = driver.get_subscriber_names_and_types_by_node(name, '/')
-            pubs = driver.get_publisher_names_and_types_by_node(name, '/')
+            subs = driver.get_subscriber_names_and_types_by_node(name, namespace)
+            pubs = driver.get_publisher_names_and_types_by_node(name, namespace)
         except Exception:  # noqa: BLE001 - the node left the graph between the two queries
             return set(), set()
         return {t for t, _ in subs}, {t for t, _ in pubs}
@@ -676,15 +551,77 @@ class ClosedLoopRun:
         """Add the live endpoints of every node to graph.json in the log directory."""
         graph = {}
         for spec in self.config.specs:
-            with contextlib.suppress(Exception):
-                graph[spec.name] = {
-                    'subscribes': {t: list(types) for t, types in
-                                   driver.get_subscriber_names_and_types_by_node(spec.name, '/')},
-                    'publishes': {t: list(types) for t, types in
-                                  driver.get_publisher_names_and_types_by_node(spec.name, '/')},
-                }
+            subs, pubs = self._endpoints(driver, spec.name)
+            if subs or pubs:
+                graph[spec.name] = {'subscribes': sorted(subs), 'publishes': sorted(pubs)}
         self._graph[when] = graph
         _write_json(self.config.log_dir / 'graph.json', self._graph)
+
+    # --- Managed nodes ------------------------------------------------------------------------
+
+    def _service(self, name: str, service: str) -> str:
+        return qualify(f'/{name}/{service}', self.config.namespace)
+
+    def is_managed(self, driver, spec: NodeSpec) -> bool | None:
+        """
+        Return whether a node of the run is a lifecycle node (None: not known yet).
+
+        A managed spec's node (the device) offers ~/change_state; a stand-in started in its
+        place (`--node`) is a plain node, whose endpoints are there from the start.
+        """
+        if not spec.managed:
+            return False
+        if spec.name not in self.present(driver):
+            return None
+        with contextlib.suppress(Exception):  # left the graph meanwhile
+            services = {n for n, _ in driver.get_service_names_and_types_by_node(
+                spec.name, self.config.namespace)}
+            if self._service(spec.name, 'change_state') in services:
+                return True
+            _, pubs = self._endpoints(driver, spec.name)
+            if all(self.qualified(t) in pubs for t in spec.publishes):
+                return False
+        return None
+
+    def bring_up(self, driver, spec: NodeSpec) -> None:
+        """
+        Configure and activate a managed node (lifecycle_msgs services), checking its state.
+
+        Its ~/transition_event is recorded: the bag's recorder is matched with it first.
+
+        :raises NodeDied: a node process exited meanwhile
+        :raises RuntimeError: a transition failed or was not answered
+        """
+        from lifecycle_msgs.msg import State, Transition
+        from lifecycle_msgs.srv import ChangeState, GetState
+
+        events = self.qualified(f'/{spec.name}/transition_event')
+        timeout = TRANSITION_TIMEOUT_S
+        if not self._wait(driver, lambda: driver.matched_publishers().get(events, 0) >= 1,
+                          timeout):
+            raise RuntimeError(f'{spec.name}: its transition_event did not match the recorder')
+        change = driver.create_client(ChangeState, self._service(spec.name, 'change_state'))
+        get = driver.create_client(GetState, self._service(spec.name, 'get_state'))
+        try:
+            if not self._wait(driver, lambda: change.service_is_ready() and
+                              get.service_is_ready(), timeout):
+                raise RuntimeError(f'{spec.name}: lifecycle services not available')
+            steps = ((Transition.TRANSITION_CONFIGURE, State.PRIMARY_STATE_INACTIVE),
+                     (Transition.TRANSITION_ACTIVATE, State.PRIMARY_STATE_ACTIVE))
+            for transition, goal in steps:
+                future = change.call_async(ChangeState.Request(
+                    transition=Transition(id=transition)))
+                if not self._wait(driver, future.done, timeout) or not future.result().success:
+                    raise RuntimeError(f'{spec.name}: lifecycle transition {transition} failed')
+                future = get.call_async(GetState.Request())
+                if not self._wait(driver, future.done, timeout):
+                    raise RuntimeError(f'{spec.name}: get_state not answered')
+                state = future.result().current_state
+                if state.id != goal:
+                    raise RuntimeError(f'{spec.name}: in state {state.label}, not {goal}')
+        finally:
+            driver.destroy_client(change)
+            driver.destroy_client(get)
 
     # --- Processes ----------------------------------------------------------------------------
 
@@ -695,7 +632,7 @@ class ClosedLoopRun:
             own = dict(parameters)
             if self.config.world and spec.name in TRUTH_NODES:
                 own['world'] = self.config.world   # the controllers never get the world
-            argv = node_command(spec, own, self.config.params_file)
+            argv = node_command(spec, own, self.config.params_file, self.config.namespace)
             self.processes.append(
                 NodeProcess(spec, argv, env, self.config.log_dir / f'{spec.name}.log'))
         _write_json(self.config.log_dir / 'processes.json',
@@ -742,7 +679,7 @@ class ClosedLoopRun:
         wall0 = time.monotonic()
         outcome = RunOutcome('interrupted', 'interrupted')
         gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
-        with _environment(network_environment(config.discovery_range, config.static_peers)):
+        with environment(network_environment(config.discovery_range, config.static_peers)):
             init_ros(context, config.domain_id)
             # The events executor costs this process 2.5x less CPU per message than the
             # default one (measured in a run of the real nodes); spun with a timeout (_spin).
@@ -751,7 +688,8 @@ class ClosedLoopRun:
             stop_spinning = threading.Event()
             spinner = threading.Thread(target=_spin, args=(executor, stop_spinning), daemon=True)
             try:
-                driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context)
+                driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context,
+                                         namespace=config.namespace)
                 config.log_dir.mkdir(parents=True, exist_ok=True)
                 executor.add_node(driver)
                 spinner.start()
@@ -779,7 +717,22 @@ class ClosedLoopRun:
 
     def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
         config, plan = self.config, self.plan
-        if not self._wait(driver, lambda: not self.missing(driver), config.startup_timeout_s):
+        # Managed nodes first: their endpoints come at configure, and the clock may only
+        # start once they are active.
+        # (A node that does not come up is reported with the rest of the graph below.)
+        deadline = time.monotonic() + config.startup_timeout_s
+        for spec in config.specs:
+            managed = self.is_managed(driver, spec)
+            while managed is None and time.monotonic() < deadline:
+                self._wait(driver, lambda: False, 0.05)
+                managed = self.is_managed(driver, spec)
+            if managed:
+                try:
+                    self.bring_up(driver, spec)
+                except RuntimeError as exc:
+                    return RunOutcome('not_connected', str(exc))
+        remaining = max(deadline - time.monotonic(), 0.0)
+        if not self._wait(driver, lambda: not self.missing(driver), remaining):
             missing = self.missing(driver)
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))
@@ -884,10 +837,6 @@ def _write_json(path: Path, data: object) -> None:
 
 # --- Command line -------------------------------------------------------------------------------
 
-def _speed_arg(text: str) -> float | None:
-    return None if text == 'max' else positive_float(text)
-
-
 def _node_arg(text: str) -> tuple[str, str]:
     name, sep, target = text.partition('=')
     if not sep or not name or not target:
@@ -895,23 +844,9 @@ def _node_arg(text: str) -> tuple[str, str]:
     return name, target
 
 
-def add_network_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add --domain-id and --discovery-range (shared by `run` and `replay`)."""
-    parser.add_argument('--domain-id', type=int_arg(0, DOMAIN_ID_MAX), metavar='N',
-                        help='ROS_DOMAIN_ID of the graph (default: a private one from the '
-                        "process id, never the caller's)")
-    parser.add_argument('--discovery-range', choices=DISCOVERY_RANGES, default='LOCALHOST',
-                        help='ROS_AUTOMATIC_DISCOVERY_RANGE (default: LOCALHOST, nothing '
-                        'leaves the machine; SUBNET to reach other machines)')
-    parser.add_argument('--static-peers', default='', metavar='HOSTS',
-                        help='ROS_STATIC_PEERS: semicolon-separated addresses of other '
-                        'machines to discover, whatever the range (default: none; an '
-                        'inherited ROS_STATIC_PEERS is dropped)')
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering run` to `parser`."""
-    parser.add_argument('scene', help='scene YAML file (contracts/scene.md) or packaged name')
+    parser.add_argument('scene', help='scene YAML file (docs/scene.md) or packaged name')
     parser.add_argument('--strategy', choices=['multi', 'sequential'], default='multi',
                         help='multi-target tree (MT-RRT) or one insertion per target')
     parser.add_argument('--seed', type=int_arg(0), default=0,
@@ -919,7 +854,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--record', metavar='BAG_DIR',
                         help='keep the rosbag2 MCAP bag (and node logs) in BAG_DIR, which must '
                         'not exist or be empty (default: a temporary bag for the report)')
-    parser.add_argument('--speed', type=_speed_arg, default=None, metavar='X',
+    parser.add_argument('--speed', type=speed_arg, default=None, metavar='X',
                         help='at most X simulated seconds per wall second (1: real time; '
                         'default "max": as fast as every node keeps up, exact)')
     parser.add_argument('--delta', type=positive_float, metavar='S',
@@ -957,13 +892,12 @@ def _check_bag_dir(path: str | None, what: str = '--record') -> None:
         raise BadInput(f'{what} {path}: exists and is not a directory')
     if p.is_dir() and any(p.iterdir()):
         raise BadInput(f'{what} {path}: exists and is not empty')
-    _check_output(str(p / 'metadata.yaml'), what)
+    check_output(str(p / 'metadata.yaml'), what)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering run`: the closed loop as ROS 2 nodes; print the report."""
     from .core.scene import load_scene
-    from .simulate import resolve_scene
     scene_file = resolve_scene(args.scene)
     load_scene(scene_file, args.world)  # SceneError: exit 2 before anything is written
     _check_bag_dir(args.record)
@@ -984,11 +918,12 @@ def run(args: argparse.Namespace) -> int:
         strategy=args.strategy, seed=args.seed, speed=args.speed, delta_s=args.delta,
         timeout_s=args.timeout, params_file=params_file, domain_id=domain,
         discovery_range=args.discovery_range, static_peers=args.static_peers,
-        specs=tuple(specs), gated=not args.free_run,
+        namespace=args.namespace, specs=tuple(specs), gated=not args.free_run,
         startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
         world=args.world)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
-    print(f'scene {closed_loop.scene.name}: {len(specs)} nodes on ROS_DOMAIN_ID={domain} '
+    where = '' if args.namespace == '/' else f' under {args.namespace}'
+    print(f'scene {closed_loop.scene.name}: {len(specs)} nodes{where} on ROS_DOMAIN_ID={domain} '
           f'({args.discovery_range}'
           f'{f"; static peers {args.static_peers}" if args.static_peers else ""}), '
           f'clock step {closed_loop.plan.step_ns / 1e6:g} ms, '
@@ -1029,7 +964,7 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
     expected = math.floor(outcome.sim_time_s * closed_loop.scene.tracking.rate_hz + 1e-9) + 1
     # With dropouts and latency (docs/world.md) fewer samples go out than ticks: the
     # tracker's status, one per tick, says whether it kept up.
-    ticks = outcome.message_counts.get(TRACKER_STATUS_TOPIC)
+    ticks = outcome.message_counts.get(TRACKER_STATUS)
     truth = closed_loop.scene.world.tracker
     lossy = truth.dropout_rate > 0.0 or truth.latency_s > 0.0
     kept_up = tracker if ticks is None or not lossy else ticks
@@ -1071,12 +1006,13 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
 
 def _print_report(bag: Path, scene_file: Path) -> None:
     """Print the report of the recorded bag (report_cli), or why there is none."""
-    from .bagio import read_bag
+    from .bagio import read_bag, without_namespace
     from .core.report import format_report
     from .core.scene import load_scene
-    from .report_cli import extract_run, report_from_bag
+    from .bag_run import extract_run, report_from_bag
     try:
-        report = report_from_bag(extract_run(read_bag(bag), load_scene(scene_file)))
+        contents = without_namespace(read_bag(bag))
+        report = report_from_bag(extract_run(contents, load_scene(scene_file)))
     except (BadInput, OSError, ValueError) as exc:
         print(f'no report: {exc}')
         return

@@ -28,14 +28,15 @@ import sys
 import time
 
 from . import replay_record
-from .cli import BadInput, init_ros
-from .orchestrator import (_environment, _speed_arg, add_network_arguments, choose_domain_id,
-                           network_environment, NS_PER_S)
+from .cmdline import BadInput, speed_arg
+from .rosenv import (add_network_arguments, choose_domain_id, environment, init_ros,
+                     network_environment, qualify)
 
 CLOCK_TOPIC = '/clock'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 WAIT_TIMEOUT_S = 60.0  # wall [s] for --wait-for nodes to appear and match
 ACK_TIMEOUT_S = 5.0    # wall [s] for subscribers to acknowledge the last reliable messages
+NS_PER_S = 10**9
 
 
 @dataclass(frozen=True)
@@ -93,21 +94,24 @@ def replay_items(contents, topics: Iterable[str] | None = None,
 class Replayer:
     """Publishers for a bag's topics and the paced publishing loop (no node of its own)."""
 
-    def __init__(self, node, types: Mapping[str, str]) -> None:
+    def __init__(self, node, types: Mapping[str, str], namespace: str = '/') -> None:
         """
         Create one publisher per topic, with the profile of qos.TOPIC_QOS.
 
         A topic outside TOPIC_QOS gets reliable, volatile, depth 10: a reliable publisher
-        matches reliable and best-effort subscribers alike.
+        matches reliable and best-effort subscribers alike. Topics are named as under the
+        root namespace (bag_run.open_bag) and published under `namespace` (/NS/..., the clock
+        on /NS/clock), as `run --namespace` records them.
         """
         from rclpy.qos import QoSProfile
         from .ros.interfaces import message_type
         from .ros.qos import TOPIC_QOS
         self.publishers = {
-            topic: node.create_publisher(message_type(msgtype), topic,
+            topic: node.create_publisher(message_type(msgtype), qualify(topic, namespace),
                                          TOPIC_QOS.get(topic, QoSProfile(depth=10)))
             for topic, msgtype in types.items()
         }
+        self.namespace = namespace
         self.now_ns = 0  # log time of the message published last: the replayed clock [ns]
 
     def play(self, items: Sequence[ReplayItem], speed: float | None,
@@ -152,18 +156,21 @@ def wait_for_nodes(node, replayer: Replayer, names: Sequence[str], timeout_s: fl
     :returns: what is still missing after `timeout_s` [s] ([] when all is connected)
     """
     def missing() -> list[str]:
-        present = {name for name, _ in node.get_node_names_and_namespaces()}
+        namespace = replayer.namespace
+        present = {name for name, ns in node.get_node_names_and_namespaces() if ns == namespace}
         out, need = [], {}
         for name in names:
             if name not in present:
                 out.append(f'node {name} is not in the graph')
                 continue
             try:
-                subs = {t for t, _ in node.get_subscriber_names_and_types_by_node(name, '/')}
+                found = node.get_subscriber_names_and_types_by_node(name, namespace)
+                subs = {t for t, _ in found}
             except Exception:  # noqa: BLE001 - it left between the two queries
                 subs = set()
-            for topic in subs & set(replayer.publishers):
-                need[topic] = need.get(topic, 0) + 1
+            for topic in replayer.publishers:
+                if qualify(topic, namespace) in subs:
+                    need[topic] = need.get(topic, 0) + 1
             if not subs:
                 out.append(f'node {name} has no subscriptions yet')
         for topic, count in sorted(need.items()):
@@ -185,7 +192,7 @@ def wait_for_nodes(node, replayer: Replayer, names: Sequence[str], timeout_s: fl
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering replay` to `parser`."""
     parser.add_argument('bag', metavar='BAG_DIR', help='rosbag2 bag directory (MCAP storage)')
-    parser.add_argument('--speed', type=_speed_arg, default=1.0, metavar='X',
+    parser.add_argument('--speed', type=speed_arg, default=1.0, metavar='X',
                         help='simulated seconds per wall second (default 1: as recorded; '
                         '"max": as fast as possible)')
     parser.add_argument('--topics', nargs='+', metavar='TOPIC',
@@ -203,7 +210,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering replay`; return the exit code."""
-    from .report_cli import open_bag
+    from .bag_run import open_bag
     replay_record.check_arguments(args)
     bag = Path(args.bag)
     # Decode only what is replayed (the sample bag: 1.3 s instead of 4.9 s on a loaded machine).
@@ -220,8 +227,9 @@ def run(args: argparse.Namespace) -> int:
     domain = args.domain_id if args.domain_id is not None else choose_domain_id()
     duration = (items[-1].t_ns - items[0].t_ns) / NS_PER_S
     speed_text = 'max' if args.speed is None else f'{args.speed:g}x'
-    print(f'replaying {len(items)} messages on {len(types)} topics ({duration:.2f} s at '
-          f'{speed_text}) on ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE='
+    where = '' if args.namespace == '/' else f' under {args.namespace}'
+    print(f'replaying {len(items)} messages on {len(types)} topics{where} ({duration:.2f} s '
+          f'at {speed_text}) on ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE='
           f'{args.discovery_range}', file=sys.stderr, flush=True)
     return _replay(items, types, args, domain)
 
@@ -233,13 +241,14 @@ def _replay(items: Sequence[ReplayItem], types: Mapping[str, str], args: argpars
     from rclpy.node import Node
 
     context = Context()
-    with _environment(network_environment(args.discovery_range, args.static_peers)):
+    with environment(network_environment(args.discovery_range, args.static_peers)):
         init_ros(context, domain)
         node = recording = None
         keep = False  # the recorded bag, once anything may have been recorded
         try:
-            node = Node('bag_replay', context=context, start_parameter_services=False)
-            replayer = Replayer(node, types)
+            node = Node('bag_replay', context=context, start_parameter_services=False,
+                        namespace=args.namespace)
+            replayer = Replayer(node, types, args.namespace)
             if args.record:
                 recording = replay_record.ReplayRecording(context, args, replayer, types)
             if args.wait_for:

@@ -21,7 +21,8 @@ import sys
 import threading
 import time
 
-from .cli import BadInput, positive_float
+from .cmdline import BadInput, positive_float
+from .rosenv import qualify
 
 CLOCK_TOPIC = '/clock'
 DISCOVERY_SETTLE_S = 1.0  # wall [s] to look for publishers when no node was named
@@ -94,15 +95,22 @@ class ReplayRecording:
         self.path = Path(args.record)
         if self.path.is_dir():
             self.path.rmdir()  # empty (checked): the writer creates it
+        # Topics are named as under the root namespace and recorded where the graph has them
+        # (under --namespace NS: /NS/..., the clock /NS/clock).
+        namespace = getattr(args, 'namespace', '/')
         replayed = set(types) | {CLOCK_TOPIC}  # /clock also when another source drives it
-        exclude = set(DEFAULT_EXCLUDED) | (set() if args.include_replayed else replayed)
+        exclude = set(DEFAULT_EXCLUDED) | (
+            set() if args.include_replayed else {qualify(t, namespace) for t in replayed})
         topics = args.record_topics
         if topics is not None and args.include_replayed:
             topics = list(dict.fromkeys([*topics, *sorted(types)]))
+        if topics is not None:
+            topics = [qualify(t, namespace) for t in topics]
+        known = {qualify(t, namespace): m for t, m in {**TOPIC_TYPES, **types}.items()}
         self.node = GraphRecorderNode(
-            self.path, topics, exclude=exclude, known_types={**TOPIC_TYPES, **types},
-            log_time_ns=lambda: replayer.now_ns, node_name='replay_recorder', context=context,
-            start_parameter_services=False)
+            self.path, topics, exclude=exclude, known_types=known,
+            log_time_ns=lambda: replayer.now_ns, node_name='replay_recorder',
+            nodes_namespace=namespace, context=context, start_parameter_services=False)
         self.quiet_s = args.quiet
         self._executor = SingleThreadedExecutor(context=context)
         self._executor.add_node(self.node)

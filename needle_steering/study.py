@@ -28,7 +28,7 @@ import time
 
 import yaml
 
-from .cli import BadInput, int_arg, RunFailure
+from .cmdline import BadInput, int_arg, RunFailure
 from .core.plan import write_json_atomic
 from .core.scene import _StrictLoader, _yaml_message, SceneError
 from .study_run import COLUMNS, format_cell, IDEAL, parse_row, RunTask, scene_from_text

@@ -1,27 +1,27 @@
 """
 `replay --record`, then `compare`: a fresh curvature estimator held to the sample bag.
 
-The estimator (a real node process, use_sim_time) gets the sample bag's tracked tip poses and
-commands; what it publishes is recorded by the replay itself and compared with the estimates
-recorded in the bag: the same parameters agree, another window does not, and `compare` says
-where. The fixtures are the plugin's (needle_steering.testing).
+The estimator (a real node process, use_sim_time) gets the sample bag's tracked tip poses,
+joint states and tracker status; what it publishes is recorded by the replay itself and
+compared with the estimates recorded in the bag: the same parameters agree, another window
+does not, and `compare` says where. The fixtures are the plugin's (needle_steering.testing).
 """
 
 from pathlib import Path
 
 import pytest
 
-pytest.importorskip('rclpy')
-
-from needle_steering.bagio import read_bag  # noqa: E402
-from needle_steering.cli import main  # noqa: E402
+from needle_steering.bagio import read_bag
+from needle_steering.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 BAG = ROOT / 'bags' / 'short-3d-2'
 SCENE = ROOT / 'config' / 'scenes' / 'short-3d-2.yaml'
 ESTIMATOR = 'needle_steering.ros.curvature_estimator_node'
 KAPPA = '/needle/kappa_max'
-REPLAYED = ['/needle/tip_pose', '/needle/command']
+# What the estimator subscribes to (ros/graph.py): tracked poses, the device's encoders and the
+# tracker's progress.
+REPLAYED = ['/needle/tip_pose', '/needle/joint_states', '/needle/tracker_status']
 SPEED = 2.0  # the estimator gets every best-effort tip pose, also on a loaded machine
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(300)]
@@ -39,7 +39,7 @@ def test_recorded_estimates_agree_with_the_sample_bag(ros_node_process, bag_repl
                         record=out)
     assert 'recorded' in result.stderr
     recorded = read_bag(out)
-    # What the graph said, not what was replayed: no tip poses, commands or /clock.
+    # What the graph said, not what was replayed: none of the replayed topics, no /clock.
     assert KAPPA in recorded.types and '/diagnostics' in recorded.types
     assert not set(recorded.types) & {*REPLAYED, '/clock', '/rosout', '/parameter_events'}
     # Log time is the replayed clock, and each estimate is logged at or after its boundary.

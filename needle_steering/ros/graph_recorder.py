@@ -60,7 +60,7 @@ class GraphRecorderNode(Node):
                  discover_period_s: float = DISCOVER_PERIOD_S,
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
                  chunk_size: int = DEFAULT_CHUNK_SIZE, node_name: str = 'graph_recorder',
-                 **kwargs) -> None:
+                 nodes_namespace: str = '/', **kwargs) -> None:
         """
         Open the bag (empty) and start looking for topics.
 
@@ -71,9 +71,11 @@ class GraphRecorderNode(Node):
             named topic of a known type is subscribed at once
         :param log_time_ns: the log time of a message received now [ns]; default the node
             clock (simulated time with `use_sim_time`)
+        :param nodes_namespace: the namespace of the nodes `not_ready` is given
         :param kwargs: passed to Node (context=, parameter_overrides=, ...)
         """
         super().__init__(node_name, **kwargs)
+        self._nodes_namespace = nodes_namespace
         self._named = None if topics is None else [self.resolve_topic_name(t)
                                                    for t in topics]
         self._exclude = {self.resolve_topic_name(t) for t in exclude}
@@ -170,7 +172,7 @@ class GraphRecorderNode(Node):
                     if topic not in subscriptions]
         for node in nodes:
             try:
-                published = self.get_publisher_names_and_types_by_node(node, '/')
+                published = self.get_publisher_names_and_types_by_node(node, self._nodes_namespace)
             except Exception:  # noqa: BLE001 - not (or no longer) in the graph
                 continue
             out += [f'{topic} (published by {node}) is not subscribed yet'

@@ -27,7 +27,8 @@ samples, and the tracker publishes nothing until it has truth. The noise draws p
 those of the in-process loop (core.closed_loop): tip, one vector per obstacle, then targets,
 from np.random.default_rng([seed, 1]).
 
-Fault injection (all off by default; for the fault tests): `fault_gap_start` and
+Fault injection (all off by default; for the fault tests; each takes effect at once when
+set, `ros2 param set` style): `fault_gap_start` and
 `fault_gap_duration` silence the tracker for the samples stamped in that window (no tip pose,
 targets or obstacles); `fault_nan_rate` and `fault_outlier_rate` are the fractions of the
 published tip poses whose position is NaN or moved by `fault_outlier_distance` in a random
@@ -41,19 +42,17 @@ from collections import deque
 import math
 import sys
 
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
-from sensor_msgs.msg import TimeReference
-from visualization_msgs.msg import MarkerArray
 
+from . import graph
 from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_markers,
                           pose_from_msg, pose_to_msg, positions_from_pose_array,
                           positions_to_pose_array, stamp_to_nanoseconds, tracker_status_to_msg)
-from .node_main import declare_seed, declare_world_scene, run_node
-from .qos import recording_qos, TOPIC_QOS, TRACKER_STATUS_TOPIC
+from .node_main import declare_seed, declare_world_scene, Endpoints, run_node
+from .qos import recording_qos, TOPIC_QOS
 from ..core.anatomy import Anatomy
 from ..core.closed_loop import DEFAULT_ORIENTATION_NOISE
 from ..core.tracker import TrackerConfig, TrackerSample, UltrasoundTracker
@@ -80,7 +79,7 @@ class UltrasoundTrackerNode(Node):
         """
         super().__init__(NODE_NAME, **kwargs)
         _, self._scene = declare_world_scene(
-            self, 'scene YAML (contracts/scene.md): tracking rate, obstacles and their '
+            self, 'scene YAML (docs/scene.md): tracking rate, obstacles and their '
                   'motion, the world (the truth)')
         seed = declare_seed(
             self, 'random seed; the noise comes from default_rng([seed, 1])')
@@ -105,22 +104,17 @@ class UltrasoundTrackerNode(Node):
                         'samples_dropped': 0, 'fault_gap_samples': 0, 'fault_nan_poses': 0,
                         'fault_outlier_poses': 0}
 
-        self._tip_pub = self.create_publisher(PoseStamped, '/needle/tip_pose',
-                                              TOPIC_QOS['/needle/tip_pose'])
-        self._targets_pub = self.create_publisher(PoseArray, '/needle/targets',
-                                                  TOPIC_QOS['/needle/targets'])
-        self._obstacles_pub = self.create_publisher(MarkerArray, '/needle/obstacles',
-                                                    TOPIC_QOS['/needle/obstacles'])
-        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',
-                                               TOPIC_QOS['/diagnostics'])
-        self._status_pub = self.create_publisher(TimeReference, TRACKER_STATUS_TOPIC,
-                                                 TOPIC_QOS[TRACKER_STATUS_TOPIC])
-        self._tip_sub = self.create_subscription(
-            PoseStamped, '/sim/tip_pose', self._on_truth_tip, TOPIC_QOS['/sim/tip_pose'])
+        endpoints = Endpoints(self, NODE_NAME)
+        self._tip_pub = endpoints.publisher(graph.TIP_POSE)
+        self._targets_pub = endpoints.publisher(graph.TARGETS)
+        self._obstacles_pub = endpoints.publisher(graph.OBSTACLES)
+        self._diag_pub = endpoints.publisher(graph.DIAGNOSTICS)
+        self._status_pub = endpoints.publisher(graph.TRACKER_STATUS)
+        self._tip_sub = endpoints.subscription(graph.SIM_TIP_POSE, self._on_truth_tip)
         # /sim/targets is latched (depth 1): a deeper queue keeps every sample of a burst.
-        self._targets_sub = self.create_subscription(
-            PoseArray, '/sim/targets', self._on_truth_targets,
-            recording_qos(TOPIC_QOS['/sim/targets']))
+        self._targets_sub = endpoints.subscription(
+            graph.SIM_TARGETS, self._on_truth_targets,
+            recording_qos(TOPIC_QOS[graph.SIM_TARGETS]))
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
 
     def _declare_faults(self) -> None:
@@ -147,6 +141,20 @@ class UltrasoundTrackerNode(Node):
                 description='fault injection: how far an outlier is from the measurement [m]',
                 floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)])
         ).value
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        # Read-only ones never reach here (rclpy refuses them); the faults start at once.
+        values = {p.name: p.value for p in parameters}
+        start = values.get('fault_gap_start', self._gap_start_ns / _NS_PER_S)
+        duration = values.get('fault_gap_duration',
+                              (self._gap_end_ns - self._gap_start_ns) / _NS_PER_S)
+        self._gap_start_ns = round(_NS_PER_S * start)
+        self._gap_end_ns = self._gap_start_ns + round(_NS_PER_S * duration)
+        self._nan_rate = values.get('fault_nan_rate', self._nan_rate)
+        self._outlier_rate = values.get('fault_outlier_rate', self._outlier_rate)
+        self._outlier_distance = values.get('fault_outlier_distance', self._outlier_distance)
+        return SetParametersResult(successful=True)
 
     @property
     def counts(self) -> dict[str, int]:
