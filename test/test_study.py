@@ -357,12 +357,7 @@ def test_the_realism_ladder_study_file():
     assert spec['strategies'] == ('multi', 'sequential') and len(spec['seeds']) == 50
     for scene in spec['scenes']:
         assert (path.parent / scene).is_file()
-    try:
-        ladder = study.load_study(str(path))
-    except cli.BadInput as exc:  # until the world model lands
-        assert "preset 'clinical' needs the world model" in str(exc)
-    else:
-        assert len(ladder.tasks()) == 600
+    assert len(study.load_study(str(path)).tasks()) == 600
 
 
 def test_a_scheduler_out_of_reach_exits_one_leaving_nothing(tmp_path, monkeypatch, capsys):
