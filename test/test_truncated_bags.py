@@ -30,6 +30,7 @@ from needle_steering import bagio  # noqa: E402
 from needle_steering.cli import main  # noqa: E402
 from needle_steering.core.curvature_estimator import CurvatureEstimate  # noqa: E402
 from needle_steering.core.datatypes import IntervalCommand  # noqa: E402
+from needle_steering.core.duty_cycle import DutyCycleModel  # noqa: E402
 from needle_steering.core.kinematics import make_pose  # noqa: E402
 from needle_steering.core.scene import load_scene  # noqa: E402
 from needle_steering.ros import conversions as conv  # noqa: E402
@@ -79,6 +80,8 @@ def recorded_run() -> list[tuple[str, int, object]]:
                     conv.positions_to_pose_array(scene.target_positions(t), stamp)))
         if k % 2 == 0:
             out.append(('/needle/tip_pose', t_ns + 3, conv.pose_to_msg(pose, stamp)))
+            out.append(('/needle/tracker_status', t_ns + 3,
+                        conv.tracker_status_to_msg(t_ns, t_ns)))
         if t_ns % NS == 0:
             out += interval_messages(scene, t, stamp, pose, t1)
     out.sort(key=lambda m: m[1])
@@ -101,6 +104,7 @@ def interval_messages(scene, t: float, stamp, pose: np.ndarray, t1: np.ndarray) 
         ('/needle/plan', t_ns + 6, conv.poses_to_path(plan, stamp)),
         ('/needle/plan_markers', t_ns + 7, conv.plan_tree_to_markers([plan[:, :3, 3]], stamp)),
         ('/needle/command', t_ns + 8, conv.interval_command_to_msg(command)),
+        ('/needle/duty_cycle', t_ns + 9, conv.duty_to_msg(DutyCycleModel(1.0), 0.0, 0, stamp)),
         ('/needle/kappa_max', t_ns + 10, conv.kappa_to_msg(
             CurvatureEstimate(18.0, 0.25, t, True, 18.0), stamp)),
         ('/needle/joint_states', t_ns + 11, conv.joint_state_to_msg(
