@@ -377,10 +377,11 @@ class ReplannerNode(Node):
 
     def _ready(self) -> bool:
         t = self._next_ns
-        # kappa_max and the duty-cycle relation of boundary t (a bag or an estimator
-        # without the latter: the thesis' linear relation).
+        # kappa_max and the duty-cycle relation of boundary t; before any relation came (a
+        # bag or an estimator without it, or its first message lost to a late match) the
+        # thesis' linear one, which is also what the estimator starts from.
         kappa_ok = self._updates == 0 or self._seen['kappa'] >= t and (
-            self._seen['duty'] >= t or self._duty_sub.get_publisher_count() == 0)
+            self._seen['duty'] >= t or self._duty is None)
         # Whether the motion in flight was executed: the device's joint state at t, when a
         # device publishes one (a bag without it, or no device: taken as executed).
         moving = self._in_flight is not None and self._in_flight.kind != 'hold'
