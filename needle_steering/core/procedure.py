@@ -144,7 +144,10 @@ class ProcedureConfig:
     :param max_lead: the largest lead [m]
     :param gate_speed: a moving target is approached when it is predicted this slow at the
         arrival [m/s] (respiratory gating, `ReplanningProcedure._commit`)
-    :param gate_max_wait: the most intervals an arrival is put off for that
+    :param gate_max_wait: the most intervals an arrival is put off for that (0, the
+        default: no gating; with 3 the ideal biopsy runs' mean error fell from 0.12 to
+        0.09 mm on seeds 0-3, but on seeds 4 and 31 an approach re-aimed at the later
+        arrival missed by millimetres and a target was lost)
     """
 
     speed: float = 0.005
@@ -185,7 +188,7 @@ class ProcedureConfig:
     plan_clearance: float = 2.5e-4
     lead_noise: float = 1.5e-4
     gate_speed: float = 1e-3
-    gate_max_wait: int = 3
+    gate_max_wait: int = 0
     max_lead: float = 0.004
 
 
