@@ -31,6 +31,7 @@ from needle_steering import bagio  # noqa: E402
 from needle_steering.cli import main  # noqa: E402
 from needle_steering.core.curvature_estimator import CurvatureEstimate  # noqa: E402
 from needle_steering.core.datatypes import IntervalCommand  # noqa: E402
+from needle_steering.core.duty_cycle import DutyCycleModel  # noqa: E402
 from needle_steering.core.kinematics import make_pose  # noqa: E402
 from needle_steering.core.scene import load_scene  # noqa: E402
 from needle_steering.ros import conversions as conv  # noqa: E402
@@ -102,6 +103,8 @@ def interval_messages(scene, t: float, stamp, pose: np.ndarray, t1: np.ndarray) 
         ('/needle/plan', t_ns + 6, conv.poses_to_path(plan, stamp)),
         ('/needle/plan_markers', t_ns + 7, conv.plan_tree_to_markers([plan[:, :3, 3]], stamp)),
         ('/needle/command', t_ns + 8, conv.interval_command_to_msg(command)),
+        ('/needle/tracker_status', t_ns + 3, conv.tracker_status_to_msg(t_ns, t_ns)),
+        ('/needle/duty_cycle', t_ns + 9, conv.duty_to_msg(DutyCycleModel(1.1), 0.1, 4, stamp)),
         ('/needle/kappa_max', t_ns + 10, conv.kappa_to_msg(
             CurvatureEstimate(18.0, 0.25, t, True, 18.0), stamp)),
         ('/needle/joint_states', t_ns + 11, conv.joint_state_to_msg(
