@@ -377,3 +377,26 @@ def test_a_scheduler_out_of_reach_exits_one_leaving_nothing(tmp_path, monkeypatc
                      f'tcp://127.0.0.1:{port}']) == 1
     assert f'cannot reach the Dask scheduler tcp://127.0.0.1:{port}' in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.timeout(300)
+def test_worlds_are_a_dimension_of_the_study(tmp_path):
+    """Two worlds x two seeds of one scene: four rows, the clinical ones the clinical runs."""
+    from needle_steering.simulate import simulate_one
+    text = STUDY.replace('scenes: [scenes/short-3d-2.yaml, scenes/short-3d-1.yaml]',
+                         'scenes: [scenes/short-3d-1.yaml]')
+    text = text.replace('[ideal]', '[ideal, clinical]').replace('[multi, sequential]',
+                                                                '[multi]')
+    text = text.replace('count: 4', 'count: 2')
+    path = write_study(tmp_path, text)
+    assert cli.main(['study', str(path), '--out', str(tmp_path / 'out'), '--workers', '2']) == 0
+    rows = read_rows(tmp_path / 'out')
+    assert set(rows) == {('short-3d-1', world, 'multi', seed)
+                         for world in ('ideal', 'clinical') for seed in (3, 4)}
+    for seed in (3, 4):
+        report = simulate_one((str(SCENES[1]), 'multi', seed, 1.0, False, 'clinical')).report
+        row = rows[('short-3d-1', 'clinical', 'multi', seed)]
+        assert row['error'] == ''
+        assert float(row['insertion_length_m']) == report['insertion_length_m']
+        assert int(row['retries']) == report['retries']
+        assert row != rows[('short-3d-1', 'ideal', 'multi', seed)]
