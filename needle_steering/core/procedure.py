@@ -1047,11 +1047,11 @@ class ReplanningProcedure:
         that ended near the target (within two target radii: a far miss went wrong for
         other reasons) says how much lead it would have needed (the lead it had plus the
         estimated shortfall along the needle axis); the lead is their median less its
-        standard error (nothing while the shortfalls are within their noise), never
-        negative: the needle pushes, it does not pull.
+        standard error (nothing while the shortfalls are within their noise, nor before three
+        of them), never negative: the needle pushes, it does not pull.
         """
-        if not self._leads:
-            return 0.0
+        if len(self._leads) < 3:
+            return 0.0          # one odd miss (a refused command, a lost target) is no push
         needs = np.array(self._leads[-20:])
         sem = 1.25 * max(float(np.std(needs)), self._cfg.lead_noise) / math.sqrt(needs.size)
         return float(np.clip(np.median(needs) - sem, 0.0, self._cfg.max_lead))

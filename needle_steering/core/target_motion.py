@@ -230,7 +230,10 @@ class MotionPredictor:
         long_design[..., 3] = np.cos(omega[:, None] * tau)
         long_residual = pts - long_design @ coef
         long_rss = np.einsum('nb,nbd->n', last, long_residual * long_residual)
-        better = rss_last[best, rows] < 0.8 * long_rss
+        # Data the long fit already follows to within 20 um (exact or periodic) keep it: a
+        # short window's sinusoid extrapolates its noise.
+        rms_long = np.sqrt(long_rss / np.maximum(3.0 * last.sum(axis=1), 1e-12))
+        better = (rss_last[best, rows] < 0.8 * long_rss) & (rms_long > 2e-5)
         omega = np.where(better, grid[best, rows], omega)
         coef = np.where(better[:, None, None], local_coef[best, rows], coef)
         return omega, coef
