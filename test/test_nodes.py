@@ -620,9 +620,12 @@ def test_controller_nodes_never_subscribe_to_the_truth(ros_context, spin, wait_f
     replanner = ReplannerNode(context=ros_context, parameter_overrides=sim_params())
     probe = Probe(ros_context)
     spin(estimator, replanner, probe.node)
-    expected = {'curvature_estimator': ['/clock', COMMAND_TOPIC, '/needle/tip_pose'],
-                'replanner': ['/clock', '/needle/joint_states', KAPPA_TOPIC, '/needle/obstacles',
-                              '/needle/targets', '/needle/tip_pose']}
+    expected = {'curvature_estimator': sorted(['/clock', COMMAND_TOPIC, '/needle/tip_pose',
+                                               '/needle/tracker_status']),
+                'replanner': sorted(['/clock', '/needle/joint_states', KAPPA_TOPIC,
+                                     '/needle/duty_cycle', '/needle/obstacles',
+                                     '/needle/targets', '/needle/tip_pose',
+                                     '/needle/tracker_status'])}
     assert wait_for(lambda: controller_subscriptions(probe.node) == expected,
                     timeout_s=DISCOVERY_S)
 
