@@ -397,8 +397,12 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
     assert refused >= len([c for c in late if c.kind == 'insert'])
     # The replanner saw from the joint state which motions were not executed, took them back
     # and went on from where the needle was: every target reached, within 1 mm.
+    # Which commands the delays make late depends on the wall clock of this free run: when
+    # only holds came late there is nothing to take back.
     taken_back = int(diagnostics_values(contents, 'replanner')['commands_not_executed'])
-    assert 1 <= taken_back <= len([c for c in late if c.kind != 'hold'])
+    late_motions = [c for c in late if c.kind != 'hold']
+    assert min(1, len(late_motions)) <= taken_back <= len(late_motions), \
+        [(c.kind, c.stamp) for c in late]
     report = report_from_bag(extract_run(contents))
     assert all(t['reached'] and t['error_m'] <= 1e-3 for t in report['targets']), report
     with capsys.disabled():
