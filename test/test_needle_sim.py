@@ -8,7 +8,8 @@ import pytest
 from needle_steering.core.datatypes import IntervalCommand
 from needle_steering.core.kinematics import (arc_transform, execute_profile, interval_profile,
                                              make_pose, rot_x, rot_z)
-from needle_steering.core.needle_sim import interval_motion, NeedleInTissue, spin_angle
+from needle_steering.core.needle_sim import NeedleInTissue
+from needle_steering.core.tip_estimation import interval_motion, spin_angle
 from needle_steering.core.scene import parse_scene
 
 

@@ -31,8 +31,8 @@ The shaft is kept as pieces (straight or circular, eq. 5.5) whose frames were st
 tip roll at their creation; the frame at depth d is the stored one turned by the tip roll
 applied since, so retracting and reinserting needs no re-integration.
 
-`interval_motion` and `spin_angle` below are the controller's model of the same motion
-(core.procedure imports them); the truth does not use them.
+The controller's model of the same motion is core.tip_estimation's `interval_motion`; the
+truth does not use it.
 
 Nothing but the tracker may read this object: it is the truth.
 """
@@ -45,7 +45,7 @@ import numpy as np
 
 from .datatypes import AppliedInterval, IntervalCommand
 from .anatomy import Anatomy
-from .kinematics import arc_transform, interval_profile, make_pose, Phase, rot_z
+from .kinematics import arc_transform, interval_profile, make_pose, rot_z
 from .multi_target import entry_pose
 
 # Spacing of the path samples kept for plots and of the workspace test of a new piece [m].
@@ -58,67 +58,6 @@ def _turn(angle: np.ndarray | float) -> np.ndarray:
     """Return rigid transforms (..., 4, 4) turning about the tip's z axis by `angle` [rad]."""
     angle = np.asarray(angle, dtype=float)
     return make_pose(rot_z(angle), np.zeros(angle.shape + (3,)))
-
-
-def spin_angle(phases: list[Phase], t: np.ndarray) -> np.ndarray:
-    """
-    Return the bevel's extra rotation from duty-cycle spinning at times into an interval.
-
-    Spinning phases turn the shaft by whole turns (interval_profile), so only the part of the
-    phase in progress counts; outside spinning phases the angle is 0. The zero-duration
-    bevel rotation that may open a profile is not included (it is a lasting roll).
-
-    :param phases: the interval's profile (`kinematics.interval_profile`)
-    :param t: times since the interval's start [s], shape (n,)
-    :returns: shape (n,) [rad]
-    """
-    t = np.asarray(t, dtype=float)
-    out = np.zeros(t.shape)
-    start = 0.0
-    for phase in phases:
-        end = start + phase.duration
-        if phase.spinning and phase.duration > 0.0:
-            inside = (t >= start) & (t < end)
-            out[inside] = phase.omega * (t[inside] - start)
-        start = end
-    return out
-
-
-def interval_motion(phases: list[Phase], curvature: float, t: np.ndarray) -> np.ndarray:
-    """
-    Return the tip's motion within a duty-cycled interval, relative to its start.
-
-    Spinning phases go straight with the tip frame turning about its tangent, still phases
-    bend at `curvature` (eq. 3.16 with omega >> v); the bevel rotation that may open the
-    profile is not included (apply it before).
-
-    :param phases: the interval's profile (`kinematics.interval_profile`)
-    :param curvature: the needle's natural curvature in the tissue [1/m]
-    :param t: times since the interval's start [s], shape (n,); later than the profile's end
-        means its end
-    :returns: (n, 4, 4)
-    """
-    t = np.atleast_1d(np.asarray(t, dtype=float))
-    phases = [p for p in phases if p.duration > 0.0]
-    if not phases:
-        return np.broadcast_to(np.eye(4), t.shape + (4, 4)).copy()
-    duration = np.array([p.duration for p in phases])
-    speed = np.array([p.v for p in phases])
-    omega = np.array([p.omega if p.spinning else 0.0 for p in phases])
-    kappa = np.array([0.0 if p.spinning else curvature for p in phases])
-    starts = np.concatenate([[0.0], np.cumsum(duration)])
-    # Pose at the start of every phase: one batched arc per phase, then their products.
-    ends = arc_transform(speed * duration, kappa, 0.0)
-    at_start = np.empty((len(phases) + 1, 4, 4))
-    at_start[0] = np.eye(4)
-    for k in range(len(phases)):
-        at_start[k + 1] = at_start[k] @ ends[k]
-    k = np.clip(np.searchsorted(starts, t, side='right') - 1, 0, len(phases) - 1)
-    tau = np.clip(t - starts[k], 0.0, duration[k])
-    local = arc_transform(speed[k] * tau, kappa[k], 0.0) @ _turn(omega[k] * tau)
-    out = at_start[k] @ local
-    out[t >= starts[-1]] = at_start[-1]
-    return out
 
 
 class NeedleInTissue:
