@@ -60,6 +60,7 @@ TRUTH_NODES = ('insertion_device', 'ultrasound_tracker')  # the simulated hardwa
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
+SETTLE_S = 0.5                 # wall [s] spun after it connects, before the first clock step
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
 STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
@@ -784,6 +785,11 @@ class ClosedLoopRun:
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))
         self.snapshot_graph(driver, 'connected')
+        # The graph's counts come from discovery; the nodes' own subscriptions may still be
+        # matching, and a best-effort first sample sent then is lost (a 5 s gate stall at
+        # t = 0 under load). Spin a moment for them before the clock starts.
+        settle_until = time.monotonic() + SETTLE_S
+        self._wait(driver, lambda: time.monotonic() >= settle_until, 2.0 * SETTLE_S)
         step, timeout_ns = plan.step_ns, seconds_to_ns(config.timeout_s)
         gates = [topic for topic in gates if config.gated and topic in plan.gate_periods_ns]
         waited = plan.gate_ticks(config.specs)  # the newest tick waited for, per gate [ns]
