@@ -34,7 +34,7 @@ import math
 
 import numpy as np
 
-from .scene import Motion, Obstacle, ObstacleSet
+from .scene import Motion, Obstacle, ObstacleSet, translated
 from .world import BREATHING_STREAM, World
 
 TWO_PI = 2.0 * np.pi
@@ -189,7 +189,7 @@ class Anatomy:
             if motion is None or isinstance(motion, Motion):
                 out.append(obstacle.at(t))
             else:
-                out.append(_translated(obstacle, motion.offset(float(t))))
+                out.append(translated(obstacle, motion.offset(float(t))))
         return tuple(out)
 
     def obstacle_set(self, t: float) -> ObstacleSet:
@@ -197,14 +197,3 @@ class Anatomy:
         if self._static_set is not None:
             return self._static_set
         return ObstacleSet(self.obstacles_at(t))
-
-
-def _translated(obstacle: Obstacle, delta: np.ndarray) -> Obstacle:
-    """Return the obstacle moved by delta (3,) [m], without motion (as Obstacle.at)."""
-    return Obstacle(
-        obstacle.name, obstacle.kind,
-        box_min=None if obstacle.box_min is None else obstacle.box_min + delta,
-        box_max=None if obstacle.box_max is None else obstacle.box_max + delta,
-        center=None if obstacle.center is None else obstacle.center + delta,
-        radius=obstacle.radius,
-        vertices=None if obstacle.vertices is None else obstacle.vertices + delta[1:])

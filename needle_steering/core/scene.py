@@ -957,3 +957,14 @@ def _parse_entry(value: object, low: np.ndarray, high: np.ndarray, dimension: in
     _check_inside(hi, low, high, 'entry.region.max', dimension)
     box = Workspace(_lift(lo, dimension), _lift(hi, dimension))
     return entry, 0.5 * (lo + hi), None, box
+
+
+def translated(obstacle: Obstacle, delta: np.ndarray) -> Obstacle:
+    """Return the obstacle moved by delta (3,) [m], without motion (a static snapshot)."""
+    return Obstacle(
+        obstacle.name, obstacle.kind,
+        box_min=None if obstacle.box_min is None else obstacle.box_min + delta,
+        box_max=None if obstacle.box_max is None else obstacle.box_max + delta,
+        center=None if obstacle.center is None else obstacle.center + delta,
+        radius=obstacle.radius,
+        vertices=None if obstacle.vertices is None else obstacle.vertices + delta[1:])

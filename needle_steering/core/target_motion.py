@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from .scene import Obstacle
+from .scene import Obstacle, translated  # noqa: F401 (re-exported)
 
 
 class MotionPredictor:
@@ -298,14 +298,3 @@ def reference_point(obstacle: Obstacle) -> np.ndarray:
                         0.0)
     vertices = np.asarray(obstacle.vertices)
     return np.concatenate([[0.0], vertices.mean(axis=0)])
-
-
-def translated(obstacle: Obstacle, delta: np.ndarray) -> Obstacle:
-    """Return the obstacle moved by delta (3,) [m], as a static snapshot."""
-    return Obstacle(
-        obstacle.name, obstacle.kind,
-        box_min=None if obstacle.box_min is None else obstacle.box_min + delta,
-        box_max=None if obstacle.box_max is None else obstacle.box_max + delta,
-        center=None if obstacle.center is None else obstacle.center + delta,
-        radius=obstacle.radius,
-        vertices=None if obstacle.vertices is None else obstacle.vertices + delta[1:])
