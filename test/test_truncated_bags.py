@@ -104,7 +104,7 @@ def interval_messages(scene, t: float, stamp, pose: np.ndarray, t1: np.ndarray) 
         ('/needle/plan', t_ns + 6, conv.poses_to_path(plan, stamp)),
         ('/needle/plan_markers', t_ns + 7, conv.plan_tree_to_markers([plan[:, :3, 3]], stamp)),
         ('/needle/command', t_ns + 8, conv.interval_command_to_msg(command)),
-        ('/needle/duty_cycle', t_ns + 9, conv.duty_to_msg(DutyCycleModel(1.0), 0.0, 0, stamp)),
+        ('/needle/duty_cycle', t_ns + 9, conv.duty_to_msg(DutyCycleModel(1.1), 0.1, 4, stamp)),
         ('/needle/kappa_max', t_ns + 10, conv.kappa_to_msg(
             CurvatureEstimate(18.0, 0.25, t, True, 18.0), stamp)),
         ('/needle/joint_states', t_ns + 11, conv.joint_state_to_msg(

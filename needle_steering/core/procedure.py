@@ -144,7 +144,10 @@ class ProcedureConfig:
     :param max_lead: the largest lead [m]
     :param gate_speed: a moving target is approached when it is predicted this slow at the
         arrival [m/s] (respiratory gating, `ReplanningProcedure._commit`)
-    :param gate_max_wait: the most intervals an arrival is put off for that
+    :param gate_max_wait: the most intervals an arrival is put off for that (0, the
+        default: no gating; with 3 the ideal biopsy runs' mean error fell from 0.12 to
+        0.09 mm on seeds 0-3, but on seeds 4 and 31 an approach re-aimed at the later
+        arrival missed by millimetres and a target was lost)
     """
 
     speed: float = 0.005
@@ -185,7 +188,7 @@ class ProcedureConfig:
     plan_clearance: float = 2.5e-4
     lead_noise: float = 1.5e-4
     gate_speed: float = 1e-3
-    gate_max_wait: int = 3
+    gate_max_wait: int = 0
     max_lead: float = 0.004
 
 
@@ -1044,11 +1047,11 @@ class ReplanningProcedure:
         that ended near the target (within two target radii: a far miss went wrong for
         other reasons) says how much lead it would have needed (the lead it had plus the
         estimated shortfall along the needle axis); the lead is their median less its
-        standard error (nothing while the shortfalls are within their noise), never
-        negative: the needle pushes, it does not pull.
+        standard error (nothing while the shortfalls are within their noise, nor before three
+        of them), never negative: the needle pushes, it does not pull.
         """
-        if not self._leads:
-            return 0.0
+        if len(self._leads) < 3:
+            return 0.0          # one odd miss (a refused command, a lost target) is no push
         needs = np.array(self._leads[-20:])
         sem = 1.25 * max(float(np.std(needs)), self._cfg.lead_noise) / math.sqrt(needs.size)
         return float(np.clip(np.median(needs) - sem, 0.0, self._cfg.max_lead))

@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from .scene import Obstacle
+from .scene import Obstacle, translated  # noqa: F401 (re-exported)
 
 
 class MotionPredictor:
@@ -230,7 +230,10 @@ class MotionPredictor:
         long_design[..., 3] = np.cos(omega[:, None] * tau)
         long_residual = pts - long_design @ coef
         long_rss = np.einsum('nb,nbd->n', last, long_residual * long_residual)
-        better = rss_last[best, rows] < 0.8 * long_rss
+        # Data the long fit already follows to within 20 um (exact or periodic) keep it: a
+        # short window's sinusoid extrapolates its noise.
+        rms_long = np.sqrt(long_rss / np.maximum(3.0 * last.sum(axis=1), 1e-12))
+        better = (rss_last[best, rows] < 0.8 * long_rss) & (rms_long > 2e-5)
         omega = np.where(better, grid[best, rows], omega)
         coef = np.where(better[:, None, None], local_coef[best, rows], coef)
         return omega, coef
@@ -295,14 +298,3 @@ def reference_point(obstacle: Obstacle) -> np.ndarray:
                         0.0)
     vertices = np.asarray(obstacle.vertices)
     return np.concatenate([[0.0], vertices.mean(axis=0)])
-
-
-def translated(obstacle: Obstacle, delta: np.ndarray) -> Obstacle:
-    """Return the obstacle moved by delta (3,) [m], as a static snapshot."""
-    return Obstacle(
-        obstacle.name, obstacle.kind,
-        box_min=None if obstacle.box_min is None else obstacle.box_min + delta,
-        box_max=None if obstacle.box_max is None else obstacle.box_max + delta,
-        center=None if obstacle.center is None else obstacle.center + delta,
-        radius=obstacle.radius,
-        vertices=None if obstacle.vertices is None else obstacle.vertices + delta[1:])
