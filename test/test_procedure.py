@@ -266,6 +266,25 @@ def test_motion_predictor_identifies_a_breathing_motion():
         MotionPredictor().predict(0.0)
 
 
+def test_a_pushed_target_is_seen_at_the_end_of_its_push_from_both_sides():
+    """A push up to an instant: the samples around it show all of it, those before lag."""
+    rng = np.random.default_rng(3)
+    end, push = 20.0, 1e-3
+
+    def truth(t):    # still, then pushed along z over the last second before `end`, then held
+        return np.array([[0.0, 0.0, 0.05 + push * float(np.clip(t - (end - 1.0), 0.0, 1.0))]])
+
+    predictor = MotionPredictor()
+    for t in np.arange(0.0, end - 0.08 + 1e-9, 0.04):     # delivered a latency late
+        predictor.add(float(t), truth(t) + rng.normal(0.0, 2e-4, (1, 3)))
+    lag = truth(end)[0, 2] - predictor.predict(end)[0, 2]
+    for t in np.arange(end - 0.04, end + 0.5, 0.04):
+        predictor.add(float(t), truth(t) + rng.normal(0.0, 2e-4, (1, 3)))
+    assert lag > 0.2e-3
+    assert abs(predictor.around(end, 0.2)[0, 2] - truth(end)[0, 2]) < 0.12e-3
+    assert predictor.around(-5.0, 0.2) is None
+
+
 def test_motion_predictor_holds_the_latest_position_at_first():
     predictor = MotionPredictor()
     predictor.add(0.0, np.array([[0.0, 0.0, 0.05]]))

@@ -142,6 +142,8 @@ class ProcedureConfig:
     :param lead_noise: the least spread assumed of the shortfalls along the needle that set
         the lead of final approaches [m] (`ReplanningProcedure._lead`)
     :param max_lead: the largest lead [m]
+    :param lead_window_s: an approach's shortfall is measured from the target samples within
+        this of its end [s]
     :param gate_speed: a moving target is approached when it is predicted this slow at the
         arrival [m/s] (respiratory gating, `ReplanningProcedure._commit`)
     :param gate_max_wait: the most intervals an arrival is put off for that (0, the
@@ -190,6 +192,7 @@ class ProcedureConfig:
     gate_speed: float = 1e-3
     gate_max_wait: int = 0
     max_lead: float = 0.004
+    lead_window_s: float = 0.2
 
 
 # --- Internal records -------------------------------------------------------------------------
@@ -301,6 +304,9 @@ class ReplanningProcedure:
         self._t_next = 0.0
         self._events: list[Event] = []
         self._leads: list[float] = []
+        # Approaches whose shortfall is measured once the samples around their end are in:
+        # (j, end, tip position, needle axis, lead)
+        self._lead_checks: list[tuple[int, float, np.ndarray, np.ndarray, float]] = []
         self.replan_latencies: list[float] = []
 
     # -- public state -------------------------------------------------------------------------
@@ -435,6 +441,7 @@ class ReplanningProcedure:
         self._est.forget_before(now - 3.0 * max(self._cfg.smoothing_window_s, self._delta))
         estimate, latest_ok = self._est.update(now, tip, self._curv.still)
         self._verify_reach(now, estimate)
+        self._measure_leads()
         if self._done:
             command = self._issue_hold()
         elif not (latest_ok and self._anatomy_ok(now, anatomy)) or self._targets.count == 0:
@@ -480,6 +487,27 @@ class ReplanningProcedure:
             self._depth_nest = max(self._est.depth_now - in_flight.length, 0.0)
             self._x_nest = self._est.shaft.pose(self._depth_nest, self._est.roll_now)
 
+    def _measure_leads(self) -> None:
+        """
+        Measure the shortfall of finished approaches from the target samples around their end.
+
+        At the end of an approach the newest samples of the target are a latency old and a
+        target the needle pushes was still moving ahead; seen from both sides of the end (one
+        interval later) it shows the whole push.
+        """
+        if not self._lead_checks or self._targets.count == 0:
+            return
+        latest, w = self._targets.latest_stamp, self._cfg.lead_window_s
+        waiting = []
+        for j, end, tip, axis, lead in self._lead_checks:
+            if latest < end + w:
+                waiting.append((j, end, tip, axis, lead))
+                continue
+            target = self._targets.around(end, w)
+            if target is not None:
+                self._leads.append(lead + float((target[j] - tip) @ axis))
+        self._lead_checks = waiting
+
     def _verify_reach(self, now: float, estimate: np.ndarray) -> None:
         """At the end of a final approach: declare the target reached, or missed."""
         if self._pending is None or now < self._pending[1] - _EPS_T:
@@ -488,9 +516,11 @@ class ReplanningProcedure:
         self._pending = None
         target = self._targets.predict(now)[j]
         error = float(np.linalg.norm(estimate[:3, 3] - target))
-        # What a near miss fell short along the needle: the lead it would have needed.
+        # What a near miss fell short along the needle: the lead it would have needed,
+        # measured when the samples after the end are in (`_measure_leads`).
         if error <= 2.0 * self._scene.target_radius:
-            self._leads.append(lead + float((target - estimate[:3, 3]) @ estimate[:3, 2]))
+            self._lead_checks.append((j, end, estimate[:3, 3].copy(), estimate[:3, 2].copy(),
+                                      lead))
         if error <= self._cfg.reach_fraction * self._scene.target_radius:
             self._events.append(Event('target_reached', end, self._names[j],
                                       {'estimated_error_m': error}))

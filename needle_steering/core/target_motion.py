@@ -121,6 +121,22 @@ class MotionPredictor:
             self._bias = self._recent_bias()
         return self._evaluate(t) + self._bias
 
+    def around(self, t: float, half_window: float) -> np.ndarray | None:
+        """
+        Return the points at time t [s] from the samples within `half_window` of it.
+
+        The fit at t plus the mean residual of those samples: where the points were at t,
+        seen from both sides (a prediction at t from samples before it lags a change such as
+        a target pushed ahead of the needle). None while fewer than four samples are there.
+        """
+        t = float(t)
+        near = [i for i, stamp in enumerate(self._t) if abs(stamp - t) <= half_window]
+        if len(near) < 4:
+            return None
+        self.predict(t)  # the fit of the newest data
+        residual = np.mean([self._p[i] - self._evaluate(self._t[i]) for i in near], axis=0)
+        return self._evaluate(t) + residual
+
     def _recent_bias(self) -> np.ndarray:
         """
         Return the mean residual of the latest `recent_s` of data where it is significant.
