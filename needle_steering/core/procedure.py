@@ -36,9 +36,10 @@ later (after `max_attempts` only by a trunk of its own, given up after
 `max_entry_failures` of those). Only the first part is executed: one arc (bevel rotation
 phi of the plan's first arc, duty cycle alpha = 1 - kappa_arc / kappa, section 3.4). The last
 interval inserts exactly the single arc to the target (aimed off by what the duty cycle's
-straight spins miss), so that the tip stops at the target at the interval's end; at that
-moment `target_reached` is declared if the estimated tip is within `reach_fraction` of the
-target radius of the estimated target, else the target is missed and tried again later.
+straight spins miss), so that the tip stops at the target at the interval's end; once the
+target has been seen on both sides of that moment (an interval later) `target_reached` is
+declared, stamped with it, if the estimated tip then was within `reach_fraction` of the
+target radius of the target, else the target is missed and tried again later.
 
 The parts it is made of, one responsibility each:
 
@@ -142,7 +143,7 @@ class ProcedureConfig:
     :param lead_noise: the least spread assumed of the shortfalls along the needle that set
         the lead of final approaches [m] (`ReplanningProcedure._lead`)
     :param max_lead: the largest lead [m]
-    :param lead_window_s: an approach's shortfall is measured from the target samples within
+    :param verify_window_s: a final approach is verified against the target samples within
         this of its end [s]
     :param gate_speed: a moving target is approached when it is predicted this slow at the
         arrival [m/s] (respiratory gating, `ReplanningProcedure._commit`)
@@ -192,7 +193,7 @@ class ProcedureConfig:
     gate_speed: float = 1e-3
     gate_max_wait: int = 0
     max_lead: float = 0.004
-    lead_window_s: float = 0.2
+    verify_window_s: float = 0.2
 
 
 # --- Internal records -------------------------------------------------------------------------
@@ -292,7 +293,9 @@ class ReplanningProcedure:
         self._script = (self._script_multi() if strategy == 'multi'
                         else self._script_sequential())
         self._script_done = False
-        self._pending: tuple[int, float, bool, float] | None = None
+        # Final approaches not verified yet, in order: [target, end, from the entry, lead,
+        # the tip estimate at the end (None before it)].
+        self._pending: list[list] = []
         self._approach_depth = 0.0
         self._done = False
         self._issued_insert = False
@@ -304,9 +307,6 @@ class ReplanningProcedure:
         self._t_next = 0.0
         self._events: list[Event] = []
         self._leads: list[float] = []
-        # Approaches whose shortfall is measured once the samples around their end are in:
-        # (j, end, tip position, needle axis, lead)
-        self._lead_checks: list[tuple[int, float, np.ndarray, np.ndarray, float]] = []
         self.replan_latencies: list[float] = []
 
     # -- public state -------------------------------------------------------------------------
@@ -403,10 +403,11 @@ class ReplanningProcedure:
         if issued.cmd.kind == 'retract' and self._est.run is not None and \
                 self._est.run.end is not None and abs(self._est.run.end - stamp) <= _EPS_T:
             self._est.run.end = None
-        if self._pending is not None and abs(self._pending[1] - (stamp + self._delta)) <= _EPS_T:
+        taken = [p for p in self._pending if abs(p[1] - (stamp + self._delta)) <= _EPS_T]
+        if taken:
             # Its final approach, not verified yet: approach the target again.
-            j = self._pending[0]
-            self._pending = None
+            j = taken[0][0]
+            self._pending.remove(taken[0])
             self._unvisited.add(j)
             if self._goal is not None and self._goal.target == j:
                 self._goal.final_issued = False
@@ -441,7 +442,6 @@ class ReplanningProcedure:
         self._est.forget_before(now - 3.0 * max(self._cfg.smoothing_window_s, self._delta))
         estimate, latest_ok = self._est.update(now, tip, self._curv.still)
         self._verify_reach(now, estimate)
-        self._measure_leads()
         if self._done:
             command = self._issue_hold()
         elif not (latest_ok and self._anatomy_ok(now, anatomy)) or self._targets.count == 0:
@@ -487,40 +487,37 @@ class ReplanningProcedure:
             self._depth_nest = max(self._est.depth_now - in_flight.length, 0.0)
             self._x_nest = self._est.shaft.pose(self._depth_nest, self._est.roll_now)
 
-    def _measure_leads(self) -> None:
-        """
-        Measure the shortfall of finished approaches from the target samples around their end.
-
-        At the end of an approach the newest samples of the target are a latency old and a
-        target the needle pushes was still moving ahead; seen from both sides of the end (one
-        interval later) it shows the whole push.
-        """
-        if not self._lead_checks or self._targets.count == 0:
-            return
-        latest, w = self._targets.latest_stamp, self._cfg.lead_window_s
-        waiting = []
-        for j, end, tip, axis, lead in self._lead_checks:
-            if latest < end + w:
-                waiting.append((j, end, tip, axis, lead))
-                continue
-            target = self._targets.around(end, w)
-            if target is not None:
-                self._leads.append(lead + float((target[j] - tip) @ axis))
-        self._lead_checks = waiting
-
     def _verify_reach(self, now: float, estimate: np.ndarray) -> None:
-        """At the end of a final approach: declare the target reached, or missed."""
-        if self._pending is None or now < self._pending[1] - _EPS_T:
-            return
-        j, end, from_entry, lead = self._pending
-        self._pending = None
-        target = self._targets.predict(now)[j]
-        error = float(np.linalg.norm(estimate[:3, 3] - target))
-        # What a near miss fell short along the needle: the lead it would have needed,
-        # measured when the samples after the end are in (`_measure_leads`).
+        """
+        Declare each final approach reached or missed once the target is seen around its end.
+
+        At the end of an approach the newest target samples are a latency old, and a target
+        the needle pushes was still moving ahead: the prediction at the end lags the push (by
+        some 0.3 mm along the needle, biopsy-3d-7-clinical). So the tip estimate of the end is
+        kept and compared, one interval later, with where the target was at the end seen
+        from the samples on both sides of it (`MotionPredictor.around`); the prediction when
+        the tracker gave no samples there.
+        """
+        for pending in self._pending:
+            if pending[4] is None and now >= pending[1] - _EPS_T:
+                pending[4] = estimate.copy()
+        w = self._cfg.verify_window_s
+        while self._pending and self._pending[0][4] is not None:
+            j, end, from_entry, lead, tip = self._pending[0]
+            if self._targets.latest_stamp < end + w and now < end + 2.0 * self._delta - _EPS_T:
+                return      # not seen after the end yet
+            target = self._targets.around(end, w) if self._targets.count else None
+            if target is None:
+                target = self._targets.predict(end)
+            self._pending.pop(0)
+            self._verify_one(now, j, end, from_entry, lead, tip, target[j])
+
+    def _verify_one(self, now: float, j: int, end: float, from_entry: bool, lead: float,
+                    tip: np.ndarray, target: np.ndarray) -> None:
+        error = float(np.linalg.norm(tip[:3, 3] - target))
+        # What a near miss fell short along the needle: the lead it would have needed.
         if error <= 2.0 * self._scene.target_radius:
-            self._lead_checks.append((j, end, estimate[:3, 3].copy(), estimate[:3, 2].copy(),
-                                      lead))
+            self._leads.append(lead + float((target - tip[:3, 3]) @ tip[:3, 2]))
         if error <= self._cfg.reach_fraction * self._scene.target_radius:
             self._events.append(Event('target_reached', end, self._names[j],
                                       {'estimated_error_m': error}))
@@ -597,7 +594,8 @@ class ReplanningProcedure:
                 return command
             self._goal = None
         moving = in_flight is not None and in_flight.kind != 'hold'
-        if self._script_done and not moving and self._depth_nest <= _EPS_D and not self._done:
+        if self._script_done and not moving and self._depth_nest <= _EPS_D and not self._done \
+                and not self._pending:
             self._done = True
             self._events.append(Event('procedure_done', self._t_next - self._delta))
         return self._issue_hold()
@@ -1063,7 +1061,7 @@ class ReplanningProcedure:
         self._display = (self._x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
-        self._pending = (j, self._t_next + self._delta, self._goal.from_entry, lead)
+        self._pending.append([j, self._t_next + self._delta, self._goal.from_entry, lead, None])
         self._unvisited.discard(j)
         self._approach_depth = self._depth_nest + length
         return self._issue('insert', length, phi, alpha)
@@ -1161,6 +1159,10 @@ class ReplanningProcedure:
         ranked = sorted((float(arcs.length[0, c]), j) for c, j in enumerate(order) if ok[0, c])
         return [j for _, j in ranked]
 
+    def _open(self) -> bool:
+        """Whether targets are left: unvisited, or approached and not verified yet."""
+        return bool(self._unvisited or self._pending)
+
     def _script_multi(self):
         """MT-RRT_3D on current positions (5.4); yields goals, receives their outcomes."""
         while self._unvisited:
@@ -1171,7 +1173,7 @@ class ReplanningProcedure:
             if outcome != 'approach':
                 continue
             for depth in self._retraction_depths(self._approach_depth, 0.0, inclusive=True):
-                if not self._unvisited:
+                if not self._open():
                     break
                 yield _Goal('retract', depth=depth)
                 queue = self._reachable_from()
@@ -1191,7 +1193,7 @@ class ReplanningProcedure:
     def _second_level(self, root: float):
         """Retract along the branch just cut and reach what its states reach (S_r2)."""
         for depth in self._retraction_depths(self._approach_depth, root, inclusive=False):
-            if not self._unvisited:
+            if not self._open():
                 return
             yield _Goal('retract', depth=depth)
             for q in self._reachable_from():
