@@ -143,6 +143,7 @@ class ProcedureConfig:
     :param lead_noise: the least spread assumed of the shortfalls along the needle that set
         the lead of final approaches [m] (`ReplanningProcedure._lead`)
     :param max_lead: the largest lead [m]
+    :param lead_after: the near misses measured before final approaches take a lead
     :param verify_window_s: a final approach is verified against the target samples within
         this of its end [s]
     :param gate_speed: a moving target is approached when it is predicted this slow at the
@@ -194,6 +195,7 @@ class ProcedureConfig:
     gate_max_wait: int = 0
     max_lead: float = 0.004
     verify_window_s: float = 0.2
+    lead_after: int = 1
 
 
 # --- Internal records -------------------------------------------------------------------------
@@ -1075,11 +1077,13 @@ class ReplanningProcedure:
         that ended near the target (within two target radii: a far miss went wrong for
         other reasons) says how much lead it would have needed (the lead it had plus the
         estimated shortfall along the needle axis); the lead is their median less its
-        standard error (nothing while the shortfalls are within their noise, nor before three
-        of them), never negative: the needle pushes, it does not pull.
+        standard error (nothing while the shortfalls are within their noise, nor before
+        `lead_after` of them), never negative: the needle pushes, it does not pull. Measured
+        after the approach (`_verify_reach`), one shortfall is already worth following: the
+        first target is otherwise missed and given up before the lead is learnt.
         """
-        if len(self._leads) < 3:
-            return 0.0          # one odd miss (a refused command, a lost target) is no push
+        if len(self._leads) < self._cfg.lead_after:
+            return 0.0
         needs = np.array(self._leads[-20:])
         sem = 1.25 * max(float(np.std(needs)), self._cfg.lead_noise) / math.sqrt(needs.size)
         return float(np.clip(np.median(needs) - sem, 0.0, self._cfg.max_lead))
