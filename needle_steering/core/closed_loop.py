@@ -47,7 +47,7 @@ from .anatomy import Anatomy
 from .curvature_estimator import CurvatureEstimator
 from .datatypes import AnatomyMeasurement, AppliedInterval, Event, IntervalCommand, TipMeasurement
 from .needle_sim import NeedleInTissue
-from .procedure import ProcedureConfig, ReplanningProcedure
+from .procedure import entry_aim, ProcedureConfig, ReplanningProcedure
 from .scene import ObstacleSet
 from .tracker import TrackerConfig, TrackerSample, UltrasoundTracker
 from .world import DROPOUT_STREAM, PLANNER_STREAM, TISSUE_STREAM, TRACKER_STREAM
@@ -67,7 +67,8 @@ class RunRecord:
     :ivar true_targets: (T, n, 3) true target positions at each stamp [m]
     :ivar target_names: scene order
     :ivar events: the procedure's events in order (target_reached, target_unreachable,
-        procedure_done, entry_aim)
+        procedure_done, entry_aim) and the device's entry_set / entry_refused (where each
+        insertion from the entry starts: at the boundary the aim is applied)
     :ivar commands: every command the procedure issued
     :ivar applied: every interval the device executed
     :ivar kappa_estimate: (K, 2) [interval start stamp [s], kappa_max estimate [1/m] handed
@@ -290,7 +291,7 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
 
     sample(np.array([0.0]))
     in_flight: IntervalCommand | None = None
-    aim: np.ndarray | None = None
+    aim: tuple[np.ndarray, np.ndarray | None] | None = None
     previous_kind = 'hold'
     k = 0
     t = 0.0
@@ -311,7 +312,8 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
             break
         # The device executes the command in flight during [t, t + Delta].
         if aim is not None:
-            sim.aim(aim)
+            # The device's event: the entry point set for the next insertion, or refused.
+            events.append(sim.move_entry(t, *aim))
             aim = None
         if in_flight is None:
             in_flight = IntervalCommand(t, delta, 'hold', seq=-1)
@@ -331,7 +333,7 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
         previous_kind = result.kind if result.kind != 'hold' else previous_kind
         for event in step_events:
             if event.event == 'entry_aim':
-                aim = np.array(event.extra['rotation'], dtype=float)
+                aim = entry_aim(event)
         in_flight = command
         k += 1
         t = k * delta

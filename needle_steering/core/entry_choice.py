@@ -53,6 +53,41 @@ def nearest_entry(scene, point: np.ndarray) -> np.ndarray:
     return points[int(np.argmin(np.linalg.norm(points - point, axis=1)))]
 
 
+def is_entry_point(scene, point: np.ndarray, tol: float = 1e-6) -> bool:
+    """Whether an insertion may start at `point`: the entry, a candidate, or in the region."""
+    point = np.asarray(point, dtype=float)
+    if point.shape != (3,) or not np.all(np.isfinite(point)):
+        return False
+    region = getattr(scene, 'entry_region', None)
+    if region is not None:
+        return bool(np.all(point >= region.min - tol) and np.all(point <= region.max + tol))
+    return bool(np.min(np.linalg.norm(entry_points(scene) - point, axis=1)) <= tol)
+
+
+def entry_starts(scene, goal: np.ndarray, rng: np.random.Generator, count: int,
+                 checker: ArcChecker | None = None) -> np.ndarray | None:
+    """
+    Return the entry points the trees of a new insertion toward `goal` start from, (n, 3).
+
+    Every candidate, or the region's point nearest to the goal and `count - 1` points drawn
+    uniformly in it; those within the checker's margin of an obstacle are left out (all of
+    them blocked: the first). None without an entry choice (one entry point).
+    """
+    if not has_entry_choice(scene):
+        return None
+    region = getattr(scene, 'entry_region', None)
+    if region is not None:
+        lo, hi = np.asarray(region.min, dtype=float), np.asarray(region.max, dtype=float)
+        starts = np.concatenate([nearest_entry(scene, np.asarray(goal, dtype=float))[None],
+                                 lo + (hi - lo) * rng.random((max(count - 1, 0), 3))])
+    else:
+        starts = entry_points(scene)
+    if checker is not None and len(checker.obstacles):
+        free = checker.obstacles.distance(starts) >= checker.margin
+        starts = starts[free] if free.any() else starts[:1]
+    return starts
+
+
 def entry_frame(scene, position: np.ndarray, toward: np.ndarray | None = None) -> np.ndarray:
     """
     Return the entry frame at `position`: along `entry.direction`, or toward `toward`.

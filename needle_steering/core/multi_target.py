@@ -29,7 +29,8 @@ import numpy as np
 from .kinematics import arc_transform, frame_from_direction, make_pose
 from .plan import Plan, PlanBuilder
 from .rrt import PathArc, PlanStatus, Problem, RRTConfig, RRTResult, single_arcs, st_rrt
-from .entry_choice import entry_points, has_entry_choice, nearest_entry, root_options
+from .entry_choice import (entry_points, entry_starts, has_entry_choice, nearest_entry,
+                           root_options)
 from .tree_search import SearchTree
 from .validity import ArcChecker
 
@@ -558,21 +559,10 @@ def choose_entry(scene, goal: np.ndarray, others: np.ndarray, rng: np.random.Gen
     checker = checker or checker_for(scene, config)
     goal = np.asarray(goal, dtype=float)
     others = np.asarray(others, dtype=float).reshape(-1, 3)
-    choice = has_entry_choice(scene)
-    if choice and getattr(scene, 'entry_region', None) is not None:
-        region = scene.entry_region
-        lo, hi = np.asarray(region.min), np.asarray(region.max)
-        starts = np.concatenate([nearest_entry(scene, goal)[None],
-                                 lo + (hi - lo) * rng.random((config.rrt.trees - 1, 3))])
-    else:
-        starts = entry_points(scene)
-    if len(checker.obstacles):
-        free = checker.obstacles.distance(starts) >= checker.margin
-        starts = starts[free] if free.any() else starts[:1]
     problem = Problem(entry_pose(scene), goal, scene.target_radius, scene.kappa0, checker,
                       free_orientation=scene.entry_direction is None, planar=scene.planar,
                       max_turn=scene.max_turn, kappa_min=config.kappa_min,
-                      starts=starts if choice else None)
+                      starts=entry_starts(scene, goal, rng, config.rrt.trees, checker))
     result = st_rrt(problem, replace(config.rrt, max_iterations=config.rrt.max_iterations *
                                      config.retry_factor), rng)
     if not result.ok:

@@ -43,8 +43,9 @@ import math
 
 import numpy as np
 
-from .datatypes import AppliedInterval, IntervalCommand
 from .anatomy import Anatomy
+from .datatypes import AppliedInterval, Event, IntervalCommand
+from .entry_choice import is_entry_point
 from .kinematics import arc_transform, interval_profile, make_pose, rot_z
 from .multi_target import entry_pose
 
@@ -199,26 +200,61 @@ class NeedleInTissue:
 
     # -- motion ---------------------------------------------------------------------------------
 
-    def aim(self, rotation: np.ndarray) -> bool:
+    @property
+    def entry(self) -> np.ndarray:
+        """The entry point the needle enters (or entered) the tissue at, (3,) [m]."""
+        return self._base[:3, 3].copy()
+
+    def aim_problem(self, rotation: np.ndarray, position: np.ndarray | None = None) -> str:
+        """Return why `aim(rotation, position)` would be refused ('' when it would not)."""
+        rotation = np.asarray(rotation, dtype=float)
+        if self._depth > 0.0:
+            return f'the needle is in the tissue ({self._depth * 1e3:.3f} mm deep)'
+        if rotation.shape != (3, 3) or not np.all(np.isfinite(rotation)) or \
+                not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-6):
+            return 'the orientation is not a rotation'
+        if position is not None and not is_entry_point(self._scene, position):
+            return ('the position is not an entry point of the scene (its entry, candidates '
+                    'or region)')
+        return ''
+
+    def aim(self, rotation: np.ndarray, position: np.ndarray | None = None) -> bool:
         """
-        Orient the needle at the entry point before it enters the tissue.
+        Orient the needle, and move it to an entry point, before it enters the tissue.
 
         The insertion device points the needle guide (thesis 5.2: the planner chooses the
-        entry orientation R0). Refused while the needle is in the tissue.
+        entry orientation R0) and, with entry candidates or a region (scene.md), moves it to
+        the entry point of the next insertion. Refused while the needle is in the tissue (it
+        must be fully retracted to move) and for a point that is no entry point.
 
         :param rotation: (3, 3) tip orientation in `world`
+        :param position: (3,) the entry point [m]; None: where the needle is
         :returns: whether the needle was aimed
         """
-        rotation = np.asarray(rotation, dtype=float)
-        if self._depth > 0.0 or rotation.shape != (3, 3) or not np.all(np.isfinite(rotation)):
+        if self.aim_problem(rotation, position):
             return False
-        if not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-6):
-            return False
-        self._base = make_pose(rotation, self._scene.entry_position)
+        where = self._base[:3, 3] if position is None else np.asarray(position, dtype=float)
+        self._base = make_pose(np.asarray(rotation, dtype=float), where)
         self._base_roll = self._roll
         self._s0, self._len, self._kappa = np.zeros(0), np.zeros(0), np.zeros(0)
         self._frames, self._piece_roll = np.zeros((0, 4, 4)), np.zeros(0)
         return True
+
+    def move_entry(self, stamp: float, rotation: np.ndarray,
+                   position: np.ndarray | None = None) -> Event:
+        """
+        Aim (and move) the needle as the device's typed entry command says; return its event.
+
+        'entry_set' (the entry point and direction the next insertion starts with) or
+        'entry_refused' (with the reason and the depth), the device's log on needle/events.
+        """
+        problem = self.aim_problem(rotation, position)
+        if problem or not self.aim(rotation, position):
+            return Event('entry_refused', float(stamp), None,
+                         {'reason': problem or 'refused', 'depth_m': float(self._depth)})
+        return Event('entry_set', float(stamp), None,
+                     {'position_m': [float(v) for v in self._base[:3, 3]],
+                      'direction': [float(v) for v in self._base[:3, 2]]})
 
     def execute(self, command: IntervalCommand) -> AppliedInterval:
         """

@@ -69,6 +69,7 @@ from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasuremen
 from .duty_cycle import DutyCycleModel
 from .kinematics import (arc_local_position, arc_points, arc_to_point, arc_transform,
                          interval_profile, make_pose, reachable)
+from .entry_choice import entry_starts, has_entry_choice, nearest_entry
 from .multi_target import entry_pose, retraction_states
 from .rrt import PathArc, Problem, RRTConfig, single_arcs, st_rrt
 from .scene import ObstacleSet
@@ -192,6 +193,13 @@ class ProcedureConfig:
     max_lead: float = 0.004
 
 
+def entry_aim(event: Event) -> tuple[np.ndarray, np.ndarray | None]:
+    """Return the (rotation (3, 3), entry point (3,) or None) an 'entry_aim' event asks for."""
+    position = event.extra.get('position')
+    return (np.array(event.extra['rotation'], dtype=float),
+            None if position is None else np.array(position, dtype=float))
+
+
 # --- Internal records -------------------------------------------------------------------------
 
 @dataclass
@@ -261,6 +269,7 @@ class ReplanningProcedure:
         self._max_age = (cfg.max_age_s if cfg.max_age_s is not None
                          else 3.0 / scene.tracking.rate_hz + _EPS_T)
         self._planar = scene.planar
+        self._entry_choice = has_entry_choice(scene)
         self._names = scene.target_names()
         n = len(self._names)
         self._unvisited = set(range(n))
@@ -289,7 +298,9 @@ class ReplanningProcedure:
         self._script = (self._script_multi() if strategy == 'multi'
                         else self._script_sequential())
         self._script_done = False
-        self._pending: tuple[int, float, bool, float] | None = None
+        # Final approaches not verified yet (target, end, from the entry, lead), in order: a
+        # branch may start at a target and reach the next within one interval.
+        self._pending: list[tuple[int, float, bool, float]] = []
         self._approach_depth = 0.0
         self._done = False
         self._issued_insert = False
@@ -397,10 +408,11 @@ class ReplanningProcedure:
         if issued.cmd.kind == 'retract' and self._est.run is not None and \
                 self._est.run.end is not None and abs(self._est.run.end - stamp) <= _EPS_T:
             self._est.run.end = None
-        if self._pending is not None and abs(self._pending[1] - (stamp + self._delta)) <= _EPS_T:
+        taken = [p for p in self._pending if abs(p[1] - (stamp + self._delta)) <= _EPS_T]
+        if taken:
             # Its final approach, not verified yet: approach the target again.
-            j = self._pending[0]
-            self._pending = None
+            j = taken[0][0]
+            self._pending.remove(taken[0])
             self._unvisited.add(j)
             if self._goal is not None and self._goal.target == j:
                 self._goal.final_issued = False
@@ -482,10 +494,11 @@ class ReplanningProcedure:
 
     def _verify_reach(self, now: float, estimate: np.ndarray) -> None:
         """At the end of a final approach: declare the target reached, or missed."""
-        if self._pending is None or now < self._pending[1] - _EPS_T:
-            return
-        j, end, from_entry, lead = self._pending
-        self._pending = None
+        while self._pending and now >= self._pending[0][1] - _EPS_T:
+            self._verify_one(now, estimate, *self._pending.pop(0))
+
+    def _verify_one(self, now: float, estimate: np.ndarray, j: int, end: float,
+                    from_entry: bool, lead: float) -> None:
         target = self._targets.predict(now)[j]
         error = float(np.linalg.norm(estimate[:3, 3] - target))
         # What a near miss fell short along the needle: the lead it would have needed.
@@ -760,10 +773,18 @@ class ReplanningProcedure:
         """Plan a new insertion (from the entry or a retraction state) and issue its step."""
         j = goal.target
         free = goal.from_entry and self._scene.entry_direction is None
+        # With entry candidates or a region, a new insertion from the entry chooses its entry
+        # point too: the trees start at the entry points in turn (scene.md, entry_choice).
+        choice = goal.from_entry and self._entry_choice
         start = entry_pose(self._scene) if free else self._x_nest
-        distance = float(np.linalg.norm(self._targets.predict(self._t_next)[j] - start[:3, 3]))
+        now = self._targets.predict(self._t_next)[j]
+        near = nearest_entry(self._scene, now) if choice else start[:3, 3]
+        distance = float(np.linalg.norm(now - near))
         target = self._goal_at(j, 1.05 * distance)
         problem = self._problem(start, target, self._curv.plan(), free)
+        if choice:
+            problem = replace(problem, starts=entry_starts(
+                self._scene, target, self._rng, self._cfg.entry_rrt.trees, self._checker()))
         # A trunk's forest is large (its shape decides the branches); a branch's is the
         # interval's, next to its single arc and turn-then-straight path.
         forest = self._cfg.entry_rrt if goal.from_entry else self._cfg.rrt
@@ -787,11 +808,13 @@ class ReplanningProcedure:
         else:
             path = min(paths, key=lambda p: sum(a.length for a in p))
         arcs = [(a.length, a.curvature, a.phi) for a in path]
-        if free:
-            rotation = path[0].start[:3, :3]
-            aim = make_pose(rotation, self._scene.entry_position)
-            self._events.append(Event('entry_aim', self._t_next, None,
-                                      {'rotation': rotation.tolist()}))
+        if free or choice:
+            rotation, position = path[0].start[:3, :3], path[0].start[:3, 3]
+            aim = make_pose(rotation, position)
+            extra = {'rotation': rotation.tolist()}
+            if choice:
+                extra['position'] = position.tolist()
+            self._events.append(Event('entry_aim', self._t_next, None, extra))
             self._est.shaft.reset(aim, self._roll_nest)
             self._x_nest = aim
         self._plan = _Plan(j, trunk, self._x_nest, arcs)
@@ -832,10 +855,8 @@ class ReplanningProcedure:
         others = sorted(self._unvisited - {j})
         if not others:
             return paths[0]
-        entry = self._scene.entry_position
         now = self._targets.predict(self._t_next)
-        goals = np.array([self._goal_at(k, float(np.linalg.norm(now[k] - entry)))
-                          for k in others])
+        goals = np.array([self._goal_at(k, self._entry_distance(now[k])) for k in others])
         states = [retraction_states(p, self._cfg.retraction_spacing) for p in paths]
         arcs, ok = single_arcs(np.concatenate(states), goals, self._kappa_reach(),
                                self._checker(), self._planar, self._scene.max_turn)
@@ -852,7 +873,7 @@ class ReplanningProcedure:
                     if col in left:
                         left.discard(col)
                         score += float(lengths[row, col])
-            score += sum(float(np.linalg.norm(goals[k] - entry)) for k in left)
+            score += sum(self._entry_distance(goals[k]) for k in left)
             if best is None or score < best[0]:
                 best = (score, path)
         return best[1]
@@ -1033,7 +1054,7 @@ class ReplanningProcedure:
         self._display = (self._x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
-        self._pending = (j, self._t_next + self._delta, self._goal.from_entry, lead)
+        self._pending.append((j, self._t_next + self._delta, self._goal.from_entry, lead))
         self._unvisited.discard(j)
         self._approach_depth = self._depth_nest + length
         return self._issue('insert', length, phi, alpha)
@@ -1088,8 +1109,11 @@ class ReplanningProcedure:
 
     def _farthest(self) -> int:
         positions = self._targets.predict(self._t_next)
-        return max(sorted(self._unvisited),
-                   key=lambda j: float(np.linalg.norm(positions[j] - self._scene.entry_position)))
+        return max(sorted(self._unvisited), key=lambda j: self._entry_distance(positions[j]))
+
+    def _entry_distance(self, point: np.ndarray) -> float:
+        """Return the distance of a point from its nearest entry point [m]."""
+        return float(np.linalg.norm(point - nearest_entry(self._scene, point)))
 
     def _retraction_depths(self, deepest: float, shallowest: float,
                            inclusive: bool) -> list[float]:
@@ -1140,7 +1164,10 @@ class ReplanningProcedure:
             outcome = yield _Goal('insert', self._farthest(), from_entry=True)
             if outcome != 'approach':
                 continue
-            for depth in self._retraction_depths(self._approach_depth, 0.0, inclusive=True):
+            # Fully retracted, an insertion from the entry may choose its entry point (and
+            # orientation) again: with candidates or a region it is a new trunk, not a branch.
+            for depth in self._retraction_depths(self._approach_depth, 0.0,
+                                                 inclusive=not self._entry_choice):
                 if not self._unvisited:
                     break
                 yield _Goal('retract', depth=depth)

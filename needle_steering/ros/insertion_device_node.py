@@ -13,7 +13,9 @@ It executes each interval's command (`needle/command`, a trajectory_msgs/JointTr
 the duty-cycled v/omega profile, conversions.interval_command_from_msg) on the simulated
 tissue, points the needle as `needle/entry_aim` says (geometry_msgs/PoseStamped: the entry
 point and the needle frame to enter with, applied at the first boundary at or after its
-stamp, before the needle is in the tissue), and publishes the truth: `sim/tip_pose` and
+stamp; the needle moves there only when fully retracted and only to an entry point of the
+scene, an `entry_set` or `entry_refused` event on `needle/events` says which), and publishes
+the truth: `sim/tip_pose` and
 `sim/targets` at every multiple of `publish_period` on the node clock (the tracking period by
 default), `sim/scene` (the scene YAML, latched), the encoders and `diagnostics`.
 
@@ -292,13 +294,13 @@ class InsertionDeviceNode(LifecycleNode):
 
     def _on_aim(self, msg) -> None:
         try:
-            rotation = pose_from_msg(msg)[:3, :3]
+            pose = pose_from_msg(msg)
         except ValueError:  # zero or non-finite quaternion
-            rotation = None
-        if rotation is None or not np.all(np.isfinite(rotation)):
+            pose = None
+        if pose is None or not np.all(np.isfinite(pose)):
             self._refuse('aims_refused', 'malformed entry aim: refused')
             return
-        self._aims[stamp_to_nanoseconds(msg.header.stamp)] = rotation
+        self._aims[stamp_to_nanoseconds(msg.header.stamp)] = pose
 
     def _refuse(self, counter: str, message: str) -> None:
         self._counts[counter] += 1
@@ -359,15 +361,19 @@ class InsertionDeviceNode(LifecycleNode):
         for stamp_ns in sorted(self._aims):
             if stamp_ns > tick_ns:
                 break
-            rotation = self._aims.pop(stamp_ns)
+            pose = self._aims.pop(stamp_ns)
             if previous is not None and stamp_ns <= previous:
                 self._refuse('aims_refused', f'entry_aim for {stamp_ns / _NS_PER_S:g} s came '
                              'late: ignored')
-            elif self._sim.aim(rotation):
+                continue
+            # Point the needle and move it to the entry point (core.needle_sim.move_entry);
+            # the event says where the next insertion starts, or why it stays.
+            event = self._sim.move_entry(t, pose[:3, :3], pose[:3, 3])
+            self._events_pub.publish(event_to_msg(event.to_dict()))
+            if event.event == 'entry_set':
                 self._counts['aims_applied'] += 1
             else:
-                self._refuse('aims_refused', 'entry_aim refused: the needle is in the tissue '
-                             'or the rotation is not one')
+                self._refuse('aims_refused', f'entry_aim refused: {event.extra["reason"]}')
         for stale in [s for s in self._commands if s < tick_ns]:
             del self._commands[stale]
         command, schedule = self._commands.pop(tick_ns, (None, []))

@@ -63,7 +63,7 @@ from .node_main import (declare_delta, declare_preoperative_scene, declare_seed,
 from .qos import recording_qos, TOPIC_QOS
 from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
 from ..core.kinematics import make_pose
-from ..core.procedure import ProcedureConfig, ReplanningProcedure
+from ..core.procedure import entry_aim, ProcedureConfig, ReplanningProcedure
 
 NODE_NAME = 'replanner'
 STRATEGIES = ('multi', 'sequential')
@@ -436,8 +436,9 @@ class ReplannerNode(Node):
         for event in events:
             self._events_pub.publish(event_to_msg(event.to_dict()))
             if event.event == 'entry_aim':  # the device's typed command; the log keeps JSON
-                aim = make_pose(np.array(event.extra['rotation'], dtype=float),
-                                self._scene.entry_position)
+                rotation, position = entry_aim(event)
+                aim = make_pose(rotation, self._scene.entry_position if position is None
+                                else position)
                 self._aim_pub.publish(pose_to_msg(aim, seconds_to_stamp(event.stamp)))
         self._command_pub.publish(interval_command_to_msg(command, self._depth, self._rotation))
         if command.kind == 'insert':
