@@ -16,7 +16,7 @@ from needle_steering.core.scene import load_scene, Motion, Obstacle
 
 REPORT_KEYS = ['scene', 'strategy', 'seed', 'targets', 'insertion_length_m',
                'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s', 'deadline_misses',
-               'retries', 'world']
+               'retries', 'world', 'entries', 'entry_refusals']
 
 
 def series(duration=4.0, rate=25.0):

@@ -18,7 +18,7 @@ SCENES = ROOT / 'config' / 'scenes'
 SCENE = str(SCENES / 'homogeneous-3d-5-moving.yaml')
 REPORT_KEYS = ['scene', 'strategy', 'seed', 'targets', 'insertion_length_m',
                'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s', 'deadline_misses',
-               'retries', 'world']
+               'retries', 'world', 'entries', 'entry_refusals']
 
 
 def fake_errors(seed, n):

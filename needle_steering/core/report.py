@@ -54,13 +54,16 @@ def nearest_indices(stamps: np.ndarray, t: np.ndarray | float) -> np.ndarray:
     return np.where(t - stamps[left] <= stamps[right] - t, left, right)
 
 
-def cut_length(positions: np.ndarray,
-               tol: float = RETRACE_TOL) -> tuple[float, np.ndarray]:
+def cut_length(positions: np.ndarray, tol: float = RETRACE_TOL,
+               restarts: Mapping[int, np.ndarray] | None = None) -> tuple[float, np.ndarray]:
     """
     Return the length of tissue cut by a tip moving through `positions`, see module docstring.
 
     :param positions: true tip positions in time order, shape (T, 3) [m]
     :param tol: distance within which a sample retraces the current branch [m]
+    :param restarts: sample index -> an entry point (3,) [m]: the needle, out of the tissue,
+        moved there before that sample (entry_set events), which cuts nothing; the branch
+        starts again from it
     :returns: (forward length [m], the retraction states: where a retraction stopped and
         forward insertion resumed, away from the entry, shape (R, 3) [m])
     """
@@ -72,7 +75,10 @@ def cut_length(positions: np.ndarray,
     depth = np.empty(len(positions) + 1)
     branch[0], depth[0], size = positions[0], 0.0, 1
     cut, retracting, states = 0.0, False, []
-    for p in positions[1:]:
+    restarts = restarts or {}
+    for i, p in enumerate(positions[1:], start=1):
+        if i in restarts:
+            branch[0], depth[0], size, retracting = restarts[i], 0.0, 1, False
         step = float(np.linalg.norm(p - branch[size - 1]))
         if step <= tol:
             continue
@@ -204,8 +210,21 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
             error = float(np.linalg.norm(tip - target))
         targets.append({'name': name, 'reached': t is not None, 'error_m': error,
                         'reach_time_s': t})
+    # Where each insertion from the entry started (the device's entry_set events).
+    entries = [{'stamp': float(e['stamp']), 'position_m': [float(v) for v in e['position_m']]}
+               for e in events if e.get('event') == 'entry_set' and 'position_m' in e]
+    entries.sort(key=lambda e: e['stamp'])
+    for target in targets if entries else ():
+        used = [e for e in entries if target['reached'] and e['stamp'] <= target['reach_time_s']]
+        target['entry_m'] = used[-1]['position_m'] if used else None
     if insertion_length_m is None:
-        insertion_length_m = cut_length(tip_positions)[0]
+        # A move of the entry point is no cut: the branch restarts at the sample after it.
+        restarts = {}
+        for entry in entries:
+            i = int(np.searchsorted(tip_stamps, entry['stamp'] + 1e-9, side='left'))
+            if 0 < i < len(tip_stamps):
+                restarts[i] = np.array(entry['position_m'])
+        insertion_length_m = cut_length(tip_positions, restarts=restarts)[0]
     clearance = None
     if obstacle_clearance is not None and math.isfinite(obstacle_clearance):
         clearance = float(obstacle_clearance)
@@ -222,6 +241,10 @@ def compute_report(scene_name: str | None, strategy: str | None, seed: int | Non
         # Approaches that ended outside their target (the controller's target_missed events).
         'retries': sum(1 for event in events if event.get('event') == 'target_missed'),
         'world': None if world is None else str(world),
+        # Beyond docs/topics.md: the entry point of every insertion from the entry (with entry
+        # candidates or a region they differ) and the entry moves the device refused.
+        'entries': entries,
+        'entry_refusals': sum(1 for e in events if e.get('event') == 'entry_refused'),
     }
 
 
@@ -273,6 +296,14 @@ def format_report(report: Mapping) -> str:
     if errors:
         lines.append(f'targeting error mean {_mm(float(np.mean(errors)), 3)}, '
                      f'max {_mm(max(errors), 3)}')
+    points = {tuple(e['position_m']) for e in report.get('entries') or []}
+    if len(points) > 1:
+        lines.append(f'entry points: {len(report["entries"])} insertions from the entry at '
+                     f'{len(points)} points (mm): ' + ', '.join(
+                         '(' + ', '.join(f'{v * 1e3:.1f}' for v in e['position_m'])
+                         + f') at {e["stamp"]:.0f} s' for e in report['entries']))
+    if report.get('entry_refusals'):
+        lines.append(f'entry moves refused: {report["entry_refusals"]} (entry_refused events)')
     length = report['insertion_length_m']
     lines.append(f'insertion length {length * 100:.2f} cm ({length:.5f} m)')
     lines.append(f'min obstacle clearance {_mm(report["min_obstacle_clearance_m"])}')
