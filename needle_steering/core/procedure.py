@@ -55,6 +55,11 @@ Messages in, messages out: tracked poses and anatomy go in through `observe_tip`
 returns the next command and the events. The random generator is passed in. The device is
 told where to point the needle before an insertion from the entry by an 'entry_aim' event
 (extra 'rotation': the 3x3 tip orientation), since an interval command only turns the bevel.
+With entry candidates or a region (scene.md) every insertion from the entry (a new trunk,
+after a full retraction) also chooses its entry point: the trunk's forest starts its trees
+at the entry points in turn and the trunk choice scores the targets left by their distance
+from the nearest entry point; the event's extra 'position' is the point, where the device
+moves the needle before the insertion.
 """
 
 from __future__ import annotations
@@ -67,9 +72,9 @@ import numpy as np
 
 from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasurement
 from .duty_cycle import DutyCycleModel
+from .entry_choice import entry_starts, has_entry_choice, nearest_entry
 from .kinematics import (arc_local_position, arc_points, arc_to_point, arc_transform,
                          interval_profile, make_pose, reachable)
-from .entry_choice import entry_starts, has_entry_choice, nearest_entry
 from .multi_target import entry_pose, retraction_states
 from .rrt import PathArc, Problem, RRTConfig, single_arcs, st_rrt
 from .scene import ObstacleSet
