@@ -669,8 +669,16 @@ def plan_scene(scene, strategy: str = 'multi', config: PlannerConfig | None = No
     return plan
 
 
+# Local-search sweeps with entry candidates or a region: an insertion moved to another entry
+# point pays only once the branches are regrown around it, which takes a few sweeps (from one
+# entry point the first sweep already converges; template-prostate-10, seeds 0-99: 29.96 cm
+# with 1, 28.75 cm with 5, the same as with 20 on seeds 0-5).
+ENTRY_CHOICE_PASSES = 5
+
+
 def default_config(scene) -> PlannerConfig:
-    """Return the planner configuration tuned for the scene's dimension."""
-    if scene.dimension == 3:
-        return PlannerConfig(second_level='branch')
-    return PlannerConfig()
+    """Return the planner configuration tuned for the scene's dimension and entry."""
+    config = PlannerConfig(second_level='branch') if scene.dimension == 3 else PlannerConfig()
+    if has_entry_choice(scene):
+        config = replace(config, improve_passes=ENTRY_CHOICE_PASSES)
+    return config
