@@ -154,3 +154,15 @@ def test_bench_plan_sections(tmp_path):
     paths = bench.write_outputs(results, tmp_path)
     assert 'plan_budget.png' in {p.name for p in paths}
     assert 'Cost against a time budget' in (tmp_path / 'results.md').read_text()
+
+
+def test_template_holes_shorten_the_plan_by_regrowing_around_a_moved_insertion():
+    # One sweep of the local search leaves seed 0 at the single entry's 30.05 cm: moving an
+    # insertion to another hole pays only once the branches are regrown around it.
+    scene = _scene('template-prostate-10')
+    assert mt.default_config(scene).improve_passes == mt.ENTRY_CHOICE_PASSES > 1
+    plan = mt.plan_scene(scene, 'multi', seed=0)
+    single = mt.plan_scene(_scene('prostate-10'), 'multi', seed=0)
+    assert validate_plan(plan, scene) == []
+    assert plan.insertion_length <= 0.96 * single.insertion_length
+    assert np.any(np.abs(_roots(plan)[:, 1]) > 1e-9)  # not from the nominal (centre) hole
