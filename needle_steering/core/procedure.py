@@ -56,6 +56,11 @@ Messages in, messages out: tracked poses and anatomy go in through `observe_tip`
 returns the next command and the events. The random generator is passed in. The device is
 told where to point the needle before an insertion from the entry by an 'entry_aim' event
 (extra 'rotation': the 3x3 tip orientation), since an interval command only turns the bevel.
+With entry candidates or a region (scene.md) every insertion from the entry (a new trunk,
+after a full retraction) also chooses its entry point: the trunk's forest starts its trees
+at the entry points in turn and the trunk choice scores the targets left by their distance
+from the nearest entry point; the event's extra 'position' is the point, where the device
+moves the needle before the insertion.
 """
 
 from __future__ import annotations
@@ -68,6 +73,7 @@ import numpy as np
 
 from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasurement
 from .duty_cycle import DutyCycleModel
+from .entry_choice import entry_starts, has_entry_choice, nearest_entry
 from .kinematics import (arc_local_position, arc_points, arc_to_point, arc_transform,
                          interval_profile, make_pose, reachable)
 from .multi_target import entry_pose, retraction_states
@@ -198,6 +204,13 @@ class ProcedureConfig:
     lead_after: int = 1
 
 
+def entry_aim(event: Event) -> tuple[np.ndarray, np.ndarray | None]:
+    """Return the (rotation (3, 3), entry point (3,) or None) an 'entry_aim' event asks for."""
+    position = event.extra.get('position')
+    return (np.array(event.extra['rotation'], dtype=float),
+            None if position is None else np.array(position, dtype=float))
+
+
 # --- Internal records -------------------------------------------------------------------------
 
 @dataclass
@@ -267,6 +280,7 @@ class ReplanningProcedure:
         self._max_age = (cfg.max_age_s if cfg.max_age_s is not None
                          else 3.0 / scene.tracking.rate_hz + _EPS_T)
         self._planar = scene.planar
+        self._entry_choice = has_entry_choice(scene)
         self._names = scene.target_names()
         n = len(self._names)
         self._unvisited = set(range(n))
@@ -790,10 +804,18 @@ class ReplanningProcedure:
         """Plan a new insertion (from the entry or a retraction state) and issue its step."""
         j = goal.target
         free = goal.from_entry and self._scene.entry_direction is None
+        # With entry candidates or a region, a new insertion from the entry chooses its entry
+        # point too: the trees start at the entry points in turn (scene.md, entry_choice).
+        choice = goal.from_entry and self._entry_choice
         start = entry_pose(self._scene) if free else self._x_nest
-        distance = float(np.linalg.norm(self._targets.predict(self._t_next)[j] - start[:3, 3]))
+        now = self._targets.predict(self._t_next)[j]
+        near = nearest_entry(self._scene, now) if choice else start[:3, 3]
+        distance = float(np.linalg.norm(now - near))
         target = self._goal_at(j, 1.05 * distance)
         problem = self._problem(start, target, self._curv.plan(), free)
+        if choice:
+            problem = replace(problem, starts=entry_starts(
+                self._scene, target, self._rng, self._cfg.entry_rrt.trees, self._checker()))
         # A trunk's forest is large (its shape decides the branches); a branch's is the
         # interval's, next to its single arc and turn-then-straight path.
         forest = self._cfg.entry_rrt if goal.from_entry else self._cfg.rrt
@@ -817,11 +839,13 @@ class ReplanningProcedure:
         else:
             path = min(paths, key=lambda p: sum(a.length for a in p))
         arcs = [(a.length, a.curvature, a.phi) for a in path]
-        if free:
-            rotation = path[0].start[:3, :3]
-            aim = make_pose(rotation, self._scene.entry_position)
-            self._events.append(Event('entry_aim', self._t_next, None,
-                                      {'rotation': rotation.tolist()}))
+        if free or choice:
+            rotation, position = path[0].start[:3, :3], path[0].start[:3, 3]
+            aim = make_pose(rotation, position)
+            extra = {'rotation': rotation.tolist()}
+            if choice:
+                extra['position'] = position.tolist()
+            self._events.append(Event('entry_aim', self._t_next, None, extra))
             self._est.shaft.reset(aim, self._roll_nest)
             self._x_nest = aim
         self._plan = _Plan(j, trunk, self._x_nest, arcs)
@@ -862,10 +886,8 @@ class ReplanningProcedure:
         others = sorted(self._unvisited - {j})
         if not others:
             return paths[0]
-        entry = self._scene.entry_position
         now = self._targets.predict(self._t_next)
-        goals = np.array([self._goal_at(k, float(np.linalg.norm(now[k] - entry)))
-                          for k in others])
+        goals = np.array([self._goal_at(k, self._entry_distance(now[k])) for k in others])
         states = [retraction_states(p, self._cfg.retraction_spacing) for p in paths]
         arcs, ok = single_arcs(np.concatenate(states), goals, self._kappa_reach(),
                                self._checker(), self._planar, self._scene.max_turn)
@@ -882,7 +904,7 @@ class ReplanningProcedure:
                     if col in left:
                         left.discard(col)
                         score += float(lengths[row, col])
-            score += sum(float(np.linalg.norm(goals[k] - entry)) for k in left)
+            score += sum(self._entry_distance(goals[k]) for k in left)
             if best is None or score < best[0]:
                 best = (score, path)
         return best[1]
@@ -1120,8 +1142,11 @@ class ReplanningProcedure:
 
     def _farthest(self) -> int:
         positions = self._targets.predict(self._t_next)
-        return max(sorted(self._unvisited),
-                   key=lambda j: float(np.linalg.norm(positions[j] - self._scene.entry_position)))
+        return max(sorted(self._unvisited), key=lambda j: self._entry_distance(positions[j]))
+
+    def _entry_distance(self, point: np.ndarray) -> float:
+        """Return the distance of a point from its nearest entry point [m]."""
+        return float(np.linalg.norm(point - nearest_entry(self._scene, point)))
 
     def _retraction_depths(self, deepest: float, shallowest: float,
                            inclusive: bool) -> list[float]:
@@ -1176,7 +1201,10 @@ class ReplanningProcedure:
             outcome = yield _Goal('insert', self._farthest(), from_entry=True)
             if outcome != 'approach':
                 continue
-            for depth in self._retraction_depths(self._approach_depth, 0.0, inclusive=True):
+            # Fully retracted, an insertion from the entry may choose its entry point (and
+            # orientation) again: with candidates or a region it is a new trunk, not a branch.
+            for depth in self._retraction_depths(self._approach_depth, 0.0,
+                                                 inclusive=not self._entry_choice):
                 if not self._open():
                     break
                 yield _Goal('retract', depth=depth)
