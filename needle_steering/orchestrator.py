@@ -27,8 +27,10 @@ run counts the tracker samples that went unrecorded) and the replanner may miss 
 which it reports in /diagnostics and this command repeats.
 
 Waiting for the graph is by counts (nodes, endpoints, matched publishers and subscriptions),
-never by sleeping. A node that exits during the run stops the others; the bag is closed (so it
-reads up to the fault) and the command exits 1 naming the node and its exit code.
+never by sleeping. A dead tracker or estimator is restarted (`--respawn`, respawn.py) while the
+clock holds; any other node that exits during the run, or one past its restarts, stops the
+others; the bag is closed (so it reads up to the fault) and the command exits 1 naming the node
+and its exit code.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ from typing import IO
 import yaml
 
 from .cli import _check_output, BadInput, init_ros, int_arg, positive_float
+from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
 
 NODE_NAMES = ('insertion_device', 'ultrasound_tracker', 'curvature_estimator', 'replanner')
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
@@ -479,6 +482,7 @@ class RunOutcome:
     gate_stalls: dict[str, int] = field(default_factory=dict)
     message_counts: dict[str, int] = field(default_factory=dict)
     exit_codes: dict[str, int | None] = field(default_factory=dict)
+    restarts: list = field(default_factory=list)  # respawn.Restart, in order
 
     @property
     def speed(self) -> float:
@@ -506,6 +510,7 @@ class RunConfig:
     gated: bool = True
     startup_timeout_s: float = STARTUP_TIMEOUT_S
     stall_timeout_s: float = GATE_TIMEOUT_S
+    max_restarts: int = DEFAULT_MAX_RESTARTS  # per respawnable node (respawn.py); 0: none
 
 
 class NodeDied(Exception):
@@ -603,6 +608,8 @@ class ClosedLoopRun:
         self._progress = Progress(progress, self.scene.target_names())
         self._graph: dict[str, dict] = {}
         self._sim_time_s = 0.0
+        self._env: Mapping[str, str] = {}
+        self.respawn: Respawner | None = None
 
     # --- Graph ------------------------------------------------------------------------------
 
@@ -683,20 +690,41 @@ class ClosedLoopRun:
 
     def start_processes(self, env: Mapping[str, str]) -> None:
         """Start every node process and write processes.json (name, pid, argv)."""
-        parameters = self.node_parameters()
+        self._env = env
         for spec in self.config.specs:
-            argv = node_command(spec, parameters, self.config.params_file)
-            self.processes.append(
-                NodeProcess(spec, argv, env, self.config.log_dir / f'{spec.name}.log'))
+            self.processes.append(self._start_node(spec, {}, f'{spec.name}.log'))
+        self._write_processes()
+
+    def _start_node(self, spec: NodeSpec, extra: Mapping[str, object],
+                    log_name: str) -> NodeProcess:
+        argv = node_command(spec, {**self.node_parameters(), **extra}, self.config.params_file)
+        return NodeProcess(spec, argv, self._env, self.config.log_dir / log_name)
+
+    def _write_processes(self) -> None:
         _write_json(self.config.log_dir / 'processes.json',
                     [{'name': p.name, 'pid': p.pid, 'argv': p.argv} for p in self.processes])
 
-    def check_processes(self) -> None:
-        """Raise NodeDied for the first node process that has exited."""
-        for process in self.processes:
+    def check_processes(self) -> bool:
+        """
+        Restart a dead tracker or estimator (respawn.py); raise NodeDied for another death.
+
+        :returns: whether a node was restarted (the clock held meanwhile)
+        """
+        restarted = False
+        for index, process in enumerate(self.processes):
             code = process.poll()
-            if code is not None:
+            if code is None:
+                continue
+            if self.respawn is None or not self.respawn.may_restart(process.name):
+                if self.respawn is not None:
+                    self.respawn.died(process, code, self._sim_time_s)
                 raise NodeDied(process, code)
+            self.processes[index] = self.respawn.restart(process, code, self._sim_time_s)
+            self._write_processes()
+            restarted = True
+        if self.respawn is not None:
+            self.respawn.poll()
+        return restarted
 
     def _wait(self, driver, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """
@@ -709,7 +737,8 @@ class ClosedLoopRun:
             remaining = deadline - time.monotonic()
             if driver.wait(predicate, min(0.05, max(remaining, 0.0))):
                 return True
-            self.check_processes()
+            if self.check_processes():
+                deadline = time.monotonic() + timeout_s  # the clock held for the restart
             driver.repeat_clock()
             if remaining <= 0.0:
                 return False
@@ -743,6 +772,10 @@ class ClosedLoopRun:
             try:
                 driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context)
                 config.log_dir.mkdir(parents=True, exist_ok=True)
+                self.respawn = Respawner(config.specs, config.max_restarts, self._start_node,
+                                         gated=config.gated,
+                                         rejoin_timeout_s=config.startup_timeout_s)
+                self.respawn.attach(driver)
                 executor.add_node(driver)
                 spinner.start()
                 self.start_processes(env)
@@ -750,10 +783,14 @@ class ClosedLoopRun:
             except NodeDied as exc:
                 outcome = RunOutcome('node_died', str(exc), dead_node=exc.process.name,
                                      exit_code=exc.code, sim_time_s=self._sim_time_s)
+            except RestartFailed as exc:
+                outcome = RunOutcome('node_died', str(exc), sim_time_s=self._sim_time_s)
             except KeyboardInterrupt:
                 outcome = RunOutcome('interrupted', 'interrupted', sim_time_s=self._sim_time_s)
             finally:
                 outcome.exit_codes = stop_processes(self.processes)
+                if self.respawn is not None:
+                    outcome.restarts = list(self.respawn.history)
                 stop_spinning.set()  # the spinner's loop ends within one spin timeout
                 spinner.join(timeout=STOP_GRACE_S)
                 executor.shutdown()
@@ -929,6 +966,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--stall-timeout', type=positive_float, default=GATE_TIMEOUT_S,
                         metavar='S', help='wall seconds a silent node may hold the clock before '
                         f'it goes on without it (default: {GATE_TIMEOUT_S:g})')
+    parser.add_argument('--respawn', type=int_arg(0, 100), default=DEFAULT_MAX_RESTARTS,
+                        metavar='N', help='restart a dead ultrasound_tracker or '
+                        'curvature_estimator process at most N times each, the clock holding '
+                        'meanwhile (default: %(default)s; 0: any death stops the run)')
     parser.add_argument('--node', type=_node_arg, action='append', default=[],
                         metavar='NAME=MODULE', help='run node NAME from another python module '
                         'or script (e.g. a modified node under test); repeatable')
@@ -972,7 +1013,8 @@ def run(args: argparse.Namespace) -> int:
         timeout_s=args.timeout, params_file=params_file, domain_id=domain,
         discovery_range=args.discovery_range, static_peers=args.static_peers,
         specs=tuple(specs), gated=not args.free_run,
-        startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout)
+        startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
+        max_restarts=args.respawn)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     print(f'scene {closed_loop.scene.name}: {len(specs)} nodes on ROS_DOMAIN_ID={domain} '
           f'({args.discovery_range}'
@@ -1019,6 +1061,14 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
     if outcome.status in ('done', 'timeout') and tracker < expected:
         print(f'warning: {expected - tracker} of {expected} tracker samples were not recorded '
               '(the nodes did not keep up)', file=err)
+    for record in outcome.restarts:
+        if record.restart is None:
+            continue
+        down = record.down_wall_s
+        print(f'warning: node {record.node} died at {record.stamp_s:.2f} s simulated '
+              f'({record.exit}); restarted ({record.restart} of {config.max_restarts})'
+              + (f', back after {down:.2f} s wall' if down is not None else ', never rejoined'),
+              file=err)
     for topic, count in outcome.gate_stalls.items():
         print(f'warning: {topic} fell silent {count} time(s) for {config.stall_timeout_s:g} s; '
               'the clock went on without it', file=err)

@@ -7,10 +7,11 @@ from `/needle/events`, and computes the report of core.report. Optional topics f
 rest: `/sim/scene` (std_msgs/String, the scene YAML; target names and obstacles, so the
 clearance) and `/diagnostics` statuses named 'replanner' with a key 'replan_latency_s' (one
 per replanning). Without them, `--scene` names the scene file; else targets are named by
-their index and clearance and latencies are null. The strategy and seed come from the
-`procedure_started` event's fields. Times are message header stamps (the nodes' clock,
-simulated time under `/clock`), the time base of the events. No ROS client library is
-needed: the message objects are rosbags', read by field name.
+their index and clearance and latencies are null. Deaths and restarts of node processes
+(`node_died`, `node_restarted` events, respawn.py) are listed as `node_events`. The strategy
+and seed come from the `procedure_started` event's fields. Times are message header stamps
+(the nodes' clock, simulated time under `/clock`), the time base of the events. No ROS client
+library is needed: the message objects are rosbags', read by field name.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from .core.scene import load_scene, parse_scene, Scene
 TIP_TOPIC = '/sim/tip_pose'
 TARGETS_TOPIC = '/sim/targets'
 EVENTS_TOPIC = '/needle/events'
+NODE_EVENTS = ('node_died', 'node_restarted')
 SCENE_TOPIC = '/sim/scene'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 LATENCY_STATUS = 'replanner'
@@ -201,13 +203,27 @@ def report_from_bag(run: BagRun) -> dict:
                                            run.tip_positions)
     strategy = started.get('strategy') if started else None
     seed = started.get('seed') if started else None
-    return compute_report(
+    report = compute_report(
         run.scene.name if run.scene is not None else None,
         strategy if isinstance(strategy, str) else None,
         seed if isinstance(seed, int) and not isinstance(seed, bool) else None,
         run.tip_stamps, run.tip_positions, run.target_stamps, run.target_positions, names,
         run.events, clearance, run.latencies, end - start,
         deadline_misses=run.deadline_misses)
+    report['node_events'] = node_events(run.events)
+    return report
+
+
+def node_events(events: list[dict]) -> list[dict]:
+    """
+    Return the deaths and restarts of node processes among a run's events (respawn.py).
+
+    Only what the simulated run fixes (node, stamp, exit, restart number), not the wall
+    time or process id, so two runs killed at the same time report the same.
+    """
+    keys = ('event', 'node', 'stamp', 'exit', 'restart')
+    return [{key: event.get(key) for key in keys if key in event} for event in events
+            if event.get('event') in NODE_EVENTS]
 
 
 def _loss_line(contents: BagContents) -> str:

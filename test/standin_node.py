@@ -7,10 +7,11 @@ orchestrator.NodeSpec. Its timer publishes the node's gate topic every period st
 tick (every tick up to the clock, from 0 when its gate has a tick there); latched topics go out
 once. The replanner stand-in publishes procedure_started at t = 0, then reaches the scene's
 targets one per interval, then procedure_done.
-Parameters: `die_at` [s] (SIGKILL itself at that simulated time), `deadline_misses` (what the
-replanner stand-in reports in /diagnostics), `silent_from`/`silent_to` [s] (no gate messages
-in between), `skip_endpoint` (a topic of the spec it does not offer). It prints its
-environment on its first line (the tests read the node log).
+Parameters: `die_at` [s] (SIGKILL itself at that simulated time; not when restarted with
+`resume`), `deadline_misses` (what the replanner stand-in reports in /diagnostics),
+`silent_from`/`silent_to` [s] (no gate messages in between), `skip_endpoint` (a topic of the
+spec it does not offer). It prints its environment on its first line (the tests read the node
+log).
 """
 
 import os
@@ -44,6 +45,9 @@ class StandInNode(Node):
         self.declare_parameter('strategy', 'multi')
         self._delta = self.declare_parameter('delta', 1.0).value
         self._die_at = self.declare_parameter('die_at', -1.0).value
+        # A stand-in tracker restarted by the orchestrator (respawn.py) does not die again.
+        if self.declare_parameter('resume', False).value:
+            self._die_at = -1.0
         self._misses = self.declare_parameter('deadline_misses', 0).value
         self._silent = (self.declare_parameter('silent_from', -1.0).value,
                         self.declare_parameter('silent_to', -1.0).value)

@@ -4,9 +4,10 @@ Faults in a ROS run: dead nodes, a silent or lying tracker, a replanner late for
 Each test runs `needle-steering run short-3d-2 --record` as a process of its own (as users do)
 with a fault injected, then reads the bag back:
 
-- kill -9 of each node in turn while the needle is inserting: the needle stops within two
-  intervals (nothing moves at all once the device is dead), the orchestrator stops the other
-  nodes, closes the bag and exits 1 naming the node, and `report` reads the bag up to the fault;
+- kill -9 of each node in turn while the needle is inserting (`--respawn 0`; test_respawn.py
+  has the restarts): the needle stops within two intervals (nothing moves at all once the
+  device is dead), the orchestrator stops the other nodes, closes the bag and exits 1 naming
+  the node, and `report` reads the bag up to the fault;
 - the tracker's fault parameters (a 2 s gap, NaN and outlier tip poses): the estimator and the
   replanner reject the bad poses, no insertion is commanded on stale or outlying data (the
   intervals planned in the gap are holds, and the device holds in them), and the procedure
@@ -199,7 +200,10 @@ def test_kill_9_mid_run(victim, tmp_path, ros_context, spin, wait_for, capsys):
     params = write_params(tmp_path / 'params.yaml', {})
     # At most 4x real time (still lockstep, exact): at full speed the needle reaches the kill
     # depth within a wall second of the start, before the probe may have discovered the device.
-    proc = start(run_command(bag, params, '--speed', str(KILL_SPEED)), tmp_path / 'out')
+    # --respawn 0: every death stops the run (test_respawn.py restarts the tracker and the
+    # estimator).
+    proc = start(run_command(bag, params, '--speed', str(KILL_SPEED), '--respawn', '0'),
+                 tmp_path / 'out')
     try:
         assert wait_for(lambda: probe.state()[1] >= KILL_DEPTH or proc.poll() is not None,
                         timeout_s=RUN_TIMEOUT_S), 'the needle never got inserted'

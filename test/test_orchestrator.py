@@ -279,8 +279,10 @@ def test_node_death_stops_the_run_and_keeps_the_bag(tmp_path):
     assert not contents.recovered  # closed properly: metadata.yaml and summary
     tips = contents.topic('/sim/tip_pose')
     assert 2.4 <= tips[-1].message.header.stamp.sec + tips[-1].message.header.stamp.nanosec * 1e-9
-    events = [json.loads(m.message.data)['event'] for m in contents.topic('/needle/events')]
-    assert events == ['procedure_started', 'target_reached', 'target_reached']  # 0, 1, 2 s
+    events = [json.loads(m.message.data) for m in contents.topic('/needle/events')]
+    assert [e['event'] for e in events] == ['procedure_started', 'target_reached',
+                                            'target_reached', 'node_died']  # 0, 1, 2, 2.5 s
+    assert events[-1]['node'] == 'replanner' and events[-1]['restart'] is None  # respawn.py
     assert_all_exited(bag / 'logs')
 
 

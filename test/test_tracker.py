@@ -105,3 +105,32 @@ def test_sample_times_edges():
 def test_config_refuses_bad_values(kwargs):
     with pytest.raises(ValueError):
         TrackerConfig(**kwargs)
+
+
+@pytest.mark.parametrize('config', [
+    TrackerConfig(position_noise=2e-4, orientation_noise=0.01),
+    TrackerConfig(position_noise=1e-4, orientation_noise=0.0, target_noise=3e-4),
+    TrackerConfig(position_noise=0.0, orientation_noise=0.02, target_noise=0.0)])
+@pytest.mark.parametrize('n_obstacles', [0, 2])
+def test_skip_samples_draws_what_the_samples_would(config, n_obstacles):
+    """A restarted tracker that skips k samples measures sample k as the first one did."""
+    from needle_steering.core.scene import Obstacle
+
+    obstacles = tuple(Obstacle(f'O{k}', 'sphere', center=np.array([0.0, 0.01 * k, 0.05]),
+                               radius=0.004) for k in range(n_obstacles))
+    targets = np.array([[0.0, 0.0, 0.08], [0.01, 0.0, 0.09], [0.0, 0.02, 0.1]])
+
+    def sample(tracker):
+        return (tracker.measure_tip(_pose()), tracker.measure_obstacles(obstacles),
+                tracker.measure_points(targets))
+
+    first = UltrasoundTracker(config, np.random.default_rng([7, 1]))
+    samples = [sample(first) for _ in range(6)]
+    restarted = UltrasoundTracker(config, np.random.default_rng([7, 1]))
+    restarted.skip_samples(4, n_obstacles, len(targets))
+    for expected in samples[4:]:
+        tip, obs, pts = sample(restarted)
+        np.testing.assert_array_equal(tip, expected[0])
+        np.testing.assert_array_equal(pts, expected[2])
+        for a, b in zip(obs, expected[1]):
+            np.testing.assert_array_equal(a.center, b.center)

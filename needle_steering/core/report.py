@@ -273,6 +273,15 @@ def format_report(report: Mapping) -> str:
     latency = report['replan_latency_s']
     lines.append(f'replanning latency p50 {_ms(latency["p50"])}, p95 {_ms(latency["p95"])}, '
                  f'max {_ms(latency["max"])}')
+    for event in report.get('node_events') or ():
+        what = ('died' if event.get('event') == 'node_died' else 'restarted')
+        detail = (f' ({event["exit"]})' if event.get('exit') else '')
+        if event.get('event') == 'node_died' and event.get('restart') is None:
+            detail += ', not restarted: the run stopped'
+        elif event.get('restart') is not None:
+            detail += f', restart {event["restart"]}'
+        lines.append(f'node {event.get("node")} {what} at {float(event["stamp"]):.2f} s'
+                     + detail)
     misses = report.get('deadline_misses')
     if misses:
         lines.append(f'replanning deadlines missed: {misses} (commands later than delta / 2)')

@@ -134,6 +134,25 @@ class UltrasoundTracker:
                 vertices=None if obstacle.vertices is None else obstacle.vertices + delta[1:]))
         return tuple(out)
 
+    def skip_samples(self, count: int, n_obstacles: int, n_targets: int) -> None:
+        """
+        Draw and discard the noise of `count` samples (tip, obstacles, then targets).
+
+        A tracker restarted in the middle of a run calls this with the number of samples
+        taken before it came back, so every later sample gets the noise it would have had.
+        The draws are those of measure_tip, measure_obstacles and measure_points, in order.
+        """
+        config, rng = self._config, self._rng
+        for _ in range(int(count)):
+            if config.position_noise > 0.0:
+                rng.normal(0.0, config.position_noise, 3)
+            if config.orientation_noise > 0.0:
+                rng.normal(0.0, config.orientation_noise, 3)
+            if self._target_noise > 0.0:
+                if n_obstacles:
+                    rng.normal(0.0, self._target_noise, (n_obstacles, 3))
+                rng.normal(0.0, self._target_noise, (n_targets, 3))
+
     def sample_times(self, t0: float, t1: float) -> np.ndarray:
         """
         Return the tracker's sample stamps in [t0, t1).

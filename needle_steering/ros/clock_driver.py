@@ -110,6 +110,8 @@ class ClockDriverNode(BagRecorderNode):
         self._events: list[dict] = []
         self._done = False
         self._deadline_misses: dict[str, int] = {}
+        self._latest: dict[str, bytes] = {}
+        self._listeners: list[Callable[[str, int, bytes], None]] = []
 
     # --- Callbacks (executor thread) ----------------------------------------------------------
 
@@ -121,6 +123,9 @@ class ClockDriverNode(BagRecorderNode):
         if self._writer.closed:
             return
         super()._on_message(topic, data)
+        self._latest[topic] = data  # what a restarted node may need (respawn.py)
+        for listener in self._listeners:
+            listener(topic, self._now_ns, data)
         if topic in self._progress:
             stamp = header_stamp_ns(data)
             with self._condition:
@@ -161,6 +166,8 @@ class ClockDriverNode(BagRecorderNode):
         self._clock_pub.publish(data)
         if self._record_clock and not self._writer.closed:
             self._writer.write(CLOCK_TOPIC, self._now_ns, data)
+        for listener in self._listeners:
+            listener(CLOCK_TOPIC, self._now_ns, data)
 
     def repeat_clock(self) -> None:
         """
@@ -174,9 +181,27 @@ class ClockDriverNode(BagRecorderNode):
             self._clock_pub.publish(clock_cdr(self._now_ns))
 
     @property
+    def clock_ns(self) -> int:
+        """The simulated time published last [ns]."""
+        return self._now_ns
+
+    @property
     def clock_subscribers(self) -> int:
         """Subscriptions matched with the /clock publisher."""
         return self._clock_pub.get_subscription_count()
+
+    def add_listener(self, listener: Callable[[str, int, bytes], None]) -> None:
+        """
+        Call `listener(topic, log time [ns], CDR bytes)` with every message recorded.
+
+        Before the executor spins (not thread-safe); /clock comes from the stepping thread,
+        the rest from the executor's.
+        """
+        self._listeners.append(listener)
+
+    def latest(self, topic: str) -> bytes | None:
+        """Return the newest message received on a recorded topic (CDR), None before one."""
+        return self._latest.get(topic)
 
     def progress_ns(self, topic: str) -> int:
         """Return the newest stamp seen on a watched topic [ns] (-1 before the first one)."""

@@ -23,6 +23,12 @@ geometry_msgs/Vector3Stamped:
     vector.z      1.0 if a measurement updated the filter at this boundary, else 0.0
 
 Poses with a non-finite position or orientation are rejected and counted (diagnostics).
+
+Restart. An estimator respawned by the orchestrator (respawn.py) is given the newest estimate
+the run saw (`resume_kappa`, `resume_kappa_std`, of boundary `resume_stamp`): it starts from
+it, closes the intervals from that boundary on and publishes at every boundary as before. The
+window of positions died with the old process, so the chain restarts there (as after a
+retraction): the estimate holds until the restarted chain measures again.
 """
 
 from __future__ import annotations
@@ -110,6 +116,20 @@ class CurvatureEstimatorNode(Node):
                 description='a silent tracker: close an interval this long after its end '
                             '[s] with the positions received',
                 floating_point_range=float_range(0.0, 10.0))).value
+        resume_kappa = self.declare_parameter(
+            'resume_kappa', 0.0, ParameterDescriptor(
+                description='a restarted estimator: the estimate to start from [1/m]; 0: '
+                            'the prior (a fresh start)', read_only=True,
+                floating_point_range=float_range(0.0, 1e4))).value
+        resume_std = self.declare_parameter(
+            'resume_kappa_std', 0.0, ParameterDescriptor(
+                description='with resume_kappa: its standard deviation [1/m]', read_only=True,
+                floating_point_range=float_range(0.0, 1e4))).value
+        resume_stamp = self.declare_parameter(
+            'resume_stamp', 0.0, ParameterDescriptor(
+                description='with resume_kappa: the boundary of that estimate [s]; the first '
+                            'interval closed starts there', read_only=True,
+                floating_point_range=float_range(0.0, 1e9))).value
         noise = position_noise or scene.tracking.position_noise or None
         self._estimator = CurvatureEstimator(
             scene.kappa0, prior_std=prior_rel_std * scene.kappa0,
@@ -131,6 +151,12 @@ class CurvatureEstimatorNode(Node):
                         'commands_received': 0, 'commands_rejected': 0, 'intervals_closed': 0,
                         'estimates_accepted': 0}
 
+        if resume_kappa > 0.0:
+            self._estimator.reset(resume_kappa, resume_std or None)
+            self._next_k = round(resume_stamp / delta)
+            self._chain_broken = True
+            self.get_logger().info(f'resumed at {resume_stamp:g} s from kappa_max '
+                                   f'{resume_kappa:.4g} +- {resume_std:.3g} 1/m')
         self._kappa_pub = self.create_publisher(Vector3Stamped, KAPPA_TOPIC,
                                                 TOPIC_QOS[KAPPA_TOPIC])
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics',

@@ -16,8 +16,14 @@ the command stamped at that boundary. A command is only ever executed at its own
 late one (arriving after its interval began), one off the interval grid or of another length
 is refused and counted, and an interval without a command is a hold. Truth ticks are caught
 up in order (a clock step above the period; on simulated time they run at every /clock step,
-clock_ticks), so every stamp of the grid is published. The tissue's randomness comes from
-np.random.default_rng([seed, 0]), as in the in-process loop (core.closed_loop).
+clock_ticks), so every stamp of the grid is published. A subscription of `/sim/tip_pose` that
+matches after the first tick (a tracker restarted by the orchestrator, respawn.py) is handed
+the newest truth again, same stamp, at once and REPUBLISH_COUNT - 1 more times in wall time
+(best effort: the new reader may not know the device yet when the first copy arrives): the
+topic is volatile, and without it the restarted tracker could not take the sample the lockstep
+clock waits for. A repeat changes nothing for a subscriber that has it. The tissue's
+randomness comes from np.random.default_rng([seed, 0]), as in the in-process loop
+(core.closed_loop).
 
 Safety. The hard limits (workspace, max_depth, max_speed) are NeedleInTissue's: a command it
 refuses or shortens is reported in diagnostics (WARN) with what was applied. Watchdog: after
@@ -36,6 +42,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -57,6 +65,8 @@ EVENTS_TOPIC = '/needle/events'
 _NS_PER_S = 10**9
 _COMMAND_QUEUE = 8       # commands kept for future boundaries
 _LENGTH_TOL = 1e-12      # [m] an applied length this much shorter was limited
+REPUBLISH_COUNT = 4      # copies of the newest truth for a late subscriber
+REPUBLISH_PERIOD_S = 0.25  # wall [s] between them
 
 
 class InsertionDeviceNode(Node):
@@ -128,8 +138,12 @@ class InsertionDeviceNode(Node):
                         'commands_limited': 0, 'commands_late': 0, 'commands_rejected': 0,
                         'aims_applied': 0, 'aims_refused': 0, 'safety_violations': 0}
 
-        self._tip_pub = self.create_publisher(PoseStamped, '/sim/tip_pose',
-                                              TOPIC_QOS['/sim/tip_pose'])
+        self._last_truth: PoseStamped | None = None
+        self._republish_left = 0
+        self._republish_timer = None
+        self._tip_pub = self.create_publisher(
+            PoseStamped, '/sim/tip_pose', TOPIC_QOS['/sim/tip_pose'],
+            event_callbacks=PublisherEventCallbacks(matched=self._on_tip_matched))
         self._targets_pub = self.create_publisher(PoseArray, '/sim/targets',
                                                   TOPIC_QOS['/sim/targets'])
         self._scene_pub = self.create_publisher(String, SCENE_TOPIC, TOPIC_QOS[SCENE_TOPIC])
@@ -222,7 +236,8 @@ class InsertionDeviceNode(Node):
         t = tick_ns / _NS_PER_S
         stamp = nanoseconds_to_stamp(tick_ns)
         pose = self._sim.pose_at(t)
-        self._tip_pub.publish(pose_to_msg(pose, stamp))
+        self._last_truth = pose_to_msg(pose, stamp)
+        self._tip_pub.publish(self._last_truth)
         self._targets_pub.publish(positions_to_pose_array(self._sim.targets_at(t), stamp))
         obstacles = self._sim.obstacles_at(t)
         if not len(obstacles):
@@ -242,6 +257,25 @@ class InsertionDeviceNode(Node):
                                     f'{obstacles.names[nearest]} (safety margin '
                                     f'{self._scene.safety_margin * 1e3:.3f} mm)')
         self._in_margin = inside
+
+    def _on_tip_matched(self, info) -> None:
+        """Hand a subscriber that joined late the newest truth (a restarted tracker)."""
+        if info.current_count_change <= 0 or self._last_truth is None:
+            return
+        self._tip_pub.publish(self._last_truth)
+        self._republish_left = REPUBLISH_COUNT - 1
+        if self._republish_timer is None:  # wall time: the lockstep clock holds meanwhile
+            self._republish_timer = self.create_timer(
+                REPUBLISH_PERIOD_S, self._republish,
+                clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _republish(self) -> None:
+        if self._republish_left > 0 and self._last_truth is not None:
+            self._tip_pub.publish(self._last_truth)
+            self._republish_left -= 1
+        if self._republish_left <= 0:
+            self.destroy_timer(self._republish_timer)
+            self._republish_timer = None
 
     def _boundary(self, tick_ns: int) -> None:
         """Aim if due, then execute this boundary's command (a hold without one)."""

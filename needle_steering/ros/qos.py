@@ -47,10 +47,12 @@ ANY_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=100,
     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 
-# Curvature estimates: each one counts (E7: reliable, keep-last 10).
+# Curvature estimates: each one counts (E7: reliable, keep-last 10). Transient local: an
+# estimator restarted by the orchestrator (respawn.py) may publish its first estimate before
+# the replanner has matched it; the replanner still gets it (and waits for it at a boundary).
 ESTIMATE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10,
-    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 # Topics the project adds to the contract of topics.md.
 COMMAND_TOPIC = '/needle/command'
@@ -58,6 +60,7 @@ PLAN_MARKERS_TOPIC = '/needle/plan_markers'
 KAPPA_TOPIC = '/needle/kappa_max'
 JOINT_STATES_TOPIC = '/needle/joint_states'
 SCENE_TOPIC = '/sim/scene'
+TARGETING_ERROR_TOPIC = '/sim/targeting_error'  # ros/targeting_monitor.py (the orchestrator)
 
 # Every topic of topics.md (plus the project's own) and its interface type.
 TOPIC_TYPES = {
@@ -75,6 +78,7 @@ TOPIC_TYPES = {
     KAPPA_TOPIC: 'geometry_msgs/msg/Vector3Stamped',
     JOINT_STATES_TOPIC: 'sensor_msgs/msg/JointState',
     SCENE_TOPIC: 'std_msgs/msg/String',
+    TARGETING_ERROR_TOPIC: 'geometry_msgs/msg/Vector3Stamped',
 }
 
 TOPIC_QOS = {
@@ -92,6 +96,7 @@ TOPIC_QOS = {
     KAPPA_TOPIC: ESTIMATE_QOS,
     JOINT_STATES_TOPIC: SENSOR_QOS,
     SCENE_TOPIC: LATCHED_QOS,
+    TARGETING_ERROR_TOPIC: SENSOR_QOS,
 }
 
 RECORDING_DEPTH = 100

@@ -17,6 +17,14 @@ samples, and the tracker publishes nothing until it has truth. The noise draws p
 those of the in-process loop (core.closed_loop): tip, one vector per obstacle, then targets,
 from np.random.default_rng([seed, 1]).
 
+Restart (`resume`, set by the orchestrator when it respawns the tracker, respawn.py). The draws
+of sample k are the k-th of the stream: a restarted tracker first draws and discards those of
+the samples k / rate_hz before its first one (UltrasoundTracker.skip_samples; also the fault
+draws), so every later sample is the one the first tracker would have published. It takes
+its first sample only once `resume_subscribers` subscriptions have matched its tip pose
+publisher (volatile: a sample sent before would be lost to them), and the insertion device
+hands a new subscriber its newest truth, so the sample the run was waiting for is taken.
+
 Fault injection (all off by default; for the fault tests): `fault_gap_start` and
 `fault_gap_duration` silence the tracker for the samples stamped in that window (no tip pose,
 targets or obstacles); `fault_nan_rate` and `fault_outlier_rate` are the fractions of the
@@ -34,7 +42,8 @@ import sys
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
@@ -72,6 +81,16 @@ class UltrasoundTrackerNode(Node):
         seed = declare_seed(
             self, 'random seed; the noise comes from default_rng([seed, 1])')
         self._declare_faults()
+        self._resume = self.declare_parameter(
+            'resume', False, ParameterDescriptor(
+                description='a restarted tracker: draw the noise of the samples before its '
+                            'first one, so later samples are those of the first run',
+                read_only=True)).value
+        self._resume_subscribers = self.declare_parameter(
+            'resume_subscribers', 0, ParameterDescriptor(
+                description='with resume: subscriptions of /needle/tip_pose to wait for '
+                            'before the first sample', read_only=True,
+                integer_range=[IntegerRange(from_value=0, to_value=100, step=1)])).value
         self._fault_rng = np.random.default_rng([seed, FAULT_RNG_STREAM])
         tracking = self._scene.tracking
         self._tracker = UltrasoundTracker(
@@ -85,8 +104,11 @@ class UltrasoundTrackerNode(Node):
         self._counts = {'samples': 0, 'samples_skipped': 0, 'truth_rejected': 0,
                         'fault_gap_samples': 0, 'fault_nan_poses': 0, 'fault_outlier_poses': 0}
 
+        # A resumed tracker samples again as soon as its last awaited subscriber matches.
+        events = PublisherEventCallbacks(matched=lambda _info: self._sample())
         self._tip_pub = self.create_publisher(PoseStamped, '/needle/tip_pose',
-                                              TOPIC_QOS['/needle/tip_pose'])
+                                              TOPIC_QOS['/needle/tip_pose'],
+                                              event_callbacks=events)
         self._targets_pub = self.create_publisher(PoseArray, '/needle/targets',
                                                   TOPIC_QOS['/needle/targets'])
         self._obstacles_pub = self.create_publisher(MarkerArray, '/needle/obstacles',
@@ -164,8 +186,13 @@ class UltrasoundTrackerNode(Node):
         if not (self._tips and self._targets):
             return
         if self._next_ns is None:
+            if self._resume and (self._tip_pub.get_subscription_count()
+                                 < self._resume_subscribers):
+                return  # the truth waits in its history (the lockstep clock holds)
             first = max(self._tips[0][0], self._targets[0][0])
             self._next_ns = -(-first // self._period_ns) * self._period_ns
+            if self._resume:
+                self._skip_to(self._next_ns)
         while self._next_ns <= min(self._tips[-1][0], self._targets[-1][0]):
             g = self._next_ns
             self._next_ns += self._period_ns
@@ -175,6 +202,19 @@ class UltrasoundTrackerNode(Node):
                 self._counts['samples_skipped'] += 1
                 continue
             self._publish_sample(g, tip[1], targets[1])
+
+    def _skip_to(self, stamp_ns: int) -> None:
+        """Draw the noise of the samples 0, 1 / rate_hz, ... before `stamp_ns`, as if taken."""
+        count = max(stamp_ns // self._period_ns, 0)
+        self._tracker.skip_samples(count, len(self._scene.obstacles), len(self._scene.targets))
+        if self._nan_rate > 0.0 or self._outlier_rate > 0.0:
+            for k in range(count):
+                if not self._gap_start_ns <= k * self._period_ns < self._gap_end_ns:
+                    self._fault_rng.random()
+                    self._fault_rng.normal(size=3)
+        self._counts['samples_resumed_at'] = count
+        self.get_logger().info(f'resumed at sample {count} ({stamp_ns / _NS_PER_S:g} s): '
+                               'the noise of the samples before it drawn')
 
     def _publish_sample(self, stamp_ns: int, true_pose: np.ndarray,
                         true_targets: np.ndarray) -> None:
