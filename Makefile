@@ -13,7 +13,7 @@ all: test
 $(STAMP): setup.py setup.cfg constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade 'pip>=23' 'setuptools<80' wheel
-	$(PY) -m pip install -q -c constraints.txt -e '.[ros,test]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[ros,test,live]'
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -15,6 +15,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/config/scenes', glob('config/scenes/*.yaml')),
+        ('share/' + package_name + '/config/foxglove', glob('config/foxglove/*.json')),
     ],
     python_requires='>=3.10',
     # rclpy and the message packages come from a sourced ROS 2 Jazzy, or from the PyPI
@@ -35,6 +36,8 @@ setup(
             'ros-jazzy-rmw-fastrtps-cpp',
         ],
         'test': ['pytest', 'pytest-timeout', 'hypothesis', 'flake8', 'pydocstyle'],
+        # `run --foxglove`: the live view over the Foxglove WebSocket protocol (live.py).
+        'live': ['foxglove-sdk>=0.30'],
     },
     zip_safe=True,
     maintainer='needle_steering maintainers',

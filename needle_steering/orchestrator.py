@@ -511,6 +511,8 @@ class RunConfig:
     startup_timeout_s: float = STARTUP_TIMEOUT_S
     stall_timeout_s: float = GATE_TIMEOUT_S
     max_restarts: int = DEFAULT_MAX_RESTARTS  # per respawnable node (respawn.py); 0: none
+    foxglove_port: int | None = None  # serve the run live to Foxglove (live.py); None: no
+    foxglove_host: str = '127.0.0.1'
 
 
 class NodeDied(Exception):
@@ -606,10 +608,12 @@ class ClosedLoopRun:
         self.plan = timer_plan(self.scene, self.params, config.delta_s, config.specs)
         self.processes: list[NodeProcess] = []
         self._progress = Progress(progress, self.scene.target_names())
+        self._progress_stream = progress
         self._graph: dict[str, dict] = {}
         self._sim_time_s = 0.0
         self._env: Mapping[str, str] = {}
         self.respawn: Respawner | None = None
+        self.live = None  # live.LiveView with --foxglove
 
     # --- Graph ------------------------------------------------------------------------------
 
@@ -761,6 +765,7 @@ class ClosedLoopRun:
         wall0 = time.monotonic()
         outcome = RunOutcome('interrupted', 'interrupted')
         gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
+        self._start_live_view()
         with _environment(network_environment(config.discovery_range, config.static_peers)):
             init_ros(context, config.domain_id)
             # The events executor costs this process 2.5x less CPU per message than the
@@ -776,6 +781,7 @@ class ClosedLoopRun:
                                          gated=config.gated,
                                          rejoin_timeout_s=config.startup_timeout_s)
                 self.respawn.attach(driver)
+                self._attach_monitors(driver)
                 executor.add_node(driver)
                 spinner.start()
                 self.start_processes(env)
@@ -800,9 +806,30 @@ class ClosedLoopRun:
                     outcome.message_counts = driver.message_counts
                     driver.destroy_node()  # closes the bag: metadata.yaml, readable
                 rclpy.try_shutdown(context=context)
+                if self.live is not None:
+                    self.live.stop()
         if outcome.wall_time_s == 0.0:
             outcome.wall_time_s = time.monotonic() - wall0
         return outcome
+
+    def _attach_monitors(self, driver) -> None:
+        """Add the truth monitor and, with --foxglove, the live view (before spinning)."""
+        from .ros.targeting_monitor import TargetingMonitor
+        driver.add_listener(TargetingMonitor(driver, self.scene.target_names()).on_message)
+        if self.live is not None:
+            driver.add_listener(self.live.forward)
+
+    def _start_live_view(self) -> None:
+        """With --foxglove, listen before anything is written (BadInput: the port is taken)."""
+        if self.config.foxglove_port is None:
+            return
+        from .live import LiveView
+        from .ros.qos import TOPIC_TYPES
+        self.live = LiveView(TOPIC_TYPES, self.config.foxglove_host, self.config.foxglove_port)
+        if self._progress_stream is not None:
+            print(f'Foxglove live view: {self.live.url} (Open connection, Foxglove WebSocket; '
+                  'layout config/foxglove/needle_steering.json)', file=self._progress_stream,
+                  flush=True)
 
     def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
         config, plan = self.config, self.plan
@@ -970,6 +997,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar='N', help='restart a dead ultrasound_tracker or '
                         'curvature_estimator process at most N times each, the clock holding '
                         'meanwhile (default: %(default)s; 0: any death stops the run)')
+    parser.add_argument('--foxglove', type=int_arg(0, 65535), nargs='?', const=8765,
+                        metavar='PORT', help='serve the run live to the Foxglove app over a '
+                        'WebSocket on PORT (default 8765; 0: any free port), the topics and '
+                        'types of the bag (needs foxglove-sdk: the live extra)')
+    parser.add_argument('--foxglove-host', default='127.0.0.1', metavar='ADDR',
+                        help='address the live view listens on (default: 127.0.0.1, this '
+                        'machine only; 0.0.0.0: every interface)')
     parser.add_argument('--node', type=_node_arg, action='append', default=[],
                         metavar='NAME=MODULE', help='run node NAME from another python module '
                         'or script (e.g. a modified node under test); repeatable')
@@ -998,6 +1032,9 @@ def run(args: argparse.Namespace) -> int:
     if args.free_run and args.speed is None:
         raise BadInput('--free-run needs a --speed')
     specs = node_specs(dict(args.node))
+    if args.foxglove is not None:
+        from .live import check_available
+        check_available()  # exit 2 before anything starts
     params_file = Path(args.params) if args.params else default_params_file()
     load_params_file(params_file)
     domain = args.domain_id if args.domain_id is not None else choose_domain_id()
@@ -1014,7 +1051,8 @@ def run(args: argparse.Namespace) -> int:
         discovery_range=args.discovery_range, static_peers=args.static_peers,
         specs=tuple(specs), gated=not args.free_run,
         startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
-        max_restarts=args.respawn)
+        max_restarts=args.respawn, foxglove_port=args.foxglove,
+        foxglove_host=args.foxglove_host)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     print(f'scene {closed_loop.scene.name}: {len(specs)} nodes on ROS_DOMAIN_ID={domain} '
           f'({args.discovery_range}'

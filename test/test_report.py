@@ -263,7 +263,8 @@ def test_report_of_a_bag(tmp_path, capsys):
     assert run_report([str(bag), '--json', str(out), '--plot', str(png)]) == 0
     text = capsys.readouterr().out
     report = json.loads(out.read_text())
-    assert list(report) == REPORT_KEYS
+    assert list(report) == REPORT_KEYS + ['node_events']  # a bag's: deaths and restarts
+    assert report['node_events'] == []
     assert (report['scene'], report['strategy'], report['seed']) == (
         'biopsy-3d-7-moving', 'sequential', 3)
     by_name = {t['name']: t for t in report['targets']}

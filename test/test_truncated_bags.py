@@ -80,6 +80,10 @@ def recorded_run() -> list[tuple[str, int, object]]:
                     conv.positions_to_pose_array(scene.target_positions(t), stamp)))
         if k % 2 == 0:
             out.append(('/needle/tip_pose', t_ns + 3, conv.pose_to_msg(pose, stamp)))
+            # What the orchestrator's truth monitor publishes (ros/targeting_monitor.py).
+            error = conv.kappa_to_msg(CurvatureEstimate(
+                float(np.linalg.norm(pose[:3, 3] - t1)), 0.0, t, False, None), stamp)
+            out.append(('/sim/targeting_error', t_ns + 13, error))
         if t_ns % NS == 0:
             out += interval_messages(scene, t, stamp, pose, t1)
     out.sort(key=lambda m: m[1])
@@ -107,6 +111,7 @@ def interval_messages(scene, t: float, stamp, pose: np.ndarray, t1: np.ndarray) 
         ('/needle/joint_states', t_ns + 11, conv.joint_state_to_msg(
             float(np.linalg.norm(pose[:3, 3])), 0.0, stamp)),
         ('/diagnostics', t_ns + 12, latency),
+        ('/sim/needle_path', t_ns + 14, conv.plan_tree_to_markers([plan[:, :3, 3]], stamp)),
     ]
 
 

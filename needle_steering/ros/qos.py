@@ -61,6 +61,7 @@ KAPPA_TOPIC = '/needle/kappa_max'
 JOINT_STATES_TOPIC = '/needle/joint_states'
 SCENE_TOPIC = '/sim/scene'
 TARGETING_ERROR_TOPIC = '/sim/targeting_error'  # ros/targeting_monitor.py (the orchestrator)
+NEEDLE_PATH_TOPIC = '/sim/needle_path'  # ros/targeting_monitor.py (the orchestrator)
 
 # Every topic of topics.md (plus the project's own) and its interface type.
 TOPIC_TYPES = {
@@ -79,6 +80,7 @@ TOPIC_TYPES = {
     JOINT_STATES_TOPIC: 'sensor_msgs/msg/JointState',
     SCENE_TOPIC: 'std_msgs/msg/String',
     TARGETING_ERROR_TOPIC: 'geometry_msgs/msg/Vector3Stamped',
+    NEEDLE_PATH_TOPIC: 'visualization_msgs/msg/MarkerArray',
 }
 
 TOPIC_QOS = {
@@ -97,6 +99,7 @@ TOPIC_QOS = {
     JOINT_STATES_TOPIC: SENSOR_QOS,
     SCENE_TOPIC: LATCHED_QOS,
     TARGETING_ERROR_TOPIC: SENSOR_QOS,
+    NEEDLE_PATH_TOPIC: ESTIMATE_QOS,  # reliable: a lost piece would leave a gap in the path
 }
 
 RECORDING_DEPTH = 100

@@ -1,5 +1,5 @@
 """
-The targeting error over time, from the simulation truth: `/sim/targeting_error`.
+The targeting error and the needle's path over time, from the simulation truth.
 
 The report states the targeting error at each `target_reached` (contracts/topics.md: true tip
 to true target, nearest messages). To watch it during a run (the Foxglove layout plots it),
@@ -12,8 +12,12 @@ the nearest target not reached yet, as geometry_msgs/Vector3Stamped:
     vector.y      that target's index in scene order
     vector.z      how many targets were reached before this stamp
 
-It is world side (it reads `/sim/...`); no controller subscribes to it. It is recorded with
-the other topics, so a bag plots the same.
+and `/sim/needle_path` (visualization_msgs/MarkerArray): the true tip's path, one LINE_STRIP
+marker per PATH_SAMPLES tip poses (ns 'needle_path', ids 0, 1, ...; each joined to the one
+before), so a viewer that keeps markers by id draws the whole path from small messages.
+
+Both are world side (they read `/sim/...`); no controller subscribes to them. They are
+recorded with the other topics, so a bag shows the same.
 """
 
 from __future__ import annotations
@@ -25,6 +29,10 @@ import numpy as np
 
 TOPIC = '/sim/targeting_error'
 TYPE = 'geometry_msgs/msg/Vector3Stamped'
+PATH_TOPIC = '/sim/needle_path'
+PATH_TYPE = 'visualization_msgs/msg/MarkerArray'
+PATH_SAMPLES = 25  # tip poses per path marker (1 s at 25 Hz)
+PATH_WIDTH = 0.0005  # [m]
 _NS_PER_S = 10**9
 
 
@@ -36,6 +44,7 @@ class TargetingMonitor:
         from geometry_msgs.msg import PoseArray, PoseStamped, Vector3Stamped
         from rclpy.serialization import deserialize_message
         from std_msgs.msg import String
+        from visualization_msgs.msg import MarkerArray
 
         from .qos import TOPIC_QOS
         self._types = {'/sim/tip_pose': PoseStamped, '/sim/targets': PoseArray,
@@ -46,6 +55,9 @@ class TargetingMonitor:
         self._reached: dict[int, int] = {}  # target index -> stamp reached [ns]
         self._targets: np.ndarray | None = None
         self._pub = node.create_publisher(Vector3Stamped, TOPIC, TOPIC_QOS[TOPIC])
+        self._path_pub = node.create_publisher(MarkerArray, PATH_TOPIC, TOPIC_QOS[PATH_TOPIC])
+        self._path: list = []  # points of the open marker (the first: the last one's end)
+        self._path_id = 0
 
     def on_message(self, topic: str, _log_ns: int, data: bytes) -> None:
         """Take a recorded message; publish after each true tip pose once targets are known."""
@@ -58,8 +70,10 @@ class TargetingMonitor:
         elif topic == '/sim/targets':
             self._targets = np.array([[p.position.x, p.position.y, p.position.z]
                                       for p in msg.poses], dtype=float).reshape(-1, 3)
-        elif self._targets is not None and len(self._targets):
-            self._publish(msg)
+        else:
+            self._extend_path(msg)
+            if self._targets is not None and len(self._targets):
+                self._publish(msg)
 
     def _on_event(self, text: str) -> None:
         try:
@@ -70,6 +84,24 @@ class TargetingMonitor:
                 event.get('target') in self._names):
             index = self._names.index(event['target'])
             self._reached.setdefault(index, round(float(event['stamp']) * _NS_PER_S))
+
+    def _extend_path(self, tip) -> None:
+        from geometry_msgs.msg import Point
+        from visualization_msgs.msg import Marker, MarkerArray
+        p = tip.pose.position
+        self._path.append(Point(x=p.x, y=p.y, z=p.z))
+        if len(self._path) <= PATH_SAMPLES:
+            return
+        marker = Marker(ns='needle_path', id=self._path_id, type=Marker.LINE_STRIP,
+                        action=Marker.ADD, points=self._path)
+        marker.header.stamp = tip.header.stamp
+        marker.header.frame_id = 'world'
+        marker.pose.orientation.w = 1.0
+        marker.scale.x = PATH_WIDTH
+        marker.color.r, marker.color.g, marker.color.b, marker.color.a = 1.0, 0.55, 0.0, 1.0
+        self._path_pub.publish(MarkerArray(markers=[marker]))
+        self._path_id += 1
+        self._path = [self._path[-1]]
 
     def _publish(self, tip) -> None:
         stamp_ns = tip.header.stamp.sec * _NS_PER_S + tip.header.stamp.nanosec
