@@ -53,6 +53,8 @@ SECTIONS_2D = ('table4_1', 'table4_2', 'table4_3', 'best_of_n', 'table4_4', 'unr
                'kappa_min')
 SECTIONS_3D = ('mt_rrt_3d', 'replanning_3d')
 SECTIONS = SECTIONS_2D + SECTIONS_3D
+SECTIONS_ROS = ('soak',)  # ROS runs of the node suite (soak.py): `--suite soak`, not in 'all'
+KNOWN_SECTIONS = SECTIONS + SECTIONS_ROS
 
 # The thesis' numbers (cost [cm], time [s] in 4.1, [ms] elsewhere).
 THESIS_41 = {  # (radius [m], target): cost mean, std; time mean, std; N_nds mean, std
@@ -125,6 +127,8 @@ class BenchConfig:
     :param replan_budget_s: time budget of each replanning call [s]; None: no budget
     :param reference_trees: trees of the unhurried reference replan
     :param reference_iterations: iterations of the unhurried reference replan
+    :param soak_runs: consecutive `needle-steering run`s of the soak section
+    :param soak_scene: the scene they run
     """
 
     sections: tuple[str, ...] = SECTIONS
@@ -140,6 +144,8 @@ class BenchConfig:
     replan_budget_s: float | None = None
     reference_trees: int = 256
     reference_iterations: int = 1000
+    soak_runs: int = 20
+    soak_scene: str = 'biopsy-3d-7-moving'
 
     def count(self, thesis_runs: int) -> int:
         """Return the run count of a cell the thesis ran `thesis_runs` times."""
@@ -523,6 +529,19 @@ SECTION_FUNCTIONS = {
 }
 
 
+def _soak(runner: _Runner, config: BenchConfig) -> dict:
+    from .soak import section
+    return section(runner, config)
+
+
+def _md_soak(s: dict) -> list[str]:
+    from .soak import markdown
+    return markdown(s)
+
+
+SECTION_FUNCTIONS['soak'] = _soak
+
+
 def machine_info() -> dict:
     """Return the platform, CPU model, core count and library versions."""
     import matplotlib
@@ -566,7 +585,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
 
     :param progress: a text stream for one line per section, or None
     """
-    unknown = set(config.sections) - set(SECTIONS)
+    unknown = set(config.sections) - set(KNOWN_SECTIONS)
     if unknown:
         raise ValueError(f'unknown sections: {", ".join(sorted(unknown))}')
     t0 = time.perf_counter()
@@ -576,7 +595,7 @@ def run_bench(config: BenchConfig, progress=None) -> dict:
                'started': time.strftime('%Y-%m-%dT%H:%M:%S%z'), 'sections': {}}
     runner = _Runner(config.jobs)
     try:
-        for name in SECTIONS:
+        for name in KNOWN_SECTIONS:
             if name not in config.sections:
                 continue
             if progress is not None:
@@ -813,6 +832,7 @@ MARKDOWN = {
     'table4_1': _md_table4_1, 'table4_2': _md_table4_2, 'table4_3': _md_table4_3,
     'best_of_n': _md_best_of_n, 'table4_4': _md_table4_4, 'unreachable': _md_unreachable,
     'kappa_min': _md_kappa_min, 'mt_rrt_3d': _md_mt_rrt_3d, 'replanning_3d': _md_replanning_3d,
+    'soak': _md_soak,
 }
 
 
@@ -926,11 +946,16 @@ def write_outputs(results: dict, out_dir: str | os.PathLike) -> list[Path]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering bench` to `parser`."""
-    parser.add_argument('--suite', choices=('2d', '3d', 'all'), default='all',
-                        help='which sections to run (default: all)')
-    parser.add_argument('--only', action='append', choices=SECTIONS, metavar='SECTION',
+    parser.add_argument('--suite', choices=('2d', '3d', 'all', 'soak'), default='all',
+                        help='which sections to run (default: all, the planning sections; '
+                        'soak: --soak-runs consecutive ROS runs of --soak-scene)')
+    parser.add_argument('--only', action='append', choices=KNOWN_SECTIONS, metavar='SECTION',
                         help='run just this section (repeatable; overrides --suite): '
-                        + ', '.join(SECTIONS))
+                        + ', '.join(KNOWN_SECTIONS))
+    parser.add_argument('--soak-runs', type=int_arg(1), default=20, metavar='N',
+                        help='consecutive `needle-steering run`s of the soak (default: 20)')
+    parser.add_argument('--soak-scene', default='biopsy-3d-7-moving', metavar='SCENE',
+                        help='the scene of the soak (default: biopsy-3d-7-moving)')
     parser.add_argument('--quick', action='store_true',
                         help='divide the run counts by 10 (a smoke run, under a minute)')
     parser.add_argument('--out', default='out/bench', metavar='DIR',
@@ -955,13 +980,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> BenchConfig:
     """Return the BenchConfig of parsed `bench` options."""
     if args.only:
-        sections = tuple(s for s in SECTIONS if s in args.only)
+        sections = tuple(s for s in KNOWN_SECTIONS if s in args.only)
     else:
-        sections = {'2d': SECTIONS_2D, '3d': SECTIONS_3D, 'all': SECTIONS}[args.suite]
+        sections = {'2d': SECTIONS_2D, '3d': SECTIONS_3D, 'all': SECTIONS,
+                    'soak': SECTIONS_ROS}[args.suite]
     return BenchConfig(sections=sections, seed=args.seed, quick=args.quick, runs=args.runs,
                        jobs=args.jobs, table41_iterations=args.table41_iterations,
                        iterations=args.iterations, kappa18_runs=args.kappa18_runs,
-                       replan_poses=args.replan_poses, replan_budget_s=args.replan_budget)
+                       replan_poses=args.replan_poses, replan_budget_s=args.replan_budget,
+                       soak_runs=args.soak_runs, soak_scene=args.soak_scene)
 
 
 def run(args: argparse.Namespace) -> int:
