@@ -229,9 +229,11 @@ class UltrasoundTrackerNode(Node):
             self._counts['fault_gap_samples'] += 1
             return
         measured = self._inject_pose_fault(measured)
-        self._tip_pub.publish(pose_to_msg(measured, stamp))
-        self._targets_pub.publish(positions_to_pose_array(targets, stamp))
+        # The tip pose last: once it is out (the orchestrator's gate), so is the whole sample,
+        # and a tracker killed in between is restarted at this sample (respawn.py).
         self._obstacles_pub.publish(obstacles_to_markers(obstacles, stamp))
+        self._targets_pub.publish(positions_to_pose_array(targets, stamp))
+        self._tip_pub.publish(pose_to_msg(measured, stamp))
         self._counts['samples'] += 1
 
     def _inject_pose_fault(self, pose: np.ndarray) -> np.ndarray:
