@@ -48,11 +48,12 @@ def same_report(a: dict, b: dict, tolerance_m: float = REPORT_TOLERANCE_M) -> bo
     return close(comparable(a), comparable(b))
 
 
-def one_run(scene: str, seed: int, bag: Path, timeout_s: float = RUN_TIMEOUT_S) -> dict:
+def one_run(scene: str, seed: int, bag: Path, timeout_s: float = RUN_TIMEOUT_S,
+            options: tuple[str, ...] = ()) -> dict:
     """Run `needle-steering run` once; return its exit code, wall times, counts and report."""
     t0 = time.monotonic()
     result = subprocess.run([sys.executable, '-m', 'needle_steering.cli', 'run', scene,
-                             '--seed', str(seed), '--record', str(bag)],
+                             '--seed', str(seed), '--record', str(bag), *options],
                             capture_output=True, text=True, timeout=timeout_s)
     wall = time.monotonic() - t0
     counts = _TRACKER.search(result.stderr)
@@ -76,16 +77,17 @@ def one_run(scene: str, seed: int, bag: Path, timeout_s: float = RUN_TIMEOUT_S) 
 
 
 def soak(scene: str = DEFAULT_SCENE, runs: int = DEFAULT_RUNS, seed: int = 0,
-         progress=None) -> dict:
+         progress=None, options: tuple[str, ...] = ()) -> dict:
     """
     Run `scene` `runs` times in a row; return every run and whether each passed.
 
     :param progress: a text stream for one line per run, or None
+    :param options: more options of every `needle-steering run`
     """
     out = []
     with tempfile.TemporaryDirectory(prefix='needle-steering-soak-') as work:
         for k in range(runs):
-            run = one_run(scene, seed, Path(work) / f'bag{k}')
+            run = one_run(scene, seed, Path(work) / f'bag{k}', options=tuple(options))
             first = out[0]['report'] if out else run['report']
             run['same_report'] = (run['report'] is not None and first is not None
                                   and same_report(run['report'], first))
@@ -101,7 +103,8 @@ def soak(scene: str = DEFAULT_SCENE, runs: int = DEFAULT_RUNS, seed: int = 0,
                       file=progress, flush=True)
     walls = [r['wall_s'] for r in out]
     first = out[0]['report'] if out else None
-    return {'scene': scene, 'seed': seed, 'runs': out, 'passed': sum(r['passed'] for r in out),
+    return {'scene': scene, 'seed': seed, 'options': list(options), 'runs': out,
+            'passed': sum(r['passed'] for r in out),
             'wall_s_min': min(walls, default=None), 'wall_s_max': max(walls, default=None),
             'wall_s_mean': sum(walls) / len(walls) if walls else None,
             'report': comparable(first) if first else None}

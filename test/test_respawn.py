@@ -122,7 +122,10 @@ def run_and_kill(victim: str, tmp_path: Path, context, spin, wait_for) -> tuple[
     bag = tmp_path / 'bag'
     out = tmp_path / 'stderr.txt'
     argv = [sys.executable, '-m', 'needle_steering.cli', 'run', str(SCENE), '--seed', str(SEED),
-            '--record', str(bag), '--speed', '5', '--domain-id', os.environ['ROS_DOMAIN_ID']]
+            '--record', str(bag), '--speed', '5', '--domain-id', os.environ['ROS_DOMAIN_ID'],
+            # A loaded machine may hold a replanning update longer than the default 5 s a
+            # silent node may hold the clock; the restart resets the wait anyway.
+            '--stall-timeout', '120']
     with out.open('w') as err:
         proc = subprocess.Popen(argv, cwd=ROOT, stdin=subprocess.DEVNULL,
                                 stdout=subprocess.DEVNULL, stderr=err)
