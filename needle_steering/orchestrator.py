@@ -736,13 +736,19 @@ class ClosedLoopRun:
 
         Each slice that ends unsatisfied repeats the clock (ClockDriverNode.repeat_clock).
         """
+        gate = timeout_s == self.config.stall_timeout_s  # a gate's wait, not the end grace
+        if gate and self.respawn is not None:  # longer just after a restart (respawn.py)
+            timeout_s = self.respawn.wait_limit(timeout_s, self._sim_time_s, self.plan.delta_s)
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
             if driver.wait(predicate, min(0.05, max(remaining, 0.0))):
                 return True
-            if self.check_processes():
-                deadline = time.monotonic() + timeout_s  # the clock held for the restart
+            if self.check_processes():  # the clock held for the restart
+                if gate:
+                    timeout_s = self.respawn.wait_limit(timeout_s, self._sim_time_s,
+                                                        self.plan.delta_s)
+                deadline = time.monotonic() + timeout_s
             driver.repeat_clock()
             if remaining <= 0.0:
                 return False

@@ -199,6 +199,20 @@ class Respawner:
                 self._driver.repeat_clock()
         return new
 
+    def wait_limit(self, timeout_s: float, sim_time_s: float, delta_s: float) -> float:
+        """
+        Return how long a gate may wait [s wall] at `sim_time_s`: longer just after a restart.
+
+        The orchestrator sees the new process's endpoints before every other node has matched
+        them (each participant discovers it on its own, slowly on a loaded machine): for two
+        intervals after a restart a gate waits as long as a restart may take, so the first
+        messages between the new node and the others do not trip the stall timeout.
+        """
+        restarts = [r for r in self.history if r.restart is not None]
+        if restarts and sim_time_s <= restarts[-1].stamp_s + 2.0 * delta_s:
+            return max(timeout_s, self._rejoin_timeout_s)
+        return timeout_s
+
     def poll(self) -> bool:
         """Publish node_restarted for each restarted node now in the graph; True if none wait."""
         still = []
