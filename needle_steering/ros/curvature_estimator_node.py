@@ -28,7 +28,9 @@ Restart. An estimator respawned by the orchestrator (respawn.py) is given the ne
 the run saw (`resume_kappa`, `resume_kappa_std`, of boundary `resume_stamp`): it starts from
 it, closes the intervals from that boundary on and publishes at every boundary as before. The
 window of positions died with the old process, so the chain restarts there (as after a
-retraction): the estimate holds until the restarted chain measures again.
+retraction): the estimate holds until the restarted chain measures again. Until its first
+tip pose arrives (its subscription may match the tracker late) it closes each interval at its
+end on the clock: the commands of those intervals were lost with the old process anyway.
 """
 
 from __future__ import annotations
@@ -151,6 +153,7 @@ class CurvatureEstimatorNode(Node):
                         'commands_received': 0, 'commands_rejected': 0, 'intervals_closed': 0,
                         'estimates_accepted': 0}
 
+        self._resuming = resume_kappa > 0.0
         if resume_kappa > 0.0:
             self._estimator.reset(resume_kappa, resume_std or None)
             self._next_k = round(resume_stamp / delta)
@@ -190,6 +193,7 @@ class CurvatureEstimatorNode(Node):
             self._counts['poses_rejected'] += 1
             return
         stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
+        self._resuming = False
         if self._next_k is None:
             # Start with the interval this position belongs to: (k delta, (k + 1) delta].
             self._next_k = max(-(-stamp_ns // self._delta_ns) - 1, 0)
@@ -230,7 +234,9 @@ class CurvatureEstimatorNode(Node):
             self._chain_broken, self._next_k, self._last_stamp_ns = False, None, -1
             return
         self._catch_up(now_ns - self._fallback_ns)
-        if now_ns >= (self._next_k + 1) * self._delta_ns + self._fallback_ns:
+        if self._resuming and now_ns >= (self._next_k + 1) * self._delta_ns:
+            self._close_next()  # no positions will come for it (see Restart)
+        elif now_ns >= (self._next_k + 1) * self._delta_ns + self._fallback_ns:
             self._last['late_closes'] += 1
             self._close_next()
 

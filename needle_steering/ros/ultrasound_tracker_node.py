@@ -23,7 +23,10 @@ the samples k / rate_hz before its first one (UltrasoundTracker.skip_samples; al
 draws), so every later sample is the one the first tracker would have published. It takes
 its first sample only once `resume_subscribers` subscriptions have matched its tip pose
 publisher (volatile: a sample sent before would be lost to them), and the insertion device
-hands a new subscriber its newest truth, so the sample the run was waiting for is taken.
+hands a new subscriber its newest truth, so the sample the run was waiting for is taken. Its
+first sample goes out again after 0.25, 0.5, 1, 2 and 4 s wall (RESUME_REPEATS_S): each
+subscriber's side of the match may come later than the tracker's, and a repeat (same stamp)
+is dropped by every subscriber that has the sample already.
 
 Fault injection (all off by default; for the fault tests): `fault_gap_start` and
 `fault_gap_duration` silence the tracker for the samples stamped in that window (no tip pose,
@@ -43,6 +46,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
@@ -61,6 +65,7 @@ RNG_STREAM = 1  # np.random.default_rng([seed, 1]), as core.closed_loop
 FAULT_RNG_STREAM = 3  # np.random.default_rng([seed, 3]): injected faults only
 _NS_PER_S = 10**9
 _TRUTH_HISTORY = 8  # truth samples kept to pick the one at a sample stamp
+RESUME_REPEATS_S = (0.25, 0.5, 1.0, 2.0, 4.0)  # wall [s] after its first sample, resumed
 
 
 class UltrasoundTrackerNode(Node):
@@ -91,6 +96,9 @@ class UltrasoundTrackerNode(Node):
                 description='with resume: subscriptions of /needle/tip_pose to wait for '
                             'before the first sample', read_only=True,
                 integer_range=[IntegerRange(from_value=0, to_value=100, step=1)])).value
+        self._first_sample = None  # a resumed tracker's, repeated
+        self._repeats = 0
+        self._repeat_timer = None
         self._fault_rng = np.random.default_rng([seed, FAULT_RNG_STREAM])
         tracking = self._scene.tracking
         self._tracker = UltrasoundTracker(
@@ -235,6 +243,24 @@ class UltrasoundTrackerNode(Node):
         self._targets_pub.publish(positions_to_pose_array(targets, stamp))
         self._tip_pub.publish(pose_to_msg(measured, stamp))
         self._counts['samples'] += 1
+        if self._resume and self._first_sample is None:
+            self._first_sample = (obstacles, targets, measured, stamp)
+            self._repeat_timer = self.create_timer(
+                RESUME_REPEATS_S[0], self._repeat_first,
+                clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _repeat_first(self) -> None:
+        """Send a resumed tracker's first sample again (RESUME_REPEATS_S)."""
+        obstacles, targets, measured, stamp = self._first_sample
+        self._obstacles_pub.publish(obstacles_to_markers(obstacles, stamp))
+        self._targets_pub.publish(positions_to_pose_array(targets, stamp))
+        self._tip_pub.publish(pose_to_msg(measured, stamp))
+        self._repeats += 1
+        self.destroy_timer(self._repeat_timer)
+        if self._repeats < len(RESUME_REPEATS_S):
+            wait = RESUME_REPEATS_S[self._repeats] - RESUME_REPEATS_S[self._repeats - 1]
+            self._repeat_timer = self.create_timer(
+                wait, self._repeat_first, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _inject_pose_fault(self, pose: np.ndarray) -> np.ndarray:
         """Return the pose to publish: as measured, or with a NaN or outlier position."""
