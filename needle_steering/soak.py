@@ -111,7 +111,7 @@ def soak(scene: str = DEFAULT_SCENE, runs: int = DEFAULT_RUNS, seed: int = 0,
 
 
 def section(runner, config) -> dict:
-    """Run the soak as a bench section (BenchConfig.soak_runs, soak_scene, seed)."""
+    """Run the soak as a bench section: BenchConfig.soak_runs runs of soak_scene."""
     return soak(config.soak_scene, config.soak_runs, config.seed, progress=sys.stderr)
 
 
