@@ -21,6 +21,9 @@
     fault_nan_rate: 0.0          # fraction of tip poses with a NaN position
     fault_outlier_rate: 0.0      # fraction of tip poses moved by fault_outlier_distance
     fault_outlier_distance: 0.01  # [m]
+    # Set by the orchestrator when it restarts the tracker (respawn.py):
+    resume: false
+    resume_subscribers: 0
 
 /**/curvature_estimator:
   ros__parameters:
@@ -34,6 +37,10 @@
     tissue_rel_std: 0.05
     position_noise: 0.0       # [m], 0: the scene's tracking.position_noise
     fallback_s: 0.08          # [s]
+    # Set by the orchestrator when it restarts the estimator (respawn.py); 0: a fresh start
+    resume_kappa: 0.0         # [1/m]
+    resume_kappa_std: 0.0     # [1/m]
+    resume_stamp: 0.0         # [s]
 
 /**/replanner:
   ros__parameters:
