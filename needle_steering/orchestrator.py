@@ -32,8 +32,10 @@ active. `--namespace NS` starts every node under /NS with its clock remapped to 
 the orchestrator's own node, recording and clock there too (rosenv.qualify).
 
 Waiting for the graph is by counts (nodes, endpoints, matched publishers and subscriptions),
-never by sleeping. A node that exits during the run stops the others; the bag is closed (so it
-reads up to the fault) and the command exits 1 naming the node and its exit code.
+never by sleeping. A dead tracker or estimator is restarted (`--respawn`, respawn.py) while the
+clock holds; any other node that exits during the run, or one past its restarts, stops the
+others; the bag is closed (so it reads up to the fault) and the command exits 1 naming the node
+and its exit code.
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ from .ros.graph import (Gate, NODE_NAMES, NODE_SPECS, NodeSpec,  # noqa: F401 (G
                         TRACKER_STATUS, TRUTH_NODES)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
                      clock_topic, environment, init_ros, network_environment, qualify)
+from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
 
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
@@ -366,6 +369,7 @@ class RunOutcome:
     gate_stalls: dict[str, int] = field(default_factory=dict)
     message_counts: dict[str, int] = field(default_factory=dict)
     exit_codes: dict[str, int | None] = field(default_factory=dict)
+    restarts: list = field(default_factory=list)  # respawn.Restart, in order
 
     @property
     def speed(self) -> float:
@@ -395,6 +399,9 @@ class RunConfig:
     startup_timeout_s: float = STARTUP_TIMEOUT_S
     stall_timeout_s: float = GATE_TIMEOUT_S
     world: str | None = None        # a world preset overriding the scene's (truth nodes only)
+    max_restarts: int = DEFAULT_MAX_RESTARTS  # per respawnable node (respawn.py); 0: none
+    foxglove_port: int | None = None  # serve the run live to Foxglove (live.py); None: no
+    foxglove_host: str = '127.0.0.1'
 
 
 class NodeDied(Exception):
@@ -471,8 +478,12 @@ class ClosedLoopRun:
         self.plan = timer_plan(self.scene, self.params, config.delta_s, config.specs)
         self.processes: list[NodeProcess] = []
         self._progress = Progress(progress, self.scene.target_names())
+        self._progress_stream = progress
         self._graph: dict[str, dict] = {}
         self._sim_time_s = 0.0
+        self._env: Mapping[str, str] = {}
+        self.respawn: Respawner | None = None
+        self.live = None  # live.LiveView with --foxglove
 
     # --- Graph ------------------------------------------------------------------------------
 
@@ -628,23 +639,45 @@ class ClosedLoopRun:
 
     def start_processes(self, env: Mapping[str, str]) -> None:
         """Start every node process and write processes.json (name, pid, argv)."""
-        parameters = self.node_parameters()
+        self._env = env
         for spec in self.config.specs:
-            own = dict(parameters)
-            if self.config.world and spec.name in TRUTH_NODES:
-                own['world'] = self.config.world   # the controllers never get the world
-            argv = node_command(spec, own, self.config.params_file, self.config.namespace)
-            self.processes.append(
-                NodeProcess(spec, argv, env, self.config.log_dir / f'{spec.name}.log'))
+            self.processes.append(self._start_node(spec, {}, f'{spec.name}.log'))
+        self._write_processes()
+
+    def _start_node(self, spec: NodeSpec, extra: Mapping[str, object],
+                    log_name: str) -> NodeProcess:
+        """Start one node process: the run's parameters, namespace and remaps, plus `extra`."""
+        own = {**self.node_parameters(), **extra}
+        if self.config.world and spec.name in TRUTH_NODES:
+            own['world'] = self.config.world   # the controllers never get the world
+        argv = node_command(spec, own, self.config.params_file, self.config.namespace)
+        return NodeProcess(spec, argv, self._env, self.config.log_dir / log_name)
+
+    def _write_processes(self) -> None:
         _write_json(self.config.log_dir / 'processes.json',
                     [{'name': p.name, 'pid': p.pid, 'argv': p.argv} for p in self.processes])
 
-    def check_processes(self) -> None:
-        """Raise NodeDied for the first node process that has exited."""
-        for process in self.processes:
+    def check_processes(self) -> bool:
+        """
+        Restart a dead tracker or estimator (respawn.py); raise NodeDied for another death.
+
+        :returns: whether a node was restarted (the clock held meanwhile)
+        """
+        restarted = False
+        for index, process in enumerate(self.processes):
             code = process.poll()
-            if code is not None:
+            if code is None:
+                continue
+            if self.respawn is None or not self.respawn.may_restart(process.name):
+                if self.respawn is not None:
+                    self.respawn.died(process, code, self._sim_time_s)
                 raise NodeDied(process, code)
+            self.processes[index] = self.respawn.restart(process, code, self._sim_time_s)
+            self._write_processes()
+            restarted = True
+        if self.respawn is not None:
+            self.respawn.poll()
+        return restarted
 
     def _wait(self, driver, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """
@@ -652,12 +685,19 @@ class ClosedLoopRun:
 
         Each slice that ends unsatisfied repeats the clock (ClockDriverNode.repeat_clock).
         """
+        gate = timeout_s == self.config.stall_timeout_s  # a gate's wait, not the end grace
+        if gate and self.respawn is not None:  # longer just after a restart (respawn.py)
+            timeout_s = self.respawn.wait_limit(timeout_s, self._sim_time_s, self.plan.delta_s)
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
             if driver.wait(predicate, min(0.05, max(remaining, 0.0))):
                 return True
-            self.check_processes()
+            if self.check_processes():  # the clock held for the restart
+                if gate:
+                    timeout_s = self.respawn.wait_limit(timeout_s, self._sim_time_s,
+                                                        self.plan.delta_s)
+                deadline = time.monotonic() + timeout_s
             driver.repeat_clock()
             if remaining <= 0.0:
                 return False
@@ -680,6 +720,7 @@ class ClosedLoopRun:
         wall0 = time.monotonic()
         outcome = RunOutcome('interrupted', 'interrupted')
         gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
+        self._start_live_view()
         with environment(network_environment(config.discovery_range, config.static_peers)):
             init_ros(context, config.domain_id)
             # The events executor costs this process 2.5x less CPU per message than the
@@ -692,6 +733,12 @@ class ClosedLoopRun:
                 driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context,
                                          namespace=config.namespace)
                 config.log_dir.mkdir(parents=True, exist_ok=True)
+                self.respawn = Respawner(config.specs, config.max_restarts, self._start_node,
+                                         gated=config.gated,
+                                         rejoin_timeout_s=config.startup_timeout_s,
+                                         namespace=config.namespace)
+                self.respawn.attach(driver)
+                self._attach_monitors(driver)
                 executor.add_node(driver)
                 spinner.start()
                 self.start_processes(env)
@@ -699,10 +746,14 @@ class ClosedLoopRun:
             except NodeDied as exc:
                 outcome = RunOutcome('node_died', str(exc), dead_node=exc.process.name,
                                      exit_code=exc.code, sim_time_s=self._sim_time_s)
+            except RestartFailed as exc:
+                outcome = RunOutcome('node_died', str(exc), sim_time_s=self._sim_time_s)
             except KeyboardInterrupt:
                 outcome = RunOutcome('interrupted', 'interrupted', sim_time_s=self._sim_time_s)
             finally:
                 outcome.exit_codes = stop_processes(self.processes)
+                if self.respawn is not None:
+                    outcome.restarts = list(self.respawn.history)
                 stop_spinning.set()  # the spinner's loop ends within one spin timeout
                 spinner.join(timeout=STOP_GRACE_S)
                 executor.shutdown()
@@ -712,9 +763,31 @@ class ClosedLoopRun:
                     outcome.message_counts = driver.message_counts
                     driver.destroy_node()  # closes the bag: metadata.yaml, readable
                 rclpy.try_shutdown(context=context)
+                if self.live is not None:
+                    self.live.stop()
         if outcome.wall_time_s == 0.0:
             outcome.wall_time_s = time.monotonic() - wall0
         return outcome
+
+    def _attach_monitors(self, driver) -> None:
+        """Add the truth monitor and, with --foxglove, the live view (before spinning)."""
+        from .ros.targeting_monitor import TargetingMonitor
+        driver.add_listener(TargetingMonitor(driver, self.scene.target_names()).on_message)
+        if self.live is not None:
+            driver.add_listener(self.live.forward)
+
+    def _start_live_view(self) -> None:
+        """With --foxglove, listen before anything is written (BadInput: the port is taken)."""
+        if self.config.foxglove_port is None:
+            return
+        from .live import LiveView
+        from .ros.qos import TOPIC_TYPES
+        self.live = LiveView(TOPIC_TYPES, self.config.foxglove_host, self.config.foxglove_port,
+                             namespace=self.config.namespace)
+        if self._progress_stream is not None:
+            print(f'Foxglove live view: {self.live.url} (Open connection, Foxglove WebSocket; '
+                  'layout config/foxglove/needle_steering.json)', file=self._progress_stream,
+                  flush=True)
 
     def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
         config, plan = self.config, self.plan
@@ -883,6 +956,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--world', metavar='PRESET',
                         help='world preset overriding the scene\'s: ideal, clinical or hard '
                         '(docs/world.md; given to the device and tracker nodes only)')
+    parser.add_argument('--respawn', type=int_arg(0, 100), default=DEFAULT_MAX_RESTARTS,
+                        metavar='N', help='restart a dead ultrasound_tracker or '
+                        'curvature_estimator process at most N times each, the clock holding '
+                        'meanwhile (default: %(default)s; 0: any death stops the run)')
+    parser.add_argument('--foxglove', type=int_arg(0, 65535), nargs='?', const=8765,
+                        metavar='PORT', help='serve the run live to the Foxglove app over a '
+                        'WebSocket on PORT (default 8765; 0: any free port), the topics and '
+                        'types of the bag (needs foxglove-sdk: the live extra)')
+    parser.add_argument('--foxglove-host', default='127.0.0.1', metavar='ADDR',
+                        help='address the live view listens on (default: 127.0.0.1, this '
+                        'machine only; 0.0.0.0: every interface)')
     parser.add_argument('--node', type=_node_arg, action='append', default=[],
                         metavar='NAME=MODULE', help='run node NAME from another python module '
                         'or script (e.g. a modified node under test); repeatable')
@@ -910,6 +994,9 @@ def run(args: argparse.Namespace) -> int:
     if args.free_run and args.speed is None:
         raise BadInput('--free-run needs a --speed')
     specs = node_specs(dict(args.node))
+    if args.foxglove is not None:
+        from .live import check_available
+        check_available()  # exit 2 before anything starts
     params_file = Path(args.params) if args.params else default_params_file()
     load_params_file(params_file)
     domain = args.domain_id if args.domain_id is not None else choose_domain_id()
@@ -926,7 +1013,8 @@ def run(args: argparse.Namespace) -> int:
         discovery_range=args.discovery_range, static_peers=args.static_peers,
         namespace=args.namespace, specs=tuple(specs), gated=not args.free_run,
         startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
-        world=args.world)
+        world=args.world, max_restarts=args.respawn, foxglove_port=args.foxglove,
+        foxglove_host=args.foxglove_host)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     where = '' if args.namespace == '/' else f' under {args.namespace}'
     print(f'scene {closed_loop.scene.name}: {len(specs)} nodes{where} on ROS_DOMAIN_ID={domain} '
@@ -983,6 +1071,14 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
         tracker = kept_up
         print(f'warning: {expected - tracker} of {expected} tracker samples were not recorded '
               '(the nodes did not keep up)', file=err)
+    for record in outcome.restarts:
+        if record.restart is None:
+            continue
+        down = record.down_wall_s
+        print(f'warning: node {record.node} died at {record.stamp_s:.2f} s simulated '
+              f'({record.exit}); restarted ({record.restart} of {config.max_restarts})'
+              + (f', back after {down:.2f} s wall' if down is not None else ', never rejoined'),
+              file=err)
     for topic, count in outcome.gate_stalls.items():
         print(f'warning: {topic} fell silent {count} time(s) for {config.stall_timeout_s:g} s; '
               'the clock went on without it', file=err)

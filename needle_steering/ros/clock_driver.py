@@ -116,6 +116,8 @@ class ClockDriverNode(BagRecorderNode):
         self._events: list[dict] = []
         self._done = False
         self._deadline_misses: dict[str, int] = {}
+        self._latest: dict[str, bytes] = {}
+        self._listeners: list[Callable[[str, int, bytes], None]] = []
 
     # --- Callbacks (executor thread) ----------------------------------------------------------
 
@@ -128,6 +130,9 @@ class ClockDriverNode(BagRecorderNode):
             return
         super()._on_message(topic, data)
         topic = self._contract.get(topic, topic)
+        self._latest[topic] = data  # what a restarted node may need (respawn.py)
+        for listener in self._listeners:
+            listener(topic, self._now_ns, data)
         if topic in self._progress:
             stamp = header_stamp_ns(data)
             with self._condition:
@@ -168,6 +173,8 @@ class ClockDriverNode(BagRecorderNode):
         self._clock_pub.publish(data)
         if self._record_clock and not self._writer.closed:
             self._writer.write(self._clock_name, self._now_ns, data)
+        for listener in self._listeners:
+            listener(CLOCK_TOPIC, self._now_ns, data)
 
     def repeat_clock(self) -> None:
         """
@@ -181,9 +188,29 @@ class ClockDriverNode(BagRecorderNode):
             self._clock_pub.publish(clock_cdr(self._now_ns))
 
     @property
+    def clock_ns(self) -> int:
+        """The simulated time published last [ns]."""
+        return self._now_ns
+
+    @property
     def clock_subscribers(self) -> int:
         """Subscriptions matched with the /clock publisher."""
         return self._clock_pub.get_subscription_count()
+
+    def add_listener(self, listener: Callable[[str, int, bytes], None]) -> None:
+        """
+        Call `listener(topic, log time [ns], CDR bytes)` with every message recorded.
+
+        The topic is named as under the root (docs/topics.md), whatever the run's namespace.
+
+        Before the executor spins (not thread-safe); /clock comes from the stepping thread,
+        the rest from the executor's.
+        """
+        self._listeners.append(listener)
+
+    def latest(self, topic: str) -> bytes | None:
+        """Return the newest message on a recorded topic (root name; CDR), None before one."""
+        return self._latest.get(topic)
 
     def progress_ns(self, topic: str) -> int:
         """Return the newest stamp seen on a watched topic [ns] (-1 before the first one)."""

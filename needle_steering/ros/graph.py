@@ -39,6 +39,10 @@ SCENE = '/sim/scene'
 TRACKER_STATUS = '/needle/tracker_status'
 # The managed device's lifecycle transitions (rclpy publishes them as ~/transition_event).
 DEVICE_TRANSITIONS = '/insertion_device/transition_event'
+# The truth's targeting error and needle path for the live view, published by the
+# orchestrator's own node (ros/targeting_monitor.py; world side, no controller reads them).
+TARGETING_ERROR = '/sim/targeting_error'
+NEEDLE_PATH = '/sim/needle_path'
 
 
 @dataclass(frozen=True)

@@ -32,8 +32,13 @@ only ever executed at its own boundary: a late one (arriving after its interval 
 off the interval grid or of another length is refused and counted, and an interval without a
 command is a hold. Truth ticks are caught up in order (a clock step above the period; on
 simulated time they run at every /clock step, clock_ticks), so every stamp of the grid is
-published. The tissue's randomness comes from np.random.default_rng([seed, 0]), as in the
-in-process loop (core.closed_loop).
+published. A subscription of `sim/tip_pose` that matches after the first tick (a tracker
+restarted by the orchestrator, respawn.py) is handed the newest truth again, same stamp, at
+once and REPUBLISH_COUNT - 1 more times in wall time (best effort: the new reader may not know
+the device yet when the first copy arrives): the topic is volatile, and without it the
+restarted tracker could not take the sample the lockstep clock waits for. A repeat changes
+nothing for a subscriber that has it. The tissue's randomness comes from
+np.random.default_rng([seed, 0]), as in the in-process loop (core.closed_loop).
 
 World (docs/world.md). The device is the needle in the tissue of the scene's world (parameter
 `world` overrides its preset): torsion, the true kappa0 and duty-cycle relation, the anatomy's
@@ -59,6 +64,8 @@ import sys
 
 import numpy as np
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from std_msgs.msg import String
 import yaml
@@ -83,6 +90,8 @@ RNG_STREAM = TISSUE_STREAM  # np.random.default_rng([seed, 0]), as core.closed_l
 _NS_PER_S = 10**9
 _COMMAND_QUEUE = 8       # commands kept for future boundaries
 _LENGTH_TOL = 1e-12      # [m] an applied length this much shorter was limited
+REPUBLISH_COUNT = 4      # copies of the newest truth for a late subscriber
+REPUBLISH_PERIOD_S = 0.25  # wall [s] between them
 
 
 class InsertionDeviceNode(LifecycleNode):
@@ -182,8 +191,13 @@ class InsertionDeviceNode(LifecycleNode):
         self._min_clearance = math.inf
         self._counts = self._zero_counts()
 
+        self._last_truth = None         # the newest sim/tip_pose message
+        self._republish_left = 0
+        self._republish_timer = None
         endpoints = Endpoints(self, NODE_NAME)
-        self._tip_pub = endpoints.publisher(graph.SIM_TIP_POSE)
+        self._tip_pub = endpoints.publisher(
+            graph.SIM_TIP_POSE,
+            event_callbacks=PublisherEventCallbacks(matched=self._on_tip_matched))
         self._targets_pub = endpoints.publisher(graph.SIM_TARGETS)
         self._scene_pub = endpoints.publisher(graph.SCENE)
         self._joints_pub = endpoints.publisher(graph.JOINT_STATES)
@@ -235,6 +249,9 @@ class InsertionDeviceNode(LifecycleNode):
             self.destroy_timer(self._ticks)
         self._ticks = None
         self.destroy_timer(self._diag_timer)
+        if self._republish_timer is not None:
+            self.destroy_timer(self._republish_timer)
+            self._republish_timer = None
         for endpoint in self._endpoints:
             if hasattr(endpoint, 'publish'):
                 self.destroy_publisher(endpoint)
@@ -330,7 +347,8 @@ class InsertionDeviceNode(LifecycleNode):
         t = tick_ns / _NS_PER_S
         stamp = nanoseconds_to_stamp(tick_ns)
         pose = self._sim.pose_at(t)
-        self._tip_pub.publish(pose_to_msg(pose, stamp))
+        self._last_truth = pose_to_msg(pose, stamp)
+        self._tip_pub.publish(self._last_truth)
         self._targets_pub.publish(positions_to_pose_array(self._sim.targets_at(t), stamp))
         obstacles = self._sim.obstacles_at(t)
         if not len(obstacles):
@@ -350,6 +368,25 @@ class InsertionDeviceNode(LifecycleNode):
                                     f'{obstacles.names[nearest]} (safety margin '
                                     f'{self._scene.safety_margin * 1e3:.3f} mm)')
         self._in_margin = inside
+
+    def _on_tip_matched(self, info) -> None:
+        """Hand a subscriber that joined late the newest truth (a restarted tracker)."""
+        if info.current_count_change <= 0 or self._last_truth is None:
+            return
+        self._tip_pub.publish(self._last_truth)
+        self._republish_left = REPUBLISH_COUNT - 1
+        if self._republish_timer is None:  # wall time: the lockstep clock holds meanwhile
+            self._republish_timer = self.create_timer(
+                REPUBLISH_PERIOD_S, self._republish,
+                clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _republish(self) -> None:
+        if self._republish_left > 0 and self._last_truth is not None:
+            self._tip_pub.publish(self._last_truth)
+            self._republish_left -= 1
+        if self._republish_left <= 0:
+            self.destroy_timer(self._republish_timer)
+            self._republish_timer = None
 
     def _boundary(self, tick_ns: int) -> None:
         """Aim if due, then execute this boundary's command (a hold without one)."""

@@ -49,10 +49,12 @@ ANY_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=100,
     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 
-# Curvature estimates: each one counts (E7: reliable, keep-last 10).
+# Curvature estimates: each one counts (E7: reliable, keep-last 10). Transient local: an
+# estimator restarted by the orchestrator (respawn.py) may publish its first estimate before
+# the replanner has matched it; the replanner still gets it (and waits for it at a boundary).
 ESTIMATE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10,
-    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 # The tracker's status: every one counts, and one published before a controller matched (the
 # first ticks) must still reach it.
@@ -83,6 +85,8 @@ JOINT_STATES_TOPIC = graph.JOINT_STATES
 SCENE_TOPIC = graph.SCENE
 ENTRY_AIM_TOPIC = graph.ENTRY_AIM
 TRACKER_STATUS_TOPIC = graph.TRACKER_STATUS
+TARGETING_ERROR_TOPIC = graph.TARGETING_ERROR  # ros/targeting_monitor.py (the orchestrator)
+NEEDLE_PATH_TOPIC = graph.NEEDLE_PATH  # ros/targeting_monitor.py (the orchestrator)
 
 # Every topic of docs/topics.md (plus the project's own) and its interface type, by the name it
 # has under the root namespace (under --namespace NS each is /NS/...).
@@ -105,6 +109,8 @@ TOPIC_TYPES = {
     graph.SCENE: 'std_msgs/msg/String',
     graph.TRACKER_STATUS: 'sensor_msgs/msg/TimeReference',
     graph.DEVICE_TRANSITIONS: 'lifecycle_msgs/msg/TransitionEvent',
+    graph.TARGETING_ERROR: 'geometry_msgs/msg/Vector3Stamped',
+    graph.NEEDLE_PATH: 'visualization_msgs/msg/MarkerArray',
 }
 
 TOPIC_QOS = {
@@ -127,6 +133,8 @@ TOPIC_QOS = {
     graph.SCENE: LATCHED_QOS,
     graph.TRACKER_STATUS: STATUS_QOS,
     graph.DEVICE_TRANSITIONS: TRANSITION_QOS,
+    graph.TARGETING_ERROR: SENSOR_QOS,
+    graph.NEEDLE_PATH: ESTIMATE_QOS,  # reliable: a lost piece would leave a gap in the path
 }
 
 RECORDING_DEPTH = 100
