@@ -70,7 +70,6 @@ from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
 TRANSITION_TIMEOUT_S = 30.0    # wall [s] for a managed node to answer a lifecycle transition
-SETTLE_S = 0.5                 # wall [s] spun after it connects, before the first clock step
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
 STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
@@ -484,6 +483,9 @@ class ClosedLoopRun:
         self._env: Mapping[str, str] = {}
         self.respawn: Respawner | None = None
         self.live = None  # live.LiveView with --foxglove
+        self.matches = None  # ros/matches.MatchWatcher, once the driver exists
+        self.startup_s: float | None = None  # wall [s] from execute() to the first clock step
+        self._wall0 = time.monotonic()
 
     # --- Graph ------------------------------------------------------------------------------
 
@@ -495,6 +497,8 @@ class ClosedLoopRun:
             'seed': int(self.config.seed),
             'strategy': self.config.strategy,
             'delta': self.plan.delta_s,  # one interval for all, whatever the file says
+            # Every tip pose reaches every node: the lockstep clock waits for them (qos.py).
+            'reliable_sensors': True,
         }
         if self.config.gated:
             # The clock waits for every command, so no wall budget: each update plans as in
@@ -549,6 +553,24 @@ class ClosedLoopRun:
             if matched < expected:
                 missing.append(f'recording {topic}: matched {matched} of {expected} publishers')
         return missing
+
+    def reporting(self) -> list[str]:
+        """Return the nodes that report their endpoint matches: the project's own modules."""
+        from .ros.graph import SPECS
+        return [spec.name for spec in self.config.specs
+                if spec.name in SPECS and spec.module == SPECS[spec.name].module]
+
+    def unmatched(self) -> list[str]:
+        """
+        Return the endpoints that have not matched their peers yet, as the nodes report them.
+
+        A node started from another module (`--node`) does not report; its peers' reports
+        still cover the pairs it is in.
+        """
+        from .ros.qos import TOPIC_TYPES
+        if self.matches is None:
+            return []
+        return self.matches.unmatched(self.config.specs, TOPIC_TYPES, self.reporting())
 
     def _endpoints(self, driver, name: str) -> tuple[set[str], set[str]]:
         namespace = self.config.namespace
@@ -711,13 +733,14 @@ class ClosedLoopRun:
         from rclpy.experimental import EventsExecutor
 
         from .ros.clock_driver import ClockDriverNode
+        from .ros.matches import MatchWatcher
         from .ros.qos import TOPIC_TYPES
 
         config = self.config
         env = child_environment(config.domain_id, config.discovery_range,
                                 static_peers=config.static_peers)
         context = Context()
-        wall0 = time.monotonic()
+        wall0 = self._wall0 = time.monotonic()
         outcome = RunOutcome('interrupted', 'interrupted')
         gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
         self._start_live_view()
@@ -737,7 +760,8 @@ class ClosedLoopRun:
                                          gated=config.gated,
                                          rejoin_timeout_s=config.startup_timeout_s,
                                          namespace=config.namespace)
-                self.respawn.attach(driver)
+                self.matches = MatchWatcher(driver)
+                self.respawn.attach(driver, self.matches)
                 self._attach_monitors(driver)
                 executor.add_node(driver)
                 spinner.start()
@@ -806,16 +830,16 @@ class ClosedLoopRun:
                 except RuntimeError as exc:
                     return RunOutcome('not_connected', str(exc))
         remaining = max(deadline - time.monotonic(), 0.0)
-        if not self._wait(driver, lambda: not self.missing(driver), remaining):
-            missing = self.missing(driver)
+        # Connected: the orchestrator's view of the graph is complete, and so is every node's
+        # own (each endpoint matched with its peers, as the nodes report: ros/matches.py). A
+        # message sent before its subscriber matched would be lost to it and hold the clock.
+        if not self._wait(driver, lambda: not self.missing(driver)
+                          and not self.unmatched(), remaining):
+            missing = self.missing(driver) + self.unmatched()
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))
         self.snapshot_graph(driver, 'connected')
-        # The graph's counts come from discovery; the nodes' own subscriptions may still be
-        # matching, and a best-effort first sample sent then is lost (a 5 s gate stall at
-        # t = 0 under load). Spin a moment for them before the clock starts.
-        settle_until = time.monotonic() + SETTLE_S
-        self._wait(driver, lambda: time.monotonic() >= settle_until, 2.0 * SETTLE_S)
+        self.startup_s = time.monotonic() - self._wall0
         step, timeout_ns = plan.step_ns, seconds_to_ns(config.timeout_s)
         gates = [topic for topic in gates if config.gated and topic in plan.gate_periods_ns]
         waited = plan.gate_ticks(config.specs)  # the newest tick waited for, per gate [ns]

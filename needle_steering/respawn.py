@@ -48,6 +48,7 @@ KAPPA_TOPIC = '/needle/kappa_max'
 TIP_TOPIC = '/needle/tip_pose'
 CLOCK_TOPIC = '/clock'
 POLL_S = 0.05  # wall [s] between looks at the graph while a node rejoins
+PEER_GRACE_S = 10.0  # wall [s] the other nodes' side of a rejoin may take to be seen
 RECORD_WAIT_S = 2.0  # wall [s] the last node_died event may take to reach the recorder
 
 
@@ -129,20 +130,31 @@ class Respawner:
         self._rejoin_timeout_s = rejoin_timeout_s
         self._respawnable = set(respawnable)
         self._namespace = namespace
+        from .ros.graph import SPECS  # the nodes that report their matches (ros/matches.py)
+        self._reporting = {spec.name for spec in specs
+                           if spec.name in SPECS and spec.module == SPECS[spec.name].module}
+        self._matches = None
+        self._own_matched: dict[str, float] = {}  # node -> when its own endpoints matched
         self.history: list[Restart] = []
         self._pending: list[tuple[Restart, object, dict]] = []
         self._driver = None
         self._events_pub = None
         self._diag_pub = None
 
-    def attach(self, driver) -> None:
-        """Publish events and diagnostics from the orchestrator's node `driver`."""
+    def attach(self, driver, matches=None) -> None:
+        """
+        Publish events and diagnostics from the orchestrator's node `driver`.
+
+        :param matches: ros/matches.MatchWatcher: a restarted node has rejoined once it
+            reports every endpoint matched (None: once the graph shows its endpoints)
+        """
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import String
 
         from .ros.graph import relative
         from .ros.qos import TOPIC_QOS
         self._driver = driver
+        self._matches = matches
         # Relative: under the run's namespace, as the driver node is.
         self._events_pub = driver.create_publisher(String, relative(EVENTS_TOPIC),
                                                    TOPIC_QOS[EVENTS_TOPIC])
@@ -186,6 +198,8 @@ class Respawner:
         self.history.append(record)
         self._publish_died(record)
         ghosts = self._endpoint_gids(name)  # the dead process's, until their lease ends
+        if self._matches is not None:
+            self._matches.forget(name)  # its last report was the dead process's
         extra = resume_parameters(name, self._all_specs, self._driver.latest)
         new = self._start(self.specs[name], extra, f'{name}.restart{record.restart}.log')
         record.pid = new.pid
@@ -255,8 +269,23 @@ class Respawner:
         return {key: self._gids(name, *key) for key in self._endpoints(name)}
 
     def _rejoined(self, name: str, ghosts: Mapping[tuple[str, str], set[bytes]]) -> bool:
-        return all(self._gids(name, *key) - ghosts.get(key, set())
-                   for key in self._endpoints(name))
+        if not all(self._gids(name, *key) - ghosts.get(key, set())
+                   for key in self._endpoints(name)):
+            return False
+        if self._matches is None or name not in self._reporting:
+            return True
+        # Its own endpoints matched with its peers, and theirs with it (each side matches on
+        # its own; theirs still count the dead process's until its lease ends: MatchWatcher).
+        from .ros.qos import TOPIC_TYPES
+        if self._matches.unmatched(self._all_specs, TOPIC_TYPES, [name]):
+            return False
+        own = self._own_matched.setdefault(name, time.monotonic())
+        if (self._matches.peers_rejoined(name, self._all_specs, TOPIC_TYPES, self._reporting)
+                and time.monotonic() - own < PEER_GRACE_S):
+            return False  # (a drop and a match between two reports would go unseen: grace)
+        self._matches.settle(name)
+        del self._own_matched[name]
+        return True
 
     # --- Events and diagnostics -----------------------------------------------------------
 

@@ -235,7 +235,6 @@ def test_live_view_listens_beyond_loopback_only_when_asked():
 @pytest.mark.ros
 @pytest.mark.timeout(300)
 def test_a_client_receives_a_run_live(tmp_path):
-    pytest.importorskip('rclpy')
     from test_orchestrator import SCENE, standin_args
 
     argv = [sys.executable, '-m', 'needle_steering.cli', 'run', str(SCENE), '--record',

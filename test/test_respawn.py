@@ -22,8 +22,6 @@ import threading
 
 import pytest
 
-pytest.importorskip('rclpy')
-
 from needle_steering.bagio import read_bag  # noqa: E402, I100
 from needle_steering.core.closed_loop import run_closed_loop  # noqa: E402
 from needle_steering.core.report import report_from_record  # noqa: E402

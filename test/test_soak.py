@@ -39,7 +39,6 @@ def test_reports_compare_on_what_the_run_fixes():
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_two_consecutive_runs_give_the_same_report():
-    pytest.importorskip('rclpy')
     # A loaded machine may hold a replanning update longer than the default 5 s a silent node
     # may hold the clock: the valve is not what is tested here.
     result = soak.soak('short-3d-2', runs=2, seed=1, options=('--stall-timeout', '120'))

@@ -43,6 +43,10 @@ DEVICE_TRANSITIONS = '/insertion_device/transition_event'
 # orchestrator's own node (ros/targeting_monitor.py; world side, no controller reads them).
 TARGETING_ERROR = '/sim/targeting_error'
 NEEDLE_PATH = '/sim/needle_path'
+# What each node's own endpoints have matched (diagnostic_msgs/DiagnosticArray, one status
+# named after the node; ros/matches.py): the orchestrator starts the clock only once every
+# pair of this table has matched on both sides. Not recorded.
+ENDPOINT_MATCHES = '/needle/endpoint_matches'
 
 
 @dataclass(frozen=True)
@@ -128,3 +132,20 @@ SPECS = {spec.name: spec for spec in NODE_SPECS}
 def relative(topic: str) -> str:
     """Return the name a node creates a topic under: relative, except the global /clock."""
     return topic if topic == CLOCK else topic.lstrip('/')
+
+
+def expected_matches(spec: NodeSpec, specs: tuple[NodeSpec, ...] | list[NodeSpec],
+                     recorded: set[str] | frozenset[str]) -> dict[tuple[str, str], int]:
+    """
+    Return what each endpoint of `spec` matches once the run's graph is complete.
+
+    ('pub', topic): the subscriptions of the topic among `specs`, plus the recorder's when the
+    topic is recorded; ('sub', topic): its publishers among `specs`.
+    """
+    out = {}
+    for topic in spec.publishes:
+        out[('pub', topic)] = (sum(topic in other.subscribes for other in specs)
+                               + int(topic in recorded))
+    for topic in spec.subscribes:
+        out[('sub', topic)] = sum(topic in other.publishes for other in specs)
+    return out

@@ -194,7 +194,7 @@ class InsertionDeviceNode(LifecycleNode):
         self._last_truth = None         # the newest sim/tip_pose message
         self._republish_left = 0
         self._republish_timer = None
-        endpoints = Endpoints(self, NODE_NAME)
+        self._endpoint_set = endpoints = Endpoints(self, NODE_NAME)
         self._tip_pub = endpoints.publisher(
             graph.SIM_TIP_POSE,
             event_callbacks=PublisherEventCallbacks(matched=self._on_tip_matched))
@@ -252,6 +252,7 @@ class InsertionDeviceNode(LifecycleNode):
         if self._republish_timer is not None:
             self.destroy_timer(self._republish_timer)
             self._republish_timer = None
+        self._endpoint_set.destroy()
         for endpoint in self._endpoints:
             if hasattr(endpoint, 'publish'):
                 self.destroy_publisher(endpoint)

@@ -14,9 +14,11 @@ except ImportError:  # an older Jazzy rclpy than the wheels' 7.1.6
 
 from . import graph
 from .conversions import message_type
-from .qos import TOPIC_QOS, TOPIC_TYPES
+from .matches import MatchReporter
+from .qos import subscription_qos, TOPIC_QOS, TOPIC_TYPES
 from ..core.scene import load_scene, Scene, SceneError
 
+RELIABLE_SENSORS = 'reliable_sensors'  # parameter of every node (Endpoints)
 SPIN_TIMEOUT_S = 0.1  # how soon a spin notices shutdown (SIGINT, SIGTERM)
 
 
@@ -26,28 +28,46 @@ class Endpoints:
 
     Types and QoS come from qos.py; names are relative, so the node's namespace (`-r __ns:=`)
     moves every topic. A topic the node's NodeSpec does not list is refused: the table the
-    orchestrator waits on is the node's own.
+    orchestrator waits on is the node's own. What each endpoint has matched is reported on
+    `needle/endpoint_matches` (ros/matches.py), for the orchestrator to wait on.
     """
 
     def __init__(self, node, name: str) -> None:
         """:param name: the node's name in ros/graph.py."""
         self._node = node
         self._spec = graph.SPECS[name]
+        self._matches = MatchReporter(node, name)
+        if not node.has_parameter(RELIABLE_SENSORS):  # a managed node configured again
+            node.declare_parameter(RELIABLE_SENSORS, False, read_only(
+                'subscribe to the tip poses reliable, as the orchestrator does in lockstep (a '
+                'lost sample would hold the clock); false: best effort, which matches any '
+                "tracker's publisher (qos.subscription_qos)"))
+        self._reliable_sensors = bool(node.get_parameter(RELIABLE_SENSORS).value)
 
     def publisher(self, topic: str, **kwargs):
         """Return a publisher of `topic` (a name of ros/graph.py); kwargs go to rclpy."""
         if topic not in self._spec.publishes:
             raise ValueError(f'{self._spec.name} does not publish {topic} (ros/graph.py)')
-        return self._node.create_publisher(message_type(TOPIC_TYPES[topic]),
-                                           graph.relative(topic), TOPIC_QOS[topic], **kwargs)
+        endpoint = self._node.create_publisher(message_type(TOPIC_TYPES[topic]),
+                                               graph.relative(topic), TOPIC_QOS[topic],
+                                               **kwargs)
+        self._matches.add('pub', topic, endpoint)
+        return endpoint
 
     def subscription(self, topic: str, callback, qos=None, **kwargs):
         """Return a subscription to `topic` with its QoS of qos.py (or `qos`)."""
         if topic not in self._spec.subscribes:
             raise ValueError(f'{self._spec.name} does not subscribe to {topic} (ros/graph.py)')
-        return self._node.create_subscription(
-            message_type(TOPIC_TYPES[topic]), graph.relative(topic), callback,
-            TOPIC_QOS[topic] if qos is None else qos, **kwargs)
+        if qos is None:
+            qos = subscription_qos(topic, self._reliable_sensors)
+        endpoint = self._node.create_subscription(
+            message_type(TOPIC_TYPES[topic]), graph.relative(topic), callback, qos, **kwargs)
+        self._matches.add('sub', topic, endpoint)
+        return endpoint
+
+    def destroy(self) -> None:
+        """Stop reporting matches (before the endpoints are destroyed)."""
+        self._matches.destroy()
 
 
 def float_range(low: float, high: float) -> list[FloatingPointRange]:

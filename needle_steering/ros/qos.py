@@ -12,12 +12,23 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from . import graph
 
-# Tip poses at 25 Hz: best effort (a lost one is replaced 40 ms later), but with a queue of
-# 2 s of samples: the estimator fits every sample of an interval, and at 10x simulated speed a
-# replanner busy planning for 100 ms would otherwise drop the 25 samples that arrive meanwhile.
+# Sensor data at 25 Hz, as a sensor publishes it: best effort (a lost one is replaced 40 ms
+# later), but with a queue of 2 s of samples: the estimator fits every sample of an interval,
+# and at 10x simulated speed a replanner busy planning for 100 ms would otherwise drop the 25
+# samples that arrive meanwhile.
 SENSOR_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=50,
     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+
+# The tip poses of the closed loop (tracked and true): published reliable, same queue. In
+# lockstep the clock waits for every sample: one lost to best effort (Fast DDS drops under
+# load) held it until the stall timeout, then the run went another way (the soak's stalls,
+# BENCHMARKS.md). A reliable publisher still matches a best-effort subscriber; the nodes
+# subscribe best effort too (any tracker matches them) unless `reliable_sensors` is set, as
+# the orchestrator sets it (node_main.Endpoints).
+TIP_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=50,
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 # Interval commands to the insertion device: never dropped (E7: never best effort).
 COMMAND_QOS = QoSProfile(
@@ -114,12 +125,12 @@ TOPIC_TYPES = {
 }
 
 TOPIC_QOS = {
-    graph.TIP_POSE: SENSOR_QOS,
+    graph.TIP_POSE: TIP_QOS,
     graph.TARGETS: LATCHED_QOS,
     graph.OBSTACLES: LATCHED_QOS,
     graph.PLAN: LATCHED_QOS,
     graph.EVENTS: EVENT_QOS,
-    graph.SIM_TIP_POSE: SENSOR_QOS,
+    graph.SIM_TIP_POSE: TIP_QOS,
     graph.SIM_TARGETS: LATCHED_QOS,
     graph.CLOCK: CLOCK_QOS,
     graph.DIAGNOSTICS: DIAGNOSTICS_QOS,
@@ -180,3 +191,16 @@ def qos_to_rosbag2(profile: QoSProfile) -> dict:
         'liveliness_lease_duration': _duration_dict(profile.liveliness_lease_duration),
         'avoid_ros_namespace_conventions': bool(profile.avoid_ros_namespace_conventions),
     }
+
+
+def subscription_qos(topic: str, reliable_sensors: bool) -> QoSProfile:
+    """
+    Return the profile a node subscribes to `topic` with.
+
+    TOPIC_QOS's, except for the tip poses without `reliable_sensors`: best effort, which
+    matches a sensor's best-effort publisher as well as the suite's reliable one.
+    """
+    profile = TOPIC_QOS[topic]
+    if profile is TIP_QOS and not reliable_sensors:
+        return SENSOR_QOS
+    return profile
