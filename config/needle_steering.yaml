@@ -4,6 +4,7 @@
 /**/insertion_device:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    reliable_sensors: false  # tip poses subscribed reliable (run sets it: lockstep)
     world: ''               # world preset overriding the scene's (docs/world.md)
     seed: 0
     delta: 1.0              # interval Delta [s]
@@ -15,6 +16,7 @@
 /**/ultrasound_tracker:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    reliable_sensors: false  # tip poses subscribed reliable (run sets it: lockstep)
     world: ''               # world preset overriding the scene's (docs/world.md)
     seed: 0
     # Fault injection, off here (the fault tests turn it on):
@@ -30,6 +32,7 @@
 /**/curvature_estimator:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    reliable_sensors: false  # tip poses subscribed reliable (run sets it: lockstep)
     delta: 1.0
     estimation_interval: 1.0  # [s], appendix B: about one second of tracked positions
     window_intervals: 6
@@ -47,6 +50,7 @@
 /**/replanner:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    reliable_sensors: false  # tip poses subscribed reliable (run sets it: lockstep)
     seed: 0
     delta: 1.0
     strategy: multi

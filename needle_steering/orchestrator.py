@@ -369,6 +369,7 @@ class RunOutcome:
     message_counts: dict[str, int] = field(default_factory=dict)
     exit_codes: dict[str, int | None] = field(default_factory=dict)
     restarts: list = field(default_factory=list)  # respawn.Restart, in order
+    startup_s: float | None = None  # wall [s] from the start to the first clock step
 
     @property
     def speed(self) -> float:
@@ -911,7 +912,8 @@ class ClosedLoopRun:
         message = ('procedure done' if status == 'done'
                    else f'timed out at {config.timeout_s:g} s simulated before procedure_done')
         return RunOutcome(status, message, sim_time_s=t / NS_PER_S, wall_time_s=wall,
-                          gate_stalls={k: v for k, v in stalls.items() if v})
+                          gate_stalls={k: v for k, v in stalls.items() if v},
+                          startup_s=self.startup_s)
 
     @staticmethod
     def _speed(t_ns: int, start: float) -> float:
@@ -1086,6 +1088,9 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
     truth = closed_loop.scene.world.tracker
     lossy = truth.dropout_rate > 0.0 or truth.latency_s > 0.0
     kept_up = tracker if ticks is None or not lossy else ticks
+    if outcome.startup_s is not None:
+        print(f'first clock step after {outcome.startup_s:.2f} s wall (processes, discovery, '
+              'every endpoint matched)', file=err)
     print(f'{outcome.message}: {outcome.sim_time_s:.2f} s simulated in '
           f'{outcome.wall_time_s:.2f} s wall ({outcome.speed:.1f}x); tracker messages '
           f'{tracker} of {expected}'

@@ -76,8 +76,8 @@ from .conversions import (command_from_msg, diagnostics_to_msg, event_to_msg,
                           interval_command_from_msg, joint_state_to_msg, nanoseconds_to_stamp,
                           pose_from_msg, pose_to_msg, positions_to_pose_array,
                           stamp_to_nanoseconds)
-from .node_main import (declare_delta, declare_seed, declare_world, Endpoints, float_range,
-                        load_scene_file, read_only, run_node)
+from .node_main import (declare_delta, declare_reliable_sensors, declare_seed, declare_world,
+                        Endpoints, float_range, load_scene_file, read_only, run_node)
 from ..core.anatomy import Anatomy
 from ..core.datatypes import IntervalCommand
 from ..core.encoders import encoder_readings
@@ -131,6 +131,7 @@ class InsertionDeviceNode(LifecycleNode):
                 description='intervals without a fresh command before the watchdog reports '
                             'the device stale (it holds meanwhile); takes effect at once',
                 integer_range=[IntegerRange(from_value=1, to_value=100, step=1)])).value
+        declare_reliable_sensors(self)  # (its endpoints come at configure)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._active = False
         self._sim: NeedleInTissue | None = None

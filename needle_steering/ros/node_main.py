@@ -37,12 +37,7 @@ class Endpoints:
         self._node = node
         self._spec = graph.SPECS[name]
         self._matches = MatchReporter(node, name)
-        if not node.has_parameter(RELIABLE_SENSORS):  # a managed node configured again
-            node.declare_parameter(RELIABLE_SENSORS, False, read_only(
-                'subscribe to the tip poses reliable, as the orchestrator does in lockstep (a '
-                'lost sample would hold the clock); false: best effort, which matches any '
-                "tracker's publisher (qos.subscription_qos)"))
-        self._reliable_sensors = bool(node.get_parameter(RELIABLE_SENSORS).value)
+        self._reliable_sensors = declare_reliable_sensors(node)
 
     def publisher(self, topic: str, **kwargs):
         """Return a publisher of `topic` (a name of ros/graph.py); kwargs go to rclpy."""
@@ -68,6 +63,16 @@ class Endpoints:
     def destroy(self) -> None:
         """Stop reporting matches (before the endpoints are destroyed)."""
         self._matches.destroy()
+
+
+def declare_reliable_sensors(node) -> bool:
+    """Declare `reliable_sensors` (read-only) if it is not yet; return its value."""
+    if not node.has_parameter(RELIABLE_SENSORS):
+        node.declare_parameter(RELIABLE_SENSORS, False, read_only(
+            'subscribe to the tip poses reliable, as the orchestrator does in lockstep (a '
+            'lost sample would hold the clock); false: best effort, which matches any '
+            "tracker's publisher (qos.subscription_qos)"))
+    return bool(node.get_parameter(RELIABLE_SENSORS).value)
 
 
 def float_range(low: float, high: float) -> list[FloatingPointRange]:
