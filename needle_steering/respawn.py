@@ -16,9 +16,13 @@ hands the new process what it needs to go on:
 
 While a node is down, the lockstep clock holds: `restart` returns only when the graph shows
 the new process's endpoints (new endpoint gids: the dead process's stay in the graph until
-their lease runs out), so simulated time does not pass without the sensor and nothing moves,
-as in a tracker gap. With `--free-run` the clock goes on meanwhile; the tracker's absence is
-then a tracker gap (the replanner holds the needle on stale data).
+their lease runs out) and they have matched their peers on both sides, as the nodes report it
+(ros/matches.py: the new process's own counts, and each peer's count of the pairs it shares
+with it seen above the table's, dead and new process together, or back at it after the dead
+one's went; PEER_GRACE_S at most for a change between two reports), so simulated time does not
+pass without the sensor, no message of the new process is lost to a peer still matching it,
+and nothing moves, as in a tracker gap. With `--free-run` the clock goes on meanwhile; the
+tracker's absence is then a tracker gap (the replanner holds the needle on stale data).
 
 Every death and restart goes out on `/needle/events` (so the bag has it) and in a
 `/diagnostics` status named `orchestrator`:

@@ -165,7 +165,8 @@ class ReplannerNode(Node):
         self._updates = 0
         self._status_ns: int | None = None  # node clock time of the latest status
         self._counts = {'deadline_misses': 0, 'late_updates': 0, 'holds': 0,
-                        'poses_received': 0, 'poses_rejected': 0, 'anatomy_received': 0,
+                        'poses_received': 0, 'poses_rejected': 0, 'poses_repeated': 0,
+                        'anatomy_repeated': 0, 'anatomy_received': 0,
                         'anatomy_rejected': 0, 'kappa_received': 0, 'kappa_rejected': 0,
                         'commands_not_executed': 0}
         # boundary [ns] -> (insertion depth there [m], insertion speed from it on [m/s])
@@ -223,7 +224,12 @@ class ReplannerNode(Node):
 
     def _on_tip(self, msg: PoseStamped) -> None:
         stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
-        self._seen['tip'] = max(self._seen['tip'], stamp_ns)
+        if stamp_ns <= self._seen['tip']:
+            # A repeat (a restarted tracker sends its first sample again: respawn.py) or one
+            # out of stamp order: observed already, or too late for the smoother.
+            self._counts['poses_repeated'] += 1
+            return
+        self._seen['tip'] = stamp_ns
         try:
             pose = pose_from_msg(msg)
         except ValueError:  # zero or non-finite quaternion
@@ -240,7 +246,11 @@ class ReplannerNode(Node):
         if positions.shape[0] != len(self._scene.targets) or not np.all(np.isfinite(positions)):
             self._counts['anatomy_rejected'] += 1
             return
-        self._targets[stamp_to_nanoseconds(msg.header.stamp)] = positions
+        stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
+        if stamp_ns <= self._seen['anatomy']:
+            self._counts['anatomy_repeated'] += 1  # paired already (a repeat, as a tip pose)
+            return
+        self._targets[stamp_ns] = positions
         self._pair_anatomy()
 
     def _on_obstacles(self, msg: MarkerArray) -> None:
@@ -253,6 +263,8 @@ class ReplannerNode(Node):
                        default=None)
         if stamp_ns is None:  # a scene without obstacles: nothing to pair
             return
+        if stamp_ns <= self._seen['anatomy']:
+            return  # paired already (a repeat; counted with its targets)
         self._obstacles[stamp_ns] = obstacles
         self._pair_anatomy()
 
