@@ -24,6 +24,9 @@ DEFAULT_SCENE = 'biopsy-3d-7-moving'
 DEFAULT_RUNS = 20
 REPORT_TOLERANCE_M = 1e-9
 RUN_TIMEOUT_S = 1800.0  # wall [s] for one run on a loaded machine
+DEVICE = 'insertion_device'
+DEVICE_KEYS = ('commands_received', 'commands_executed', 'commands_late', 'commands_refused',
+               'commands_rejected')
 _TRACKER = re.compile(r'tracker messages (\d+) of (\d+)')
 _WALL = re.compile(r'simulated in ([0-9.]+) s wall')
 
@@ -71,9 +74,28 @@ def one_run(scene: str, seed: int, bag: Path, timeout_s: float = RUN_TIMEOUT_S,
         from .core.scene import load_scene
         from .bag_run import extract_run, report_from_bag
         from .simulate import resolve_scene
-        run['report'] = report_from_bag(extract_run(read_bag(bag),
-                                                    load_scene(resolve_scene(scene))))
+        contents = read_bag(bag)
+        run['report'] = report_from_bag(extract_run(contents, load_scene(resolve_scene(scene))))
+        run['device'] = device_counts(contents)
     return run
+
+
+def device_counts(contents) -> dict[str, int]:
+    """
+    Return the insertion device's command counts of a bag (its last /diagnostics values).
+
+    A command the device refused as late (it came after its interval began) makes a run go
+    another way without any stall: the soak states them.
+    """
+    counts: dict[str, int] = {}
+    for message in contents.topic('/diagnostics'):
+        for status in message.message.status:
+            if status.name != DEVICE:
+                continue
+            for item in status.values:
+                if item.key in DEVICE_KEYS and item.value.isdigit():
+                    counts[item.key] = max(counts.get(item.key, 0), int(item.value))
+    return counts
 
 
 def soak(scene: str = DEFAULT_SCENE, runs: int = DEFAULT_RUNS, seed: int = 0,
@@ -99,7 +121,8 @@ def soak(scene: str = DEFAULT_SCENE, runs: int = DEFAULT_RUNS, seed: int = 0,
             if progress is not None:
                 print(f'soak: run {k + 1}/{runs}: exit {run["exit"]}, {run["wall_s"]:.1f} s '
                       f'wall, tracker {run["tracker_messages"]} of {run["tracker_expected"]}, '
-                      f'stalls {run["stalls"]}, same report {run["same_report"]}',
+                      f'stalls {run["stalls"]}, same report {run["same_report"]}, '
+                      f'device {run.get("device")}',
                       file=progress, flush=True)
     walls = [r['wall_s'] for r in out]
     first = out[0]['report'] if out else None
@@ -121,13 +144,14 @@ def markdown(s: dict) -> list[str]:
              '', f'{s["passed"]} of {len(s["runs"])} passed (exit 0, no stall, every tracker '
              'sample recorded, the first run\'s report). Wall per run: '
              f'{s["wall_s_min"]:.1f} - {s["wall_s_max"]:.1f} s (mean {s["wall_s_mean"]:.1f}).',
-             '', '| run | exit | wall [s] | loop [s] | tracker | stalls | same report |',
-             '|---|---|---|---|---|---|---|']
+             '', '| run | exit | wall [s] | loop [s] | tracker | stalls | late commands | '
+             'same report |', '|---|---|---|---|---|---|---|---|']
     for k, r in enumerate(s['runs'], 1):
         loop = '' if r['loop_wall_s'] is None else f'{r["loop_wall_s"]:.1f}'
+        late = (r.get('device') or {}).get('commands_late', '')
         lines.append(f'| {k} | {r["exit"]} | {r["wall_s"]:.1f} | {loop} | '
                      f'{r["tracker_messages"]} / {r["tracker_expected"]} | {r["stalls"]} | '
-                     f'{"yes" if r["same_report"] else "NO"} |')
+                     f'{late} | {"yes" if r["same_report"] else "NO"} |')
     report = s.get('report')
     if report:
         errors = [t['error_m'] for t in report['targets'] if t['reached']]
