@@ -39,6 +39,8 @@ EVENTS_TOPIC = '/needle/events'
 NODE_EVENTS = ('node_died', 'node_restarted')  # respawn.py
 SCENE_TOPIC = '/sim/scene'
 DIAGNOSTICS_TOPIC = '/diagnostics'
+# What a report reads (extract_run); the rest of a bag need not be decoded for it.
+REPORT_TOPICS = (TIP_TOPIC, TARGETS_TOPIC, EVENTS_TOPIC, SCENE_TOPIC, DIAGNOSTICS_TOPIC)
 LATENCY_STATUS = 'replanner'
 LATENCY_KEY = 'replan_latency_s'
 DEADLINE_MISSES_KEY = 'deadline_misses'

@@ -1137,12 +1137,13 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
 
 def _print_report(bag: Path, scene_file: Path) -> None:
     """Print the report of the recorded bag (report_cli), or why there is none."""
-    from .bagio import read_bag, without_namespace
     from .core.report import format_report
     from .core.scene import load_scene
-    from .bag_run import extract_run, report_from_bag
+    from .bag_run import extract_run, open_bag, REPORT_TOPICS, report_from_bag
     try:
-        contents = without_namespace(read_bag(bag))
+        # Only what the report reads: decoding the whole bag took most of the time from
+        # procedure_done to the exit (BENCHMARKS.md, issue 11).
+        contents = open_bag(bag, REPORT_TOPICS)
         report = report_from_bag(extract_run(contents, load_scene(scene_file)))
     except (BadInput, OSError, ValueError) as exc:
         print(f'no report: {exc}')

@@ -72,9 +72,9 @@ def one_run(scene: str, seed: int, bag: Path, timeout_s: float = RUN_TIMEOUT_S,
     if (bag / 'metadata.yaml').exists():
         from .bagio import read_bag
         from .core.scene import load_scene
-        from .bag_run import extract_run, report_from_bag
+        from .bag_run import extract_run, REPORT_TOPICS, report_from_bag
         from .simulate import resolve_scene
-        contents = read_bag(bag)
+        contents = read_bag(bag, REPORT_TOPICS)
         run['report'] = report_from_bag(extract_run(contents, load_scene(resolve_scene(scene))))
         run['device'] = device_counts(contents)
     return run
