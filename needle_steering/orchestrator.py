@@ -61,8 +61,8 @@ from typing import IO
 import yaml
 
 from .cmdline import BadInput, check_output, int_arg, positive_float, resolve_scene, speed_arg
-from .ros.graph import (Gate, NODE_NAMES, NODE_SPECS, NodeSpec,  # noqa: F401 (Gate: API)
-                        TRACKER_STATUS, TRUTH_NODES)
+from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F401 (Gate)
+                        NODE_SPECS, NodeSpec, TRACKER_STATUS, TRUTH_NODES)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
                      clock_topic, environment, init_ros, network_environment, qualify)
 from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
@@ -486,6 +486,7 @@ class ClosedLoopRun:
         self.live = None  # live.LiveView with --foxglove
         self.matches = None  # ros/matches.MatchWatcher, once the driver exists
         self.startup_s: float | None = None  # wall [s] from execute() to the first clock step
+        self.phases: dict[str, float] = {}  # start-up phase -> wall [s] since execute()
         self._wall0 = time.monotonic()
 
     # --- Graph ------------------------------------------------------------------------------
@@ -560,6 +561,10 @@ class ClosedLoopRun:
         from .ros.graph import SPECS
         return [spec.name for spec in self.config.specs
                 if spec.name in SPECS and spec.module == SPECS[spec.name].module]
+
+    def receipts(self) -> bool:
+        """Whether the device acknowledges each command (the project's own device does)."""
+        return 'insertion_device' in self.reporting()
 
     def unmatched(self) -> list[str]:
         """
@@ -754,7 +759,8 @@ class ClosedLoopRun:
             stop_spinning = threading.Event()
             spinner = threading.Thread(target=_spin, args=(executor, stop_spinning), daemon=True)
             try:
-                driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context,
+                watched = gates + ([COMMAND_RECEIVED] if self.receipts() else [])
+                driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, watched, context=context,
                                          namespace=config.namespace)
                 config.log_dir.mkdir(parents=True, exist_ok=True)
                 self.respawn = Respawner(config.specs, config.max_restarts, self._start_node,
@@ -814,8 +820,14 @@ class ClosedLoopRun:
                   'layout config/foxglove/needle_steering.json)', file=self._progress_stream,
                   flush=True)
 
+    def _phase(self, name: str) -> None:
+        """Note a start-up phase's wall time since execute() (logs/startup.json)."""
+        self.phases[name] = round(time.monotonic() - self._wall0, 3)
+        _write_json(self.config.log_dir / 'startup.json', self.phases)
+
     def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
         config, plan = self.config, self.plan
+        self._phase('processes_started')
         # Managed nodes first: their endpoints come at configure, and the clock may only
         # start once they are active.
         # (A node that does not come up is reported with the rest of the graph below.)
@@ -826,23 +838,32 @@ class ClosedLoopRun:
                 self._wait(driver, lambda: False, 0.05)
                 managed = self.is_managed(driver, spec)
             if managed:
+                self._phase(f'{spec.name}_in_graph')
                 try:
                     self.bring_up(driver, spec)
                 except RuntimeError as exc:
                     return RunOutcome('not_connected', str(exc))
-        remaining = max(deadline - time.monotonic(), 0.0)
+                self._phase(f'{spec.name}_active')
         # Connected: the orchestrator's view of the graph is complete, and so is every node's
         # own (each endpoint matched with its peers, as the nodes report: ros/matches.py). A
         # message sent before its subscriber matched would be lost to it and hold the clock.
-        if not self._wait(driver, lambda: not self.missing(driver)
-                          and not self.unmatched(), remaining):
+        if not self._wait(driver, lambda: not self.missing(driver),
+                          max(deadline - time.monotonic(), 0.0)):
+            return RunOutcome('not_connected', 'the graph did not connect within '
+                              f'{config.startup_timeout_s:g} s: '
+                              + '; '.join(self.missing(driver)))
+        self._phase('graph_connected')
+        if not self._wait(driver, lambda: not self.missing(driver) and not self.unmatched(),
+                          max(deadline - time.monotonic(), 0.0)):
             missing = self.missing(driver) + self.unmatched()
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))
+        self._phase('endpoints_matched')
         self.snapshot_graph(driver, 'connected')
         self.startup_s = time.monotonic() - self._wall0
         step, timeout_ns = plan.step_ns, seconds_to_ns(config.timeout_s)
         gates = [topic for topic in gates if config.gated and topic in plan.gate_periods_ns]
+        receipts = self.receipts()
         waited = plan.gate_ticks(config.specs)  # the newest tick waited for, per gate [ns]
         stalls = dict.fromkeys(gates, 0)
         open_gate: dict[str, int] = {}  # topic -> arrivals when its gate opened
@@ -867,7 +888,9 @@ class ClosedLoopRun:
                     continue
                 del owed[topic]
                 if not self._wait(driver, lambda topic=topic, stamp=stamp: driver.done
-                                  or driver.progress_ns(topic) >= stamp,
+                                  or (driver.progress_ns(topic) >= stamp and (
+                                      topic != COMMAND or not receipts
+                                      or driver.progress_ns(COMMAND_RECEIVED) >= stamp)),
                                   config.stall_timeout_s):
                     stalls[topic] += 1
             if config.speed is not None:
@@ -890,9 +913,12 @@ class ClosedLoopRun:
                         continue  # still silent: the gate stays open
                     del open_gate[topic]
                 stamp = tick + plan.gate_ahead_ns.get(topic, 0)
+                # A command counts once the device has it, not the recorder (graph.py).
+                receipt = topic == COMMAND and receipts
 
-                def arrived(topic=topic, stamp=stamp) -> bool:
-                    return driver.progress_ns(topic) >= stamp
+                def arrived(topic=topic, stamp=stamp, receipt=receipt) -> bool:
+                    return driver.progress_ns(topic) >= stamp and (
+                        not receipt or driver.progress_ns(COMMAND_RECEIVED) >= stamp)
 
                 if self._wait(driver, lambda: arrived() or driver.done, config.stall_timeout_s):
                     if not arrived():

@@ -24,7 +24,7 @@ import pytest
 from lifecycle_msgs.msg import State, TransitionEvent  # noqa: E402, I100
 from mcap.reader import make_reader  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
-from std_msgs.msg import String  # noqa: E402
+from std_msgs.msg import Header, String  # noqa: E402
 
 from needle_steering import bagio  # noqa: E402
 from needle_steering.cli import main  # noqa: E402
@@ -119,6 +119,8 @@ def interval_messages(scene, t: float, stamp, pose: np.ndarray, t1: np.ndarray) 
          TransitionEvent(timestamp=t_ns, start_state=State(id=3, label='active'),
                          goal_state=State(id=3, label='active'))),
         ('/sim/needle_path', t_ns + 15, conv.plan_tree_to_markers([plan[:, :3, 3]], stamp)),
+        ('/needle/command_received', t_ns + 18,
+         Header(stamp=conv.seconds_to_stamp(t + 1.0), frame_id='queued')),
     ]
 
 

@@ -39,6 +39,12 @@ SCENE = '/sim/scene'
 TRACKER_STATUS = '/needle/tracker_status'
 # The managed device's lifecycle transitions (rclpy publishes them as ~/transition_event).
 DEVICE_TRANSITIONS = '/insertion_device/transition_event'
+# The device's receipt of each command (std_msgs/Header: stamp the command's interval start,
+# frame_id what it did with it: queued, late, rejected, inactive). The clock waits for it
+# before it enters the interval: the recorder's copy of a command says nothing of when the
+# device got its own (a command a soak run's device got after its interval began was refused
+# as late and the run went another way, with no stall).
+COMMAND_RECEIVED = '/needle/command_received'
 # The truth's targeting error and needle path for the live view, published by the
 # orchestrator's own node (ros/targeting_monitor.py; world side, no controller reads them).
 TARGETING_ERROR = '/sim/targeting_error'
@@ -103,7 +109,8 @@ class NodeSpec:
 
 NODE_SPECS = (
     NodeSpec('insertion_device', 'needle_steering.ros.insertion_device_node',
-             publishes=(SIM_TIP_POSE, SIM_TARGETS, SCENE, JOINT_STATES, EVENTS, DIAGNOSTICS),
+             publishes=(SIM_TIP_POSE, SIM_TARGETS, SCENE, JOINT_STATES, EVENTS, DIAGNOSTICS,
+                        COMMAND_RECEIVED),
              subscribes=(COMMAND, ENTRY_AIM),
              gate=Gate(SIM_TIP_POSE, 'publish_period', 0.0, catches_up=True), managed=True),
     # Its gate is its status, not its samples: with latency or dropouts (docs/world.md) a

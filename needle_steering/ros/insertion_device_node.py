@@ -67,7 +67,7 @@ from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersR
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
-from std_msgs.msg import String
+from std_msgs.msg import Header, String
 import yaml
 
 from . import graph
@@ -206,8 +206,10 @@ class InsertionDeviceNode(LifecycleNode):
         self._diag_pub = endpoints.publisher(graph.DIAGNOSTICS)
         self._command_sub = endpoints.subscription(graph.COMMAND, self._on_command)
         self._aim_sub = endpoints.subscription(graph.ENTRY_AIM, self._on_aim)
+        self._received_pub = endpoints.publisher(graph.COMMAND_RECEIVED)
         self._endpoints = [self._tip_pub, self._targets_pub, self._scene_pub, self._joints_pub,
-                           self._events_pub, self._diag_pub, self._command_sub, self._aim_sub]
+                           self._events_pub, self._diag_pub, self._command_sub, self._aim_sub,
+                           self._received_pub]
         self._scene_pub.publish(String(data=scene_text))
         self._ticks = create_ticks(self, publish_period, self._on_tick)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
@@ -282,32 +284,39 @@ class InsertionDeviceNode(LifecycleNode):
     # -- messages in ------------------------------------------------------------------------
 
     def _on_command(self, msg) -> None:
+        outcome = self._take_command(msg)
+        receipt = Header(stamp=msg.header.stamp, frame_id=outcome)
+        self._received_pub.publish(receipt)
+
+    def _take_command(self, msg) -> str:
+        """Queue a command for its boundary or refuse it; return what was done with it."""
         try:
             command = interval_command_from_msg(msg)
             phases = command_from_msg(msg)
         except ValueError as exc:
             self._refuse('commands_rejected', f'command rejected: {exc}')
-            return
+            return 'rejected'
         stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
         duration_ns = stamp_to_nanoseconds(msg.points[-1].time_from_start)
         self._counts['commands_received'] += 1
         if not self._active:
             self._refuse('commands_inactive', f'command for {stamp_ns / _NS_PER_S:g} s '
                          'refused: the device is not active (holding)')
-            return
+            return 'inactive'
         if stamp_ns % self._delta_ns or abs(duration_ns - self._delta_ns) > 1:
             self._refuse('commands_rejected', f'command at {stamp_ns / _NS_PER_S:g} s for '
                          f'{duration_ns / _NS_PER_S:g} s is not one interval of the grid')
-            return
+            return 'rejected'
         if self._last_boundary_ns is not None and stamp_ns <= self._last_boundary_ns:
             self._refuse('commands_late', f'command for {stamp_ns / _NS_PER_S:g} s arrived '
                          'after its interval began: refused')
-            return
+            return 'late'
         # The phase schedule in whole ns from the start, as the message gives it.
         starts = [stamp_to_nanoseconds(p.time_from_start) for p in msg.points]
         self._commands[stamp_ns] = (command, list(zip(starts, phases)))
         for extra in sorted(self._commands)[_COMMAND_QUEUE:]:
             del self._commands[extra]
+        return 'queued'
 
     def _on_aim(self, msg) -> None:
         try:
