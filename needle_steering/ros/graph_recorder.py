@@ -27,8 +27,10 @@ from .interfaces import message_type
 from .qos import qos_to_rosbag2, RECORDING_DEPTH, recording_qos, TOPIC_QOS
 from ..bagio import BagWriter, DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD_S
 
-# Never recorded unless named: every node's log and parameter-event topics.
-DEFAULT_EXCLUDED = ('/rosout', '/parameter_events')
+# Never recorded unless named: every node's log and parameter-event topics, and the nodes'
+# endpoint match reports (ros/matches.py; relative: the recorder's namespace), graph upkeep
+# as those are.
+DEFAULT_EXCLUDED = ('/rosout', '/parameter_events', 'needle/endpoint_matches')
 DISCOVER_PERIOD_S = 0.1
 
 
