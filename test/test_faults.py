@@ -379,8 +379,16 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
     assert int(diagnostics_values(contents, 'replanner')['deadline_misses']) >= DELAY_FOR
     step = 0.04  # the clock step: a log time is the orchestrator's clock at arrival
     sent = commands(contents)
-    late = [c for arrival, c in sent if arrival > c.stamp + step]
+    # Late as the device got them (its receipts, needle/command_received): the recorder's copy
+    # of a command may come in time while the device's comes after its interval began.
+    receipts = {round(seconds(m.message.stamp), 6): m.message.frame_id
+                for m in contents.topic('/needle/command_received')}
+    assert len(receipts) == len(sent)
+    late = [c for _, c in sent if receipts[round(c.stamp, 6)] == 'late']
     assert len(late) >= DELAY_FOR
+    # Every command the recorder had late, the device had late too.
+    assert all(receipts[round(c.stamp, 6)] == 'late' for arrival, c in sent
+               if arrival > c.stamp + step)
     # The device's joint state at each interval boundary (it also reports each change of the
     # joint velocities inside an interval: the duty-cycle spins).
     joints = {round(seconds(m.message.header.stamp), 6): m.message.velocity[0]
@@ -398,9 +406,9 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
     inserted = [t for t, v in joints.items() if v > 0.0]
     assert inserted, 'nothing was inserted at all'
     for t in inserted:
-        assert arrivals[t] <= t + step, (t, arrivals[t])
+        assert arrivals[t] <= t + step and receipts[t] == 'queued', (t, arrivals[t])
     refused = int(diagnostics_values(contents, 'insertion_device')['commands_late'])
-    assert refused >= len([c for c in late if c.kind == 'insert'])
+    assert refused == len(late)
     # The replanner saw from the joint state which motions were not executed, took them back
     # and went on from where the needle was: every target reached, within 1 mm.
     # Which commands the delays make late depends on the wall clock of this free run: when
