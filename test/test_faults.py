@@ -383,12 +383,15 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
     # of a command may come in time while the device's comes after its interval began.
     receipts = {round(seconds(m.message.stamp), 6): m.message.frame_id
                 for m in contents.topic('/needle/command_received')}
-    assert len(receipts) == len(sent)
-    late = [c for _, c in sent if receipts[round(c.stamp, 6)] == 'late']
+    end = tip_series(contents)[0][-1]  # the run's last truth stamp [s]
+    # Each command whose interval came before the end has its receipt (the last one, sent
+    # as the run stops, may not).
+    assert all(round(c.stamp, 6) in receipts for _, c in sent if c.stamp <= end), end
+    late = [c for _, c in sent if receipts.get(round(c.stamp, 6)) == 'late']
     assert len(late) >= DELAY_FOR
     # Every command the recorder had late, the device had late too.
     assert all(receipts[round(c.stamp, 6)] == 'late' for arrival, c in sent
-               if arrival > c.stamp + step)
+               if arrival > c.stamp + step and c.stamp <= end)
     # The device's joint state at each interval boundary (it also reports each change of the
     # joint velocities inside an interval: the duty-cycle spins).
     joints = {round(seconds(m.message.header.stamp), 6): m.message.velocity[0]
