@@ -36,6 +36,8 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <!-- The database has no key of `mcap` alone; mcap-ros2-support installs it (pip). -->
   <exec_depend>mcap-ros2-support</exec_depend>
+  <!-- The live view of `run` (the live extra; imported only when it is asked for). -->
+  <exec_depend>python3-foxglove-sdk-pip</exec_depend>
   <!-- The pytest plugin needle_steering.testing (a pytest11 entry point). -->
   <exec_depend>python3-pytest</exec_depend>
 

@@ -16,6 +16,7 @@ setup(
         ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/config/scenes', glob('config/scenes/*.yaml')),
         ('share/' + package_name + '/config/studies', glob('config/studies/*.yaml')),
+        ('share/' + package_name + '/config/foxglove', glob('config/foxglove/*.json')),
     ],
     python_requires='>=3.10',
     # rclpy and the message packages come from a sourced ROS 2 Jazzy, or from the PyPI
@@ -38,6 +39,8 @@ setup(
         # `needle-steering study`: runs on a local or remote Dask cluster.
         'study': ['distributed>=2024.1'],
         'test': ['pytest', 'pytest-timeout', 'hypothesis', 'flake8', 'pydocstyle'],
+        # `run --foxglove`: the live view over the Foxglove WebSocket protocol (live.py).
+        'live': ['foxglove-sdk>=0.30'],
     },
     zip_safe=True,
     maintainer='needle_steering maintainers',

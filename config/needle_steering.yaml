@@ -4,6 +4,7 @@
 /**/insertion_device:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    reliable_sensors: false  # tip poses subscribed reliable (run sets it: lockstep)
     world: ''               # world preset overriding the scene's (docs/world.md)
     seed: 0
     delta: 1.0              # interval Delta [s]
@@ -15,6 +16,7 @@
 /**/ultrasound_tracker:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    reliable_sensors: false  # tip poses subscribed reliable (run sets it: lockstep)
     world: ''               # world preset overriding the scene's (docs/world.md)
     seed: 0
     # Fault injection, off here (the fault tests turn it on):
@@ -23,10 +25,14 @@
     fault_nan_rate: 0.0          # fraction of tip poses with a NaN position
     fault_outlier_rate: 0.0      # fraction of tip poses moved by fault_outlier_distance
     fault_outlier_distance: 0.01  # [m]
+    # Set by the orchestrator when it restarts the tracker (respawn.py):
+    resume: false
+    resume_subscribers: 0
 
 /**/curvature_estimator:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    reliable_sensors: false  # tip poses subscribed reliable (run sets it: lockstep)
     delta: 1.0
     estimation_interval: 1.0  # [s], appendix B: about one second of tracked positions
     window_intervals: 6
@@ -36,10 +42,15 @@
     tissue_rel_std: 0.05
     position_noise: 0.0       # [m], 0: the scene's tracking.position_noise
     fallback_s: 0.08          # [s]
+    # Set by the orchestrator when it restarts the estimator (respawn.py); 0: a fresh start
+    resume_kappa: 0.0         # [1/m]
+    resume_kappa_std: 0.0     # [1/m]
+    resume_stamp: 0.0         # [s]
 
 /**/replanner:
   ros__parameters:
     scene_file: config/scenes/biopsy-3d-7-moving.yaml
+    reliable_sensors: false  # tip poses subscribed reliable (run sets it: lockstep)
     seed: 0
     delta: 1.0
     strategy: multi

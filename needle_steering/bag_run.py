@@ -8,10 +8,12 @@ rest: `/sim/scene` (std_msgs/String, the scene YAML; target names and obstacles,
 clearance) and `/diagnostics` statuses named 'replanner' with a key 'replan_latency_s' (one
 per replanning). Without them, a scene file given by the caller names them; else targets are
 named by their index and clearance and latencies are null. The strategy and seed come from
-the `procedure_started` event's fields. Times are message header stamps (the nodes' clock,
-simulated time under `/clock`), the time base of the events. A bag recorded under a namespace
-(`run --namespace NS`: /NS/needle/events, ...) is read under the contract's names. No ROS
-client library is needed: the message objects are rosbags', read by field name.
+the `procedure_started` event's fields. Deaths and restarts of node processes (`node_died`,
+`node_restarted` events, respawn.py) are listed as `node_events`. Times are message header
+stamps (the nodes' clock, simulated time under `/clock`), the time base of the events. A bag
+recorded under a namespace (`run --namespace NS`: /NS/needle/events, ...) is read under the
+contract's names. No ROS client library is needed: the message objects are rosbags', read by
+field name.
 
 Below the commands that read bags (report, run, replay).
 """
@@ -34,8 +36,11 @@ from .core.scene import parse_scene, Scene
 TIP_TOPIC = '/sim/tip_pose'
 TARGETS_TOPIC = '/sim/targets'
 EVENTS_TOPIC = '/needle/events'
+NODE_EVENTS = ('node_died', 'node_restarted')  # respawn.py
 SCENE_TOPIC = '/sim/scene'
 DIAGNOSTICS_TOPIC = '/diagnostics'
+# What a report reads (extract_run); the rest of a bag need not be decoded for it.
+REPORT_TOPICS = (TIP_TOPIC, TARGETS_TOPIC, EVENTS_TOPIC, SCENE_TOPIC, DIAGNOSTICS_TOPIC)
 LATENCY_STATUS = 'replanner'
 LATENCY_KEY = 'replan_latency_s'
 DEADLINE_MISSES_KEY = 'deadline_misses'
@@ -210,7 +215,7 @@ def report_from_bag(run: BagRun) -> dict:
                                            run.tip_positions)
     strategy = started.get('strategy') if started else None
     seed = started.get('seed') if started else None
-    return compute_report(
+    report = compute_report(
         run.scene.name if run.scene is not None else None,
         strategy if isinstance(strategy, str) else None,
         seed if isinstance(seed, int) and not isinstance(seed, bool) else None,
@@ -218,3 +223,17 @@ def report_from_bag(run: BagRun) -> dict:
         run.events, clearance, run.latencies, end - start,
         deadline_misses=run.deadline_misses,
         world=run.scene.world.preset if run.scene is not None else None)
+    report['node_events'] = node_events(run.events)
+    return report
+
+
+def node_events(events: list[dict]) -> list[dict]:
+    """
+    Return the deaths and restarts of node processes among a run's events (respawn.py).
+
+    Only what the simulated run fixes (node, stamp, exit, restart number), not the wall
+    time or process id, so two runs killed at the same time report the same.
+    """
+    keys = ('event', 'node', 'stamp', 'exit', 'restart')
+    return [{key: event.get(key) for key in keys if key in event} for event in events
+            if event.get('event') in NODE_EVENTS]

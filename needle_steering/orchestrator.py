@@ -32,8 +32,10 @@ active. `--namespace NS` starts every node under /NS with its clock remapped to 
 the orchestrator's own node, recording and clock there too (rosenv.qualify).
 
 Waiting for the graph is by counts (nodes, endpoints, matched publishers and subscriptions),
-never by sleeping. A node that exits during the run stops the others; the bag is closed (so it
-reads up to the fault) and the command exits 1 naming the node and its exit code.
+never by sleeping. A dead tracker or estimator is restarted (`--respawn`, respawn.py) while the
+clock holds; any other node that exits during the run, or one past its restarts, stops the
+others; the bag is closed (so it reads up to the fault) and the command exits 1 naming the node
+and its exit code.
 """
 
 from __future__ import annotations
@@ -59,15 +61,15 @@ from typing import IO
 import yaml
 
 from .cmdline import BadInput, check_output, int_arg, positive_float, resolve_scene, speed_arg
-from .ros.graph import (Gate, NODE_NAMES, NODE_SPECS, NodeSpec,  # noqa: F401 (Gate: API)
-                        TRACKER_STATUS, TRUTH_NODES)
+from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F401 (Gate)
+                        NODE_SPECS, NodeSpec, TRACKER_STATUS, TRUTH_NODES)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
                      clock_topic, environment, init_ros, network_environment, qualify)
+from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
 
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
 TRANSITION_TIMEOUT_S = 30.0    # wall [s] for a managed node to answer a lifecycle transition
-SETTLE_S = 0.5                 # wall [s] spun after it connects, before the first clock step
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
 STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
@@ -366,6 +368,8 @@ class RunOutcome:
     gate_stalls: dict[str, int] = field(default_factory=dict)
     message_counts: dict[str, int] = field(default_factory=dict)
     exit_codes: dict[str, int | None] = field(default_factory=dict)
+    restarts: list = field(default_factory=list)  # respawn.Restart, in order
+    startup_s: float | None = None  # wall [s] from the start to the first clock step
 
     @property
     def speed(self) -> float:
@@ -395,6 +399,9 @@ class RunConfig:
     startup_timeout_s: float = STARTUP_TIMEOUT_S
     stall_timeout_s: float = GATE_TIMEOUT_S
     world: str | None = None        # a world preset overriding the scene's (truth nodes only)
+    max_restarts: int = DEFAULT_MAX_RESTARTS  # per respawnable node (respawn.py); 0: none
+    foxglove_port: int | None = None  # serve the run live to Foxglove (live.py); None: no
+    foxglove_host: str = '127.0.0.1'
 
 
 class NodeDied(Exception):
@@ -471,8 +478,16 @@ class ClosedLoopRun:
         self.plan = timer_plan(self.scene, self.params, config.delta_s, config.specs)
         self.processes: list[NodeProcess] = []
         self._progress = Progress(progress, self.scene.target_names())
+        self._progress_stream = progress
         self._graph: dict[str, dict] = {}
         self._sim_time_s = 0.0
+        self._env: Mapping[str, str] = {}
+        self.respawn: Respawner | None = None
+        self.live = None  # live.LiveView with --foxglove
+        self.matches = None  # ros/matches.MatchWatcher, once the driver exists
+        self.startup_s: float | None = None  # wall [s] from execute() to the first clock step
+        self.phases: dict[str, float] = {}  # start-up phase -> wall [s] since execute()
+        self._wall0 = time.monotonic()
 
     # --- Graph ------------------------------------------------------------------------------
 
@@ -484,6 +499,8 @@ class ClosedLoopRun:
             'seed': int(self.config.seed),
             'strategy': self.config.strategy,
             'delta': self.plan.delta_s,  # one interval for all, whatever the file says
+            # Every tip pose reaches every node: the lockstep clock waits for them (qos.py).
+            'reliable_sensors': True,
         }
         if self.config.gated:
             # The clock waits for every command, so no wall budget: each update plans as in
@@ -538,6 +555,28 @@ class ClosedLoopRun:
             if matched < expected:
                 missing.append(f'recording {topic}: matched {matched} of {expected} publishers')
         return missing
+
+    def reporting(self) -> list[str]:
+        """Return the nodes that report their endpoint matches: the project's own modules."""
+        from .ros.graph import SPECS
+        return [spec.name for spec in self.config.specs
+                if spec.name in SPECS and spec.module == SPECS[spec.name].module]
+
+    def receipts(self) -> bool:
+        """Whether the device acknowledges each command (the project's own device does)."""
+        return 'insertion_device' in self.reporting()
+
+    def unmatched(self) -> list[str]:
+        """
+        Return the endpoints that have not matched their peers yet, as the nodes report them.
+
+        A node started from another module (`--node`) does not report; its peers' reports
+        still cover the pairs it is in.
+        """
+        from .ros.qos import TOPIC_TYPES
+        if self.matches is None:
+            return []
+        return self.matches.unmatched(self.config.specs, TOPIC_TYPES, self.reporting())
 
     def _endpoints(self, driver, name: str) -> tuple[set[str], set[str]]:
         namespace = self.config.namespace
@@ -628,23 +667,45 @@ class ClosedLoopRun:
 
     def start_processes(self, env: Mapping[str, str]) -> None:
         """Start every node process and write processes.json (name, pid, argv)."""
-        parameters = self.node_parameters()
+        self._env = env
         for spec in self.config.specs:
-            own = dict(parameters)
-            if self.config.world and spec.name in TRUTH_NODES:
-                own['world'] = self.config.world   # the controllers never get the world
-            argv = node_command(spec, own, self.config.params_file, self.config.namespace)
-            self.processes.append(
-                NodeProcess(spec, argv, env, self.config.log_dir / f'{spec.name}.log'))
+            self.processes.append(self._start_node(spec, {}, f'{spec.name}.log'))
+        self._write_processes()
+
+    def _start_node(self, spec: NodeSpec, extra: Mapping[str, object],
+                    log_name: str) -> NodeProcess:
+        """Start one node process: the run's parameters, namespace and remaps, plus `extra`."""
+        own = {**self.node_parameters(), **extra}
+        if self.config.world and spec.name in TRUTH_NODES:
+            own['world'] = self.config.world   # the controllers never get the world
+        argv = node_command(spec, own, self.config.params_file, self.config.namespace)
+        return NodeProcess(spec, argv, self._env, self.config.log_dir / log_name)
+
+    def _write_processes(self) -> None:
         _write_json(self.config.log_dir / 'processes.json',
                     [{'name': p.name, 'pid': p.pid, 'argv': p.argv} for p in self.processes])
 
-    def check_processes(self) -> None:
-        """Raise NodeDied for the first node process that has exited."""
-        for process in self.processes:
+    def check_processes(self) -> bool:
+        """
+        Restart a dead tracker or estimator (respawn.py); raise NodeDied for another death.
+
+        :returns: whether a node was restarted (the clock held meanwhile)
+        """
+        restarted = False
+        for index, process in enumerate(self.processes):
             code = process.poll()
-            if code is not None:
+            if code is None:
+                continue
+            if self.respawn is None or not self.respawn.may_restart(process.name):
+                if self.respawn is not None:
+                    self.respawn.died(process, code, self._sim_time_s)
                 raise NodeDied(process, code)
+            self.processes[index] = self.respawn.restart(process, code, self._sim_time_s)
+            self._write_processes()
+            restarted = True
+        if self.respawn is not None:
+            self.respawn.poll()
+        return restarted
 
     def _wait(self, driver, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """
@@ -652,12 +713,19 @@ class ClosedLoopRun:
 
         Each slice that ends unsatisfied repeats the clock (ClockDriverNode.repeat_clock).
         """
+        gate = timeout_s == self.config.stall_timeout_s  # a gate's wait, not the end grace
+        if gate and self.respawn is not None:  # longer just after a restart (respawn.py)
+            timeout_s = self.respawn.wait_limit(timeout_s, self._sim_time_s, self.plan.delta_s)
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
             if driver.wait(predicate, min(0.05, max(remaining, 0.0))):
                 return True
-            self.check_processes()
+            if self.check_processes():  # the clock held for the restart
+                if gate:
+                    timeout_s = self.respawn.wait_limit(timeout_s, self._sim_time_s,
+                                                        self.plan.delta_s)
+                deadline = time.monotonic() + timeout_s
             driver.repeat_clock()
             if remaining <= 0.0:
                 return False
@@ -671,15 +739,17 @@ class ClosedLoopRun:
         from rclpy.experimental import EventsExecutor
 
         from .ros.clock_driver import ClockDriverNode
+        from .ros.matches import MatchWatcher
         from .ros.qos import TOPIC_TYPES
 
         config = self.config
         env = child_environment(config.domain_id, config.discovery_range,
                                 static_peers=config.static_peers)
         context = Context()
-        wall0 = time.monotonic()
+        wall0 = self._wall0 = time.monotonic()
         outcome = RunOutcome('interrupted', 'interrupted')
         gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
+        self._start_live_view()
         with environment(network_environment(config.discovery_range, config.static_peers)):
             init_ros(context, config.domain_id)
             # The events executor costs this process 2.5x less CPU per message than the
@@ -689,9 +759,17 @@ class ClosedLoopRun:
             stop_spinning = threading.Event()
             spinner = threading.Thread(target=_spin, args=(executor, stop_spinning), daemon=True)
             try:
-                driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, gates, context=context,
+                watched = gates + ([COMMAND_RECEIVED] if self.receipts() else [])
+                driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, watched, context=context,
                                          namespace=config.namespace)
                 config.log_dir.mkdir(parents=True, exist_ok=True)
+                self.respawn = Respawner(config.specs, config.max_restarts, self._start_node,
+                                         gated=config.gated,
+                                         rejoin_timeout_s=config.startup_timeout_s,
+                                         namespace=config.namespace)
+                self.matches = MatchWatcher(driver)
+                self.respawn.attach(driver, self.matches)
+                self._attach_monitors(driver)
                 executor.add_node(driver)
                 spinner.start()
                 self.start_processes(env)
@@ -699,10 +777,14 @@ class ClosedLoopRun:
             except NodeDied as exc:
                 outcome = RunOutcome('node_died', str(exc), dead_node=exc.process.name,
                                      exit_code=exc.code, sim_time_s=self._sim_time_s)
+            except RestartFailed as exc:
+                outcome = RunOutcome('node_died', str(exc), sim_time_s=self._sim_time_s)
             except KeyboardInterrupt:
                 outcome = RunOutcome('interrupted', 'interrupted', sim_time_s=self._sim_time_s)
             finally:
                 outcome.exit_codes = stop_processes(self.processes)
+                if self.respawn is not None:
+                    outcome.restarts = list(self.respawn.history)
                 stop_spinning.set()  # the spinner's loop ends within one spin timeout
                 spinner.join(timeout=STOP_GRACE_S)
                 executor.shutdown()
@@ -712,12 +794,40 @@ class ClosedLoopRun:
                     outcome.message_counts = driver.message_counts
                     driver.destroy_node()  # closes the bag: metadata.yaml, readable
                 rclpy.try_shutdown(context=context)
+                if self.live is not None:
+                    self.live.stop()
         if outcome.wall_time_s == 0.0:
             outcome.wall_time_s = time.monotonic() - wall0
         return outcome
 
+    def _attach_monitors(self, driver) -> None:
+        """Add the truth monitor and, with --foxglove, the live view (before spinning)."""
+        from .ros.targeting_monitor import TargetingMonitor
+        driver.add_listener(TargetingMonitor(driver, self.scene.target_names()).on_message)
+        if self.live is not None:
+            driver.add_listener(self.live.forward)
+
+    def _start_live_view(self) -> None:
+        """With --foxglove, listen before anything is written (BadInput: the port is taken)."""
+        if self.config.foxglove_port is None:
+            return
+        from .live import LiveView
+        from .ros.qos import TOPIC_TYPES
+        self.live = LiveView(TOPIC_TYPES, self.config.foxglove_host, self.config.foxglove_port,
+                             namespace=self.config.namespace)
+        if self._progress_stream is not None:
+            print(f'Foxglove live view: {self.live.url} (Open connection, Foxglove WebSocket; '
+                  'layout config/foxglove/needle_steering.json)', file=self._progress_stream,
+                  flush=True)
+
+    def _phase(self, name: str) -> None:
+        """Note a start-up phase's wall time since execute() (logs/startup.json)."""
+        self.phases[name] = round(time.monotonic() - self._wall0, 3)
+        _write_json(self.config.log_dir / 'startup.json', self.phases)
+
     def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
         config, plan = self.config, self.plan
+        self._phase('processes_started')
         # Managed nodes first: their endpoints come at configure, and the clock may only
         # start once they are active.
         # (A node that does not come up is reported with the rest of the graph below.)
@@ -728,23 +838,32 @@ class ClosedLoopRun:
                 self._wait(driver, lambda: False, 0.05)
                 managed = self.is_managed(driver, spec)
             if managed:
+                self._phase(f'{spec.name}_in_graph')
                 try:
                     self.bring_up(driver, spec)
                 except RuntimeError as exc:
                     return RunOutcome('not_connected', str(exc))
-        remaining = max(deadline - time.monotonic(), 0.0)
-        if not self._wait(driver, lambda: not self.missing(driver), remaining):
-            missing = self.missing(driver)
+                self._phase(f'{spec.name}_active')
+        # Connected: the orchestrator's view of the graph is complete, and so is every node's
+        # own (each endpoint matched with its peers, as the nodes report: ros/matches.py). A
+        # message sent before its subscriber matched would be lost to it and hold the clock.
+        if not self._wait(driver, lambda: not self.missing(driver),
+                          max(deadline - time.monotonic(), 0.0)):
+            return RunOutcome('not_connected', 'the graph did not connect within '
+                              f'{config.startup_timeout_s:g} s: '
+                              + '; '.join(self.missing(driver)))
+        self._phase('graph_connected')
+        if not self._wait(driver, lambda: not self.missing(driver) and not self.unmatched(),
+                          max(deadline - time.monotonic(), 0.0)):
+            missing = self.missing(driver) + self.unmatched()
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))
+        self._phase('endpoints_matched')
         self.snapshot_graph(driver, 'connected')
-        # The graph's counts come from discovery; the nodes' own subscriptions may still be
-        # matching, and a best-effort first sample sent then is lost (a 5 s gate stall at
-        # t = 0 under load). Spin a moment for them before the clock starts.
-        settle_until = time.monotonic() + SETTLE_S
-        self._wait(driver, lambda: time.monotonic() >= settle_until, 2.0 * SETTLE_S)
+        self.startup_s = time.monotonic() - self._wall0
         step, timeout_ns = plan.step_ns, seconds_to_ns(config.timeout_s)
         gates = [topic for topic in gates if config.gated and topic in plan.gate_periods_ns]
+        receipts = self.receipts()
         waited = plan.gate_ticks(config.specs)  # the newest tick waited for, per gate [ns]
         stalls = dict.fromkeys(gates, 0)
         open_gate: dict[str, int] = {}  # topic -> arrivals when its gate opened
@@ -769,7 +888,9 @@ class ClosedLoopRun:
                     continue
                 del owed[topic]
                 if not self._wait(driver, lambda topic=topic, stamp=stamp: driver.done
-                                  or driver.progress_ns(topic) >= stamp,
+                                  or (driver.progress_ns(topic) >= stamp and (
+                                      topic != COMMAND or not receipts
+                                      or driver.progress_ns(COMMAND_RECEIVED) >= stamp)),
                                   config.stall_timeout_s):
                     stalls[topic] += 1
             if config.speed is not None:
@@ -792,9 +913,12 @@ class ClosedLoopRun:
                         continue  # still silent: the gate stays open
                     del open_gate[topic]
                 stamp = tick + plan.gate_ahead_ns.get(topic, 0)
+                # A command counts once the device has it, not the recorder (graph.py).
+                receipt = topic == COMMAND and receipts
 
-                def arrived(topic=topic, stamp=stamp) -> bool:
-                    return driver.progress_ns(topic) >= stamp
+                def arrived(topic=topic, stamp=stamp, receipt=receipt) -> bool:
+                    return driver.progress_ns(topic) >= stamp and (
+                        not receipt or driver.progress_ns(COMMAND_RECEIVED) >= stamp)
 
                 if self._wait(driver, lambda: arrived() or driver.done, config.stall_timeout_s):
                     if not arrived():
@@ -814,7 +938,8 @@ class ClosedLoopRun:
         message = ('procedure done' if status == 'done'
                    else f'timed out at {config.timeout_s:g} s simulated before procedure_done')
         return RunOutcome(status, message, sim_time_s=t / NS_PER_S, wall_time_s=wall,
-                          gate_stalls={k: v for k, v in stalls.items() if v})
+                          gate_stalls={k: v for k, v in stalls.items() if v},
+                          startup_s=self.startup_s)
 
     @staticmethod
     def _speed(t_ns: int, start: float) -> float:
@@ -883,6 +1008,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--world', metavar='PRESET',
                         help='world preset overriding the scene\'s: ideal, clinical or hard '
                         '(docs/world.md; given to the device and tracker nodes only)')
+    parser.add_argument('--respawn', type=int_arg(0, 100), default=DEFAULT_MAX_RESTARTS,
+                        metavar='N', help='restart a dead ultrasound_tracker or '
+                        'curvature_estimator process at most N times each, the clock holding '
+                        'meanwhile (default: %(default)s; 0: any death stops the run)')
+    parser.add_argument('--foxglove', type=int_arg(0, 65535), nargs='?', const=8765,
+                        metavar='PORT', help='serve the run live to the Foxglove app over a '
+                        'WebSocket on PORT (default 8765; 0: any free port), the topics and '
+                        'types of the bag (needs foxglove-sdk: the live extra)')
+    parser.add_argument('--foxglove-host', default='127.0.0.1', metavar='ADDR',
+                        help='address the live view listens on (default: 127.0.0.1, this '
+                        'machine only; 0.0.0.0: every interface)')
     parser.add_argument('--node', type=_node_arg, action='append', default=[],
                         metavar='NAME=MODULE', help='run node NAME from another python module '
                         'or script (e.g. a modified node under test); repeatable')
@@ -910,6 +1046,9 @@ def run(args: argparse.Namespace) -> int:
     if args.free_run and args.speed is None:
         raise BadInput('--free-run needs a --speed')
     specs = node_specs(dict(args.node))
+    if args.foxglove is not None:
+        from .live import check_available
+        check_available()  # exit 2 before anything starts
     params_file = Path(args.params) if args.params else default_params_file()
     load_params_file(params_file)
     domain = args.domain_id if args.domain_id is not None else choose_domain_id()
@@ -926,7 +1065,8 @@ def run(args: argparse.Namespace) -> int:
         discovery_range=args.discovery_range, static_peers=args.static_peers,
         namespace=args.namespace, specs=tuple(specs), gated=not args.free_run,
         startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
-        world=args.world)
+        world=args.world, max_restarts=args.respawn, foxglove_port=args.foxglove,
+        foxglove_host=args.foxglove_host)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     where = '' if args.namespace == '/' else f' under {args.namespace}'
     print(f'scene {closed_loop.scene.name}: {len(specs)} nodes{where} on ROS_DOMAIN_ID={domain} '
@@ -974,6 +1114,9 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
     truth = closed_loop.scene.world.tracker
     lossy = truth.dropout_rate > 0.0 or truth.latency_s > 0.0
     kept_up = tracker if ticks is None or not lossy else ticks
+    if outcome.startup_s is not None:
+        print(f'first clock step after {outcome.startup_s:.2f} s wall (processes, discovery, '
+              'every endpoint matched)', file=err)
     print(f'{outcome.message}: {outcome.sim_time_s:.2f} s simulated in '
           f'{outcome.wall_time_s:.2f} s wall ({outcome.speed:.1f}x); tracker messages '
           f'{tracker} of {expected}'
@@ -983,6 +1126,14 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
         tracker = kept_up
         print(f'warning: {expected - tracker} of {expected} tracker samples were not recorded '
               '(the nodes did not keep up)', file=err)
+    for record in outcome.restarts:
+        if record.restart is None:
+            continue
+        down = record.down_wall_s
+        print(f'warning: node {record.node} died at {record.stamp_s:.2f} s simulated '
+              f'({record.exit}); restarted ({record.restart} of {config.max_restarts})'
+              + (f', back after {down:.2f} s wall' if down is not None else ', never rejoined'),
+              file=err)
     for topic, count in outcome.gate_stalls.items():
         print(f'warning: {topic} fell silent {count} time(s) for {config.stall_timeout_s:g} s; '
               'the clock went on without it', file=err)
@@ -1012,12 +1163,13 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
 
 def _print_report(bag: Path, scene_file: Path) -> None:
     """Print the report of the recorded bag (report_cli), or why there is none."""
-    from .bagio import read_bag, without_namespace
     from .core.report import format_report
     from .core.scene import load_scene
-    from .bag_run import extract_run, report_from_bag
+    from .bag_run import extract_run, open_bag, REPORT_TOPICS, report_from_bag
     try:
-        contents = without_namespace(read_bag(bag))
+        # Only what the report reads: decoding the whole bag took most of the time from
+        # procedure_done to the exit (BENCHMARKS.md, issue 11).
+        contents = open_bag(bag, REPORT_TOPICS)
         report = report_from_bag(extract_run(contents, load_scene(scene_file)))
     except (BadInput, OSError, ValueError) as exc:
         print(f'no report: {exc}')

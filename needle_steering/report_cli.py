@@ -7,10 +7,11 @@ from `/needle/events`, and computes the report of core.report. Optional topics f
 rest: `/sim/scene` (std_msgs/String, the scene YAML; target names and obstacles, so the
 clearance) and `/diagnostics` statuses named 'replanner' with a key 'replan_latency_s' (one
 per replanning). Without them, `--scene` names the scene file; else targets are named by
-their index and clearance and latencies are null. The strategy and seed come from the
-`procedure_started` event's fields. Times are message header stamps (the nodes' clock,
-simulated time under `/clock`), the time base of the events. No ROS client library is
-needed: the message objects are rosbags', read by field name.
+their index and clearance and latencies are null. Deaths and restarts of node processes
+(`node_died`, `node_restarted` events, respawn.py) are listed as `node_events`. The strategy
+and seed come from the `procedure_started` event's fields. Times are message header stamps
+(the nodes' clock, simulated time under `/clock`), the time base of the events. No ROS client
+library is needed: the message objects are rosbags', read by field name.
 """
 
 from __future__ import annotations

@@ -4,9 +4,10 @@ Faults in a ROS run: dead nodes, a silent or lying tracker, a replanner late for
 Each test runs `needle-steering run short-3d-2 --record` as a process of its own (as users do)
 with a fault injected, then reads the bag back:
 
-- kill -9 of each node in turn while the needle is inserting: the needle stops within two
-  intervals (nothing moves at all once the device is dead), the orchestrator stops the other
-  nodes, closes the bag and exits 1 naming the node, and `report` reads the bag up to the fault;
+- kill -9 of each node in turn while the needle is inserting (`--respawn 0`; test_respawn.py
+  has the restarts): the needle stops within two intervals (nothing moves at all once the
+  device is dead), the orchestrator stops the other nodes, closes the bag and exits 1 naming
+  the node, and `report` reads the bag up to the fault;
 - the tracker's fault parameters (a 2 s gap, NaN and outlier tip poses): the estimator and the
   replanner reject the bad poses, no insertion is commanded on stale or outlying data (the
   intervals planned in the gap are holds, and the device holds in them), and the procedure
@@ -197,7 +198,10 @@ def test_kill_9_mid_run(victim, tmp_path, ros_context, spin, wait_for, capsys):
     params = write_params(tmp_path / 'params.yaml', {})
     # At most 4x real time (still lockstep, exact): at full speed the needle reaches the kill
     # depth within a wall second of the start, before the probe may have discovered the device.
-    proc = start(run_command(bag, params, '--speed', str(KILL_SPEED)), tmp_path / 'out')
+    # --respawn 0: every death stops the run (test_respawn.py restarts the tracker and the
+    # estimator).
+    proc = start(run_command(bag, params, '--speed', str(KILL_SPEED), '--respawn', '0'),
+                 tmp_path / 'out')
     try:
         assert wait_for(lambda: probe.state()[1] >= KILL_DEPTH or proc.poll() is not None,
                         timeout_s=RUN_TIMEOUT_S), 'the needle never got inserted'
@@ -375,8 +379,19 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
     assert int(diagnostics_values(contents, 'replanner')['deadline_misses']) >= DELAY_FOR
     step = 0.04  # the clock step: a log time is the orchestrator's clock at arrival
     sent = commands(contents)
-    late = [c for arrival, c in sent if arrival > c.stamp + step]
+    # Late as the device got them (its receipts, needle/command_received): the recorder's copy
+    # of a command may come in time while the device's comes after its interval began.
+    receipts = {round(seconds(m.message.stamp), 6): m.message.frame_id
+                for m in contents.topic('/needle/command_received')}
+    end = tip_series(contents)[0][-1]  # the run's last truth stamp [s]
+    # Each command whose interval came before the end has its receipt (the last one, sent
+    # as the run stops, may not).
+    assert all(round(c.stamp, 6) in receipts for _, c in sent if c.stamp <= end), end
+    late = [c for _, c in sent if receipts.get(round(c.stamp, 6)) == 'late']
     assert len(late) >= DELAY_FOR
+    # Every command the recorder had late, the device had late too.
+    assert all(receipts[round(c.stamp, 6)] == 'late' for arrival, c in sent
+               if arrival > c.stamp + step and c.stamp <= end)
     # The device's joint state at each interval boundary (it also reports each change of the
     # joint velocities inside an interval: the duty-cycle spins).
     joints = {round(seconds(m.message.header.stamp), 6): m.message.velocity[0]
@@ -394,9 +409,9 @@ def test_late_commands_are_never_executed(tmp_path, capsys):
     inserted = [t for t, v in joints.items() if v > 0.0]
     assert inserted, 'nothing was inserted at all'
     for t in inserted:
-        assert arrivals[t] <= t + step, (t, arrivals[t])
+        assert arrivals[t] <= t + step and receipts[t] == 'queued', (t, arrivals[t])
     refused = int(diagnostics_values(contents, 'insertion_device')['commands_late'])
-    assert refused >= len([c for c in late if c.kind == 'insert'])
+    assert refused == len(late)
     # The replanner saw from the joint state which motions were not executed, took them back
     # and went on from where the needle was: every target reached, within 1 mm.
     # Which commands the delays make late depends on the wall clock of this free run: when

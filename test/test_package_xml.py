@@ -16,6 +16,8 @@ ROSDEP_KEYS = {
     'flake8': 'python3-flake8', 'pydocstyle': 'pydocstyle',
     # The study command's Dask cluster: Debian's python3-distributed (it brings python3-dask).
     'dask': 'python3-distributed', 'distributed': 'python3-distributed',
+    # `run --foxglove` (the live extra, imported only then): a pip key, as for filterpy.
+    'foxglove': 'python3-foxglove-sdk-pip',
 }
 ROS_PACKAGES = {'rclpy', 'ament_index_python', 'builtin_interfaces', 'rcl_interfaces',
                 'lifecycle_msgs', 'std_msgs', 'geometry_msgs', 'nav_msgs', 'sensor_msgs',
@@ -30,7 +32,8 @@ def _imports(folder: str) -> set[str]:
                 found |= {alias.name.split('.')[0] for alias in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 found.add(node.module.split('.')[0])
-    return found - set(sys.stdlib_module_names) - {'needle_steering', '__future__'}
+    local = {path.stem for path in (ROOT / folder).rglob('*.py')}  # helpers beside the tests
+    return found - set(sys.stdlib_module_names) - local - {'needle_steering', '__future__'}
 
 
 def _depends(*tags: str) -> set[str]:

@@ -105,3 +105,36 @@ def test_sample_times_edges():
 def test_config_refuses_bad_values(kwargs):
     with pytest.raises(ValueError):
         TrackerConfig(**kwargs)
+
+
+@pytest.mark.parametrize('config', [
+    TrackerConfig(position_noise=2e-4, orientation_noise=0.01),
+    TrackerConfig(position_noise=1e-4, orientation_noise=0.0, target_noise=3e-4,
+                  dropout_rate=0.3),
+    TrackerConfig(position_noise=0.0, orientation_noise=0.02, target_noise=0.0, dof=5,
+                  dropout_rate=0.5)])
+@pytest.mark.parametrize('n_obstacles', [0, 2])
+def test_skip_samples_draws_what_the_samples_would(config, n_obstacles):
+    """A restarted tracker that skips k samples measures sample k as the first one did."""
+    from needle_steering.core.scene import Obstacle
+
+    obstacles = tuple(Obstacle(f'O{k}', 'sphere', center=np.array([0.0, 0.01 * k, 0.05]),
+                               radius=0.004) for k in range(n_obstacles))
+    targets = np.array([[0.0, 0.0, 0.08], [0.01, 0.0, 0.09], [0.0, 0.02, 0.1]])
+
+    def tracker():
+        return UltrasoundTracker(config, np.random.default_rng([7, 1]),
+                                 np.random.default_rng([7, 5]))
+
+    first = tracker()
+    samples = [first.sample(k / 25.0, _pose(), obstacles, targets) for k in range(12)]
+    restarted = tracker()
+    dropped = restarted.skip_samples(8, n_obstacles, len(targets))
+    assert dropped.tolist() == [s.dropped for s in samples[:8]]
+    for k, expected in enumerate(samples[8:], 8):
+        got = restarted.sample(k / 25.0, _pose(), obstacles, targets)
+        np.testing.assert_array_equal(got.tip, expected.tip)
+        np.testing.assert_array_equal(got.targets, expected.targets)
+        assert got.dropped == expected.dropped
+        for a, b in zip(got.obstacles, expected.obstacles):
+            np.testing.assert_array_equal(a.center, b.center)

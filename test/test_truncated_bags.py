@@ -24,7 +24,7 @@ import pytest
 from lifecycle_msgs.msg import State, TransitionEvent  # noqa: E402, I100
 from mcap.reader import make_reader  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
-from std_msgs.msg import String  # noqa: E402
+from std_msgs.msg import Header, String  # noqa: E402
 
 from needle_steering import bagio  # noqa: E402
 from needle_steering.cli import main  # noqa: E402
@@ -80,8 +80,12 @@ def recorded_run() -> list[tuple[str, int, object]]:
                     conv.positions_to_pose_array(scene.target_positions(t), stamp)))
         if k % 2 == 0:
             out.append(('/needle/tip_pose', t_ns + 3, conv.pose_to_msg(pose, stamp)))
-            out.append(('/needle/tracker_status', t_ns + 3,
+            out.append(('/needle/tracker_status', t_ns + 16,
                         conv.tracker_status_to_msg(t_ns, t_ns)))
+            # What the orchestrator's truth monitor publishes (ros/targeting_monitor.py).
+            error = conv.kappa_to_msg(CurvatureEstimate(
+                float(np.linalg.norm(pose[:3, 3] - t1)), 0.0, t, False, None), stamp)
+            out.append(('/sim/targeting_error', t_ns + 17, error))
         if t_ns % NS == 0:
             out += interval_messages(scene, t, stamp, pose, t1)
     out.sort(key=lambda m: m[1])
@@ -114,6 +118,9 @@ def interval_messages(scene, t: float, stamp, pose: np.ndarray, t1: np.ndarray) 
         ('/insertion_device/transition_event', t_ns + 14,
          TransitionEvent(timestamp=t_ns, start_state=State(id=3, label='active'),
                          goal_state=State(id=3, label='active'))),
+        ('/sim/needle_path', t_ns + 15, conv.plan_tree_to_markers([plan[:, :3, 3]], stamp)),
+        ('/needle/command_received', t_ns + 18,
+         Header(stamp=conv.seconds_to_stamp(t + 1.0), frame_id='queued')),
     ]
 
 

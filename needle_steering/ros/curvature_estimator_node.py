@@ -39,6 +39,14 @@ positions of the interval delivered by its end, as the in-process loop gives the
 that arrives later is late. The node is built from the scene's preoperative part only
 (Scene.preoperative: the nominal kappa0, the datasheet noise).
 Parameters the estimator is built from are read-only; `fallback_s` takes effect at once.
+
+Restart. An estimator respawned by the orchestrator (respawn.py) is given the newest estimate
+the run saw (`resume_kappa`, `resume_kappa_std`, of boundary `resume_stamp`): it starts from
+it, closes the intervals from that boundary on and publishes at every boundary as before. The
+window of positions died with the old process, so the chain restarts there (as after a
+retraction): the estimate holds until the restarted chain measures again. Until its first
+tip pose arrives (its subscription may match the tracker late) it closes each interval at its
+end on the clock: the commands of those intervals were lost with the old process anyway.
 """
 
 from __future__ import annotations
@@ -121,6 +129,20 @@ class CurvatureEstimatorNode(Node):
                 description='a silent tracker or device: close an interval this long after '
                             'its end [s] with what was received; takes effect at once',
                 floating_point_range=float_range(0.0, 10.0))).value
+        resume_kappa = self.declare_parameter(
+            'resume_kappa', 0.0, ParameterDescriptor(
+                description='a restarted estimator: the estimate to start from [1/m]; 0: '
+                            'the prior (a fresh start)', read_only=True,
+                floating_point_range=float_range(0.0, 1e4))).value
+        resume_std = self.declare_parameter(
+            'resume_kappa_std', 0.0, ParameterDescriptor(
+                description='with resume_kappa: its standard deviation [1/m]', read_only=True,
+                floating_point_range=float_range(0.0, 1e4))).value
+        resume_stamp = self.declare_parameter(
+            'resume_stamp', 0.0, ParameterDescriptor(
+                description='with resume_kappa: the boundary of that estimate [s]; the first '
+                            'interval closed starts there', read_only=True,
+                floating_point_range=float_range(0.0, 1e9))).value
         noise = position_noise or scene.tracking.position_noise or None
         self._estimator = CurvatureEstimator(
             scene.kappa0, prior_std=prior_rel_std * scene.kappa0,
@@ -146,6 +168,13 @@ class CurvatureEstimatorNode(Node):
                         'intervals_closed': 0, 'intervals_without_joints': 0,
                         'estimates_accepted': 0}
 
+        self._resuming = resume_kappa > 0.0
+        if resume_kappa > 0.0:
+            self._estimator.reset(resume_kappa, resume_std or None)
+            self._next_k = round(resume_stamp / delta)
+            self._chain_broken = True
+            self.get_logger().info(f'resumed at {resume_stamp:g} s from kappa_max '
+                                   f'{resume_kappa:.4g} +- {resume_std:.3g} 1/m')
         endpoints = Endpoints(self, NODE_NAME)
         self._duty_pub = endpoints.publisher(graph.DUTY)
         self._kappa_pub = endpoints.publisher(graph.KAPPA)
@@ -180,6 +209,7 @@ class CurvatureEstimatorNode(Node):
             self._counts['poses_rejected'] += 1
             return
         stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
+        self._resuming = False
         if self._next_k is None:
             # Start with the interval this position belongs to: (k delta, (k + 1) delta].
             self._next_k = max(-(-stamp_ns // self._delta_ns) - 1, 0)
@@ -267,7 +297,9 @@ class CurvatureEstimatorNode(Node):
             self._seen_tip_ns = -1
             return
         self._catch_up(now_ns - self._fallback_ns)
-        if now_ns >= (self._next_k + 1) * self._delta_ns + self._fallback_ns:
+        if self._resuming and now_ns >= (self._next_k + 1) * self._delta_ns:
+            self._close_next()  # no positions will come for it (see Restart)
+        elif now_ns >= (self._next_k + 1) * self._delta_ns + self._fallback_ns:
             self._last['late_closes'] += 1
             self._close_next()
 

@@ -39,6 +39,20 @@ SCENE = '/sim/scene'
 TRACKER_STATUS = '/needle/tracker_status'
 # The managed device's lifecycle transitions (rclpy publishes them as ~/transition_event).
 DEVICE_TRANSITIONS = '/insertion_device/transition_event'
+# The device's receipt of each command (std_msgs/Header: stamp the command's interval start,
+# frame_id what it did with it: queued, late, rejected, inactive). The clock waits for it
+# before it enters the interval: the recorder's copy of a command says nothing of when the
+# device got its own (a command a soak run's device got after its interval began was refused
+# as late and the run went another way, with no stall).
+COMMAND_RECEIVED = '/needle/command_received'
+# The truth's targeting error and needle path for the live view, published by the
+# orchestrator's own node (ros/targeting_monitor.py; world side, no controller reads them).
+TARGETING_ERROR = '/sim/targeting_error'
+NEEDLE_PATH = '/sim/needle_path'
+# What each node's own endpoints have matched (diagnostic_msgs/DiagnosticArray, one status
+# named after the node; ros/matches.py): the orchestrator starts the clock only once every
+# pair of this table has matched on both sides. Not recorded.
+ENDPOINT_MATCHES = '/needle/endpoint_matches'
 
 
 @dataclass(frozen=True)
@@ -95,7 +109,8 @@ class NodeSpec:
 
 NODE_SPECS = (
     NodeSpec('insertion_device', 'needle_steering.ros.insertion_device_node',
-             publishes=(SIM_TIP_POSE, SIM_TARGETS, SCENE, JOINT_STATES, EVENTS, DIAGNOSTICS),
+             publishes=(SIM_TIP_POSE, SIM_TARGETS, SCENE, JOINT_STATES, EVENTS, DIAGNOSTICS,
+                        COMMAND_RECEIVED),
              subscribes=(COMMAND, ENTRY_AIM),
              gate=Gate(SIM_TIP_POSE, 'publish_period', 0.0, catches_up=True), managed=True),
     # Its gate is its status, not its samples: with latency or dropouts (docs/world.md) a
@@ -124,3 +139,20 @@ SPECS = {spec.name: spec for spec in NODE_SPECS}
 def relative(topic: str) -> str:
     """Return the name a node creates a topic under: relative, except the global /clock."""
     return topic if topic == CLOCK else topic.lstrip('/')
+
+
+def expected_matches(spec: NodeSpec, specs: tuple[NodeSpec, ...] | list[NodeSpec],
+                     recorded: set[str] | frozenset[str]) -> dict[tuple[str, str], int]:
+    """
+    Return what each endpoint of `spec` matches once the run's graph is complete.
+
+    ('pub', topic): the subscriptions of the topic among `specs`, plus the recorder's when the
+    topic is recorded; ('sub', topic): its publishers among `specs`.
+    """
+    out = {}
+    for topic in spec.publishes:
+        out[('pub', topic)] = (sum(topic in other.subscribes for other in specs)
+                               + int(topic in recorded))
+    for topic in spec.subscribes:
+        out[('sub', topic)] = sum(topic in other.publishes for other in specs)
+    return out

@@ -34,8 +34,13 @@ only ever executed at its own boundary: a late one (arriving after its interval 
 off the interval grid or of another length is refused and counted, and an interval without a
 command is a hold. Truth ticks are caught up in order (a clock step above the period; on
 simulated time they run at every /clock step, clock_ticks), so every stamp of the grid is
-published. The tissue's randomness comes from np.random.default_rng([seed, 0]), as in the
-in-process loop (core.closed_loop).
+published. A subscription of `sim/tip_pose` that matches after the first tick (a tracker
+restarted by the orchestrator, respawn.py) is handed the newest truth again, same stamp, at
+once and REPUBLISH_COUNT - 1 more times in wall time (best effort: the new reader may not know
+the device yet when the first copy arrives): the topic is volatile, and without it the
+restarted tracker could not take the sample the lockstep clock waits for. A repeat changes
+nothing for a subscriber that has it. The tissue's randomness comes from
+np.random.default_rng([seed, 0]), as in the in-process loop (core.closed_loop).
 
 World (docs/world.md). The device is the needle in the tissue of the scene's world (parameter
 `world` overrides its preset): torsion, the true kappa0 and duty-cycle relation, the anatomy's
@@ -61,8 +66,10 @@ import sys
 
 import numpy as np
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
-from std_msgs.msg import String
+from std_msgs.msg import Header, String
 import yaml
 
 from . import graph
@@ -71,8 +78,8 @@ from .conversions import (command_from_msg, diagnostics_to_msg, event_to_msg,
                           interval_command_from_msg, joint_state_to_msg, nanoseconds_to_stamp,
                           pose_from_msg, pose_to_msg, positions_to_pose_array,
                           stamp_to_nanoseconds)
-from .node_main import (declare_delta, declare_seed, declare_world, Endpoints, float_range,
-                        load_scene_file, read_only, run_node)
+from .node_main import (declare_delta, declare_reliable_sensors, declare_seed, declare_world,
+                        Endpoints, float_range, load_scene_file, read_only, run_node)
 from ..core.anatomy import Anatomy
 from ..core.datatypes import IntervalCommand
 from ..core.encoders import encoder_readings
@@ -85,6 +92,8 @@ RNG_STREAM = TISSUE_STREAM  # np.random.default_rng([seed, 0]), as core.closed_l
 _NS_PER_S = 10**9
 _COMMAND_QUEUE = 8       # commands kept for future boundaries
 _LENGTH_TOL = 1e-12      # [m] an applied length this much shorter was limited
+REPUBLISH_COUNT = 4      # copies of the newest truth for a late subscriber
+REPUBLISH_PERIOD_S = 0.25  # wall [s] between them
 
 
 class InsertionDeviceNode(LifecycleNode):
@@ -124,6 +133,7 @@ class InsertionDeviceNode(LifecycleNode):
                 description='intervals without a fresh command before the watchdog reports '
                             'the device stale (it holds meanwhile); takes effect at once',
                 integer_range=[IntegerRange(from_value=1, to_value=100, step=1)])).value
+        declare_reliable_sensors(self)  # (its endpoints come at configure)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._active = False
         self._sim: NeedleInTissue | None = None
@@ -184,8 +194,13 @@ class InsertionDeviceNode(LifecycleNode):
         self._min_clearance = math.inf
         self._counts = self._zero_counts()
 
-        endpoints = Endpoints(self, NODE_NAME)
-        self._tip_pub = endpoints.publisher(graph.SIM_TIP_POSE)
+        self._last_truth = None         # the newest sim/tip_pose message
+        self._republish_left = 0
+        self._republish_timer = None
+        self._endpoint_set = endpoints = Endpoints(self, NODE_NAME)
+        self._tip_pub = endpoints.publisher(
+            graph.SIM_TIP_POSE,
+            event_callbacks=PublisherEventCallbacks(matched=self._on_tip_matched))
         self._targets_pub = endpoints.publisher(graph.SIM_TARGETS)
         self._scene_pub = endpoints.publisher(graph.SCENE)
         self._joints_pub = endpoints.publisher(graph.JOINT_STATES)
@@ -193,8 +208,10 @@ class InsertionDeviceNode(LifecycleNode):
         self._diag_pub = endpoints.publisher(graph.DIAGNOSTICS)
         self._command_sub = endpoints.subscription(graph.COMMAND, self._on_command)
         self._aim_sub = endpoints.subscription(graph.ENTRY_AIM, self._on_aim)
+        self._received_pub = endpoints.publisher(graph.COMMAND_RECEIVED)
         self._endpoints = [self._tip_pub, self._targets_pub, self._scene_pub, self._joints_pub,
-                           self._events_pub, self._diag_pub, self._command_sub, self._aim_sub]
+                           self._events_pub, self._diag_pub, self._command_sub, self._aim_sub,
+                           self._received_pub]
         self._scene_pub.publish(String(data=scene_text))
         self._ticks = create_ticks(self, publish_period, self._on_tick)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
@@ -237,6 +254,10 @@ class InsertionDeviceNode(LifecycleNode):
             self.destroy_timer(self._ticks)
         self._ticks = None
         self.destroy_timer(self._diag_timer)
+        if self._republish_timer is not None:
+            self.destroy_timer(self._republish_timer)
+            self._republish_timer = None
+        self._endpoint_set.destroy()
         for endpoint in self._endpoints:
             if hasattr(endpoint, 'publish'):
                 self.destroy_publisher(endpoint)
@@ -265,32 +286,39 @@ class InsertionDeviceNode(LifecycleNode):
     # -- messages in ------------------------------------------------------------------------
 
     def _on_command(self, msg) -> None:
+        outcome = self._take_command(msg)
+        receipt = Header(stamp=msg.header.stamp, frame_id=outcome)
+        self._received_pub.publish(receipt)
+
+    def _take_command(self, msg) -> str:
+        """Queue a command for its boundary or refuse it; return what was done with it."""
         try:
             command = interval_command_from_msg(msg)
             phases = command_from_msg(msg)
         except ValueError as exc:
             self._refuse('commands_rejected', f'command rejected: {exc}')
-            return
+            return 'rejected'
         stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
         duration_ns = stamp_to_nanoseconds(msg.points[-1].time_from_start)
         self._counts['commands_received'] += 1
         if not self._active:
             self._refuse('commands_inactive', f'command for {stamp_ns / _NS_PER_S:g} s '
                          'refused: the device is not active (holding)')
-            return
+            return 'inactive'
         if stamp_ns % self._delta_ns or abs(duration_ns - self._delta_ns) > 1:
             self._refuse('commands_rejected', f'command at {stamp_ns / _NS_PER_S:g} s for '
                          f'{duration_ns / _NS_PER_S:g} s is not one interval of the grid')
-            return
+            return 'rejected'
         if self._last_boundary_ns is not None and stamp_ns <= self._last_boundary_ns:
             self._refuse('commands_late', f'command for {stamp_ns / _NS_PER_S:g} s arrived '
                          'after its interval began: refused')
-            return
+            return 'late'
         # The phase schedule in whole ns from the start, as the message gives it.
         starts = [stamp_to_nanoseconds(p.time_from_start) for p in msg.points]
         self._commands[stamp_ns] = (command, list(zip(starts, phases)))
         for extra in sorted(self._commands)[_COMMAND_QUEUE:]:
             del self._commands[extra]
+        return 'queued'
 
     def _on_aim(self, msg) -> None:
         try:
@@ -332,7 +360,8 @@ class InsertionDeviceNode(LifecycleNode):
         t = tick_ns / _NS_PER_S
         stamp = nanoseconds_to_stamp(tick_ns)
         pose = self._sim.pose_at(t)
-        self._tip_pub.publish(pose_to_msg(pose, stamp))
+        self._last_truth = pose_to_msg(pose, stamp)
+        self._tip_pub.publish(self._last_truth)
         self._targets_pub.publish(positions_to_pose_array(self._sim.targets_at(t), stamp))
         obstacles = self._sim.obstacles_at(t)
         if not len(obstacles):
@@ -352,6 +381,25 @@ class InsertionDeviceNode(LifecycleNode):
                                     f'{obstacles.names[nearest]} (safety margin '
                                     f'{self._scene.safety_margin * 1e3:.3f} mm)')
         self._in_margin = inside
+
+    def _on_tip_matched(self, info) -> None:
+        """Hand a subscriber that joined late the newest truth (a restarted tracker)."""
+        if info.current_count_change <= 0 or self._last_truth is None:
+            return
+        self._tip_pub.publish(self._last_truth)
+        self._republish_left = REPUBLISH_COUNT - 1
+        if self._republish_timer is None:  # wall time: the lockstep clock holds meanwhile
+            self._republish_timer = self.create_timer(
+                REPUBLISH_PERIOD_S, self._republish,
+                clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _republish(self) -> None:
+        if self._republish_left > 0 and self._last_truth is not None:
+            self._tip_pub.publish(self._last_truth)
+            self._republish_left -= 1
+        if self._republish_left <= 0:
+            self.destroy_timer(self._republish_timer)
+            self._republish_timer = None
 
     def _boundary(self, tick_ns: int) -> None:
         """Aim if due, then execute this boundary's command (a hold without one)."""

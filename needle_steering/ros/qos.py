@@ -12,12 +12,23 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from . import graph
 
-# Tip poses at 25 Hz: best effort (a lost one is replaced 40 ms later), but with a queue of
-# 2 s of samples: the estimator fits every sample of an interval, and at 10x simulated speed a
-# replanner busy planning for 100 ms would otherwise drop the 25 samples that arrive meanwhile.
+# Sensor data at 25 Hz, as a sensor publishes it: best effort (a lost one is replaced 40 ms
+# later), but with a queue of 2 s of samples: the estimator fits every sample of an interval,
+# and at 10x simulated speed a replanner busy planning for 100 ms would otherwise drop the 25
+# samples that arrive meanwhile.
 SENSOR_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=50,
     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+
+# The tip poses of the closed loop (tracked and true): published reliable, same queue. In
+# lockstep the clock waits for every sample: one lost to best effort (Fast DDS drops under
+# load) held it until the stall timeout, then the run went another way (the soak's stalls,
+# BENCHMARKS.md). A reliable publisher still matches a best-effort subscriber; the nodes
+# subscribe best effort too (any tracker matches them) unless `reliable_sensors` is set, as
+# the orchestrator sets it (node_main.Endpoints).
+TIP_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=50,
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 # Interval commands to the insertion device: never dropped (E7: never best effort).
 COMMAND_QOS = QoSProfile(
@@ -49,10 +60,12 @@ ANY_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=100,
     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 
-# Curvature estimates: each one counts (E7: reliable, keep-last 10).
+# Curvature estimates: each one counts (E7: reliable, keep-last 10). Transient local: an
+# estimator restarted by the orchestrator (respawn.py) may publish its first estimate before
+# the replanner has matched it; the replanner still gets it (and waits for it at a boundary).
 ESTIMATE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10,
-    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 # The tracker's status: every one counts, and one published before a controller matched (the
 # first ticks) must still reach it.
@@ -83,6 +96,8 @@ JOINT_STATES_TOPIC = graph.JOINT_STATES
 SCENE_TOPIC = graph.SCENE
 ENTRY_AIM_TOPIC = graph.ENTRY_AIM
 TRACKER_STATUS_TOPIC = graph.TRACKER_STATUS
+TARGETING_ERROR_TOPIC = graph.TARGETING_ERROR  # ros/targeting_monitor.py (the orchestrator)
+NEEDLE_PATH_TOPIC = graph.NEEDLE_PATH  # ros/targeting_monitor.py (the orchestrator)
 
 # Every topic of docs/topics.md (plus the project's own) and its interface type, by the name it
 # has under the root namespace (under --namespace NS each is /NS/...).
@@ -105,15 +120,18 @@ TOPIC_TYPES = {
     graph.SCENE: 'std_msgs/msg/String',
     graph.TRACKER_STATUS: 'sensor_msgs/msg/TimeReference',
     graph.DEVICE_TRANSITIONS: 'lifecycle_msgs/msg/TransitionEvent',
+    graph.COMMAND_RECEIVED: 'std_msgs/msg/Header',
+    graph.TARGETING_ERROR: 'geometry_msgs/msg/Vector3Stamped',
+    graph.NEEDLE_PATH: 'visualization_msgs/msg/MarkerArray',
 }
 
 TOPIC_QOS = {
-    graph.TIP_POSE: SENSOR_QOS,
+    graph.TIP_POSE: TIP_QOS,
     graph.TARGETS: LATCHED_QOS,
     graph.OBSTACLES: LATCHED_QOS,
     graph.PLAN: LATCHED_QOS,
     graph.EVENTS: EVENT_QOS,
-    graph.SIM_TIP_POSE: SENSOR_QOS,
+    graph.SIM_TIP_POSE: TIP_QOS,
     graph.SIM_TARGETS: LATCHED_QOS,
     graph.CLOCK: CLOCK_QOS,
     graph.DIAGNOSTICS: DIAGNOSTICS_QOS,
@@ -127,6 +145,9 @@ TOPIC_QOS = {
     graph.SCENE: LATCHED_QOS,
     graph.TRACKER_STATUS: STATUS_QOS,
     graph.DEVICE_TRANSITIONS: TRANSITION_QOS,
+    graph.COMMAND_RECEIVED: COMMAND_QOS,
+    graph.TARGETING_ERROR: SENSOR_QOS,
+    graph.NEEDLE_PATH: ESTIMATE_QOS,  # reliable: a lost piece would leave a gap in the path
 }
 
 RECORDING_DEPTH = 100
@@ -172,3 +193,16 @@ def qos_to_rosbag2(profile: QoSProfile) -> dict:
         'liveliness_lease_duration': _duration_dict(profile.liveliness_lease_duration),
         'avoid_ros_namespace_conventions': bool(profile.avoid_ros_namespace_conventions),
     }
+
+
+def subscription_qos(topic: str, reliable_sensors: bool) -> QoSProfile:
+    """
+    Return the profile a node subscribes to `topic` with.
+
+    TOPIC_QOS's, except for the tip poses without `reliable_sensors`: best effort, which
+    matches a sensor's best-effort publisher as well as the suite's reliable one.
+    """
+    profile = TOPIC_QOS[topic]
+    if profile is TIP_QOS and not reliable_sensors:
+        return SENSOR_QOS
+    return profile

@@ -27,6 +27,18 @@ samples, and the tracker publishes nothing until it has truth. The noise draws p
 those of the in-process loop (core.closed_loop): tip, one vector per obstacle, then targets,
 from np.random.default_rng([seed, 1]).
 
+Restart (`resume`, set by the orchestrator when it respawns the tracker, respawn.py). The draws
+of sample k are the k-th of the stream: a restarted tracker first draws and discards those of
+the samples k / rate_hz before its first one (UltrasoundTracker.skip_samples, the dropout
+draws too; also the fault draws), so every later sample is the one the first tracker would
+have published. It takes its first sample only once `resume_subscribers` subscriptions have
+matched its tip pose publisher (volatile: a sample sent before would be lost to them), and the
+insertion device hands a new subscriber its newest truth, so the sample the run was waiting
+for is taken. Its first sample goes out again after 0.25, 0.5, 1, 2 and 4 s wall
+(RESUME_REPEATS_S): each subscriber's side of the match may come later than the tracker's,
+and a repeat (same stamp) is dropped by every subscriber that has the sample already. With a
+latency (docs/world.md) the samples in flight when the old process died are lost with it.
+
 Fault injection (all off by default; for the fault tests; each takes effect at once when
 set, `ros2 param set` style): `fault_gap_start` and
 `fault_gap_duration` silence the tracker for the samples stamped in that window (no tip pose,
@@ -44,7 +56,10 @@ import sys
 
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 
 from . import graph
@@ -64,6 +79,7 @@ RNG_STREAM = TRACKER_STREAM  # np.random.default_rng([seed, 1]), as core.closed_
 FAULT_RNG_STREAM = FAULT_STREAM  # np.random.default_rng([seed, 3]): injected faults only
 _NS_PER_S = 10**9
 _TRUTH_HISTORY = 8  # truth samples kept to pick the one at a sample stamp
+RESUME_REPEATS_S = (0.25, 0.5, 1.0, 2.0, 4.0)  # wall [s] after its first sample, resumed
 
 
 class UltrasoundTrackerNode(Node):
@@ -84,6 +100,19 @@ class UltrasoundTrackerNode(Node):
         seed = declare_seed(
             self, 'random seed; the noise comes from default_rng([seed, 1])')
         self._declare_faults()
+        self._resume = self.declare_parameter(
+            'resume', False, ParameterDescriptor(
+                description='a restarted tracker: draw the noise of the samples before its '
+                            'first one, so later samples are those of the first run',
+                read_only=True)).value
+        self._resume_subscribers = self.declare_parameter(
+            'resume_subscribers', 0, ParameterDescriptor(
+                description='with resume: subscriptions of /needle/tip_pose to wait for '
+                            'before the first sample', read_only=True,
+                integer_range=[IntegerRange(from_value=0, to_value=100, step=1)])).value
+        self._first_sample = None  # a resumed tracker's, repeated
+        self._repeats = 0
+        self._repeat_timer = None
         self._fault_rng = np.random.default_rng([seed, FAULT_RNG_STREAM])
         truth = self._scene.world.tracker
         self._anatomy = Anatomy(self._scene.world, seed)
@@ -105,7 +134,9 @@ class UltrasoundTrackerNode(Node):
                         'fault_outlier_poses': 0}
 
         endpoints = Endpoints(self, NODE_NAME)
-        self._tip_pub = endpoints.publisher(graph.TIP_POSE)
+        # A resumed tracker samples again as soon as its last awaited subscriber matches.
+        events = PublisherEventCallbacks(matched=lambda _info: self._sample())
+        self._tip_pub = endpoints.publisher(graph.TIP_POSE, event_callbacks=events)
         self._targets_pub = endpoints.publisher(graph.TARGETS)
         self._obstacles_pub = endpoints.publisher(graph.OBSTACLES)
         self._diag_pub = endpoints.publisher(graph.DIAGNOSTICS)
@@ -195,8 +226,13 @@ class UltrasoundTrackerNode(Node):
         if not (self._tips and self._targets):
             return
         if self._next_ns is None:
+            if self._resume and (self._tip_pub.get_subscription_count()
+                                 < self._resume_subscribers):
+                return  # the truth waits in its history (the lockstep clock holds)
             first = max(self._tips[0][0], self._targets[0][0])
             self._next_ns = -(-first // self._period_ns) * self._period_ns
+            if self._resume:
+                self._skip_to(self._next_ns)
         while self._next_ns <= min(self._tips[-1][0], self._targets[-1][0]):
             g = self._next_ns
             self._next_ns += self._period_ns
@@ -207,6 +243,21 @@ class UltrasoundTrackerNode(Node):
             else:
                 self._measure(g, tip[1], targets[1])
             self._deliver(g)
+
+    def _skip_to(self, stamp_ns: int) -> None:
+        """Draw the noise of the samples 0, 1 / rate_hz, ... before `stamp_ns`, as if taken."""
+        count = max(stamp_ns // self._period_ns, 0)
+        dropped = self._tracker.skip_samples(count, len(self._scene.obstacles),
+                                             len(self._scene.targets))
+        if self._nan_rate > 0.0 or self._outlier_rate > 0.0:
+            for k in range(count):  # a fault draw per delivered pose (_inject_pose_fault)
+                if not (dropped[k] or self._gap_start_ns <= k * self._period_ns
+                        < self._gap_end_ns):
+                    self._fault_rng.random()
+                    self._fault_rng.normal(size=3)
+        self._counts['samples_resumed_at'] = count
+        self.get_logger().info(f'resumed at sample {count} ({stamp_ns / _NS_PER_S:g} s): '
+                               'the noise of the samples before it drawn')
 
     def _measure(self, stamp_ns: int, true_pose: np.ndarray, true_targets: np.ndarray) -> None:
         t = stamp_ns / _NS_PER_S
@@ -229,12 +280,32 @@ class UltrasoundTrackerNode(Node):
             stamp_ns = round(sample.stamp * _NS_PER_S)
             stamp = nanoseconds_to_stamp(stamp_ns)
             measured = self._inject_pose_fault(sample.tip)
-            self._tip_pub.publish(pose_to_msg(measured, stamp))
-            self._targets_pub.publish(positions_to_pose_array(sample.targets, stamp))
-            self._obstacles_pub.publish(obstacles_to_markers(sample.obstacles, stamp))
+            self._publish_sample(measured, sample.targets, sample.obstacles, stamp)
             self._counts['samples'] += 1
             self._delivered_ns = stamp_ns
+            if self._resume and self._first_sample is None:
+                self._first_sample = (measured, sample.targets, sample.obstacles, stamp)
+                self._repeat_timer = self.create_timer(
+                    RESUME_REPEATS_S[0], self._repeat_first,
+                    clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # The status last: once the orchestrator's gate sees it, the tick's samples are out.
         self._status_pub.publish(tracker_status_to_msg(now_ns, self._delivered_ns))
+
+    def _publish_sample(self, measured: np.ndarray, targets: np.ndarray, obstacles,
+                        stamp) -> None:
+        self._tip_pub.publish(pose_to_msg(measured, stamp))
+        self._targets_pub.publish(positions_to_pose_array(targets, stamp))
+        self._obstacles_pub.publish(obstacles_to_markers(obstacles, stamp))
+
+    def _repeat_first(self) -> None:
+        """Send a resumed tracker's first sample again (RESUME_REPEATS_S)."""
+        self._publish_sample(*self._first_sample)
+        self._repeats += 1
+        self.destroy_timer(self._repeat_timer)
+        if self._repeats < len(RESUME_REPEATS_S):
+            wait = RESUME_REPEATS_S[self._repeats] - RESUME_REPEATS_S[self._repeats - 1]
+            self._repeat_timer = self.create_timer(
+                wait, self._repeat_first, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _inject_pose_fault(self, pose: np.ndarray) -> np.ndarray:
         """Return the pose to publish: as measured, or with a NaN or outlier position."""
