@@ -7,7 +7,7 @@ rosbag2_bagfile_information:
     nanoseconds: 27000000000
   starting_time:
     nanoseconds_since_epoch: 0
-  message_count: 5072
+  message_count: 5805
   topics_with_message_count:
   - topic_metadata:
       name: /needle/tip_pose
@@ -16,7 +16,7 @@ rosbag2_bagfile_information:
       offered_qos_profiles:
       - history: keep_last
         depth: 50
-        reliability: best_effort
+        reliability: reliable
         durability: volatile
         deadline:
           sec: 9223372036
@@ -118,7 +118,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-    message_count: 5
+    message_count: 6
   - topic_metadata:
       name: /sim/tip_pose
       type: geometry_msgs/msg/PoseStamped
@@ -126,7 +126,7 @@ rosbag2_bagfile_information:
       offered_qos_profiles:
       - history: keep_last
         depth: 50
-        reliability: best_effort
+        reliability: reliable
         durability: volatile
         deadline:
           sec: 9223372036
@@ -206,7 +206,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-    message_count: 108
+    message_count: 109
   - topic_metadata:
       name: /needle/command
       type: trajectory_msgs/msg/JointTrajectory
@@ -272,7 +272,7 @@ rosbag2_bagfile_information:
           nsec: 854775807
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_86cb8800b6fb05b5eff1abd7a56f62a5641d3ae9a1c29e78e67e704f1d067dcf
-    message_count: 27
+    message_count: 28
   - topic_metadata:
       name: /needle/kappa_max
       type: geometry_msgs/msg/Vector3Stamped
@@ -281,7 +281,7 @@ rosbag2_bagfile_information:
       - history: keep_last
         depth: 10
         reliability: reliable
-        durability: volatile
+        durability: transient_local
         deadline:
           sec: 9223372036
           nsec: 854775807
@@ -303,7 +303,7 @@ rosbag2_bagfile_information:
       - history: keep_last
         depth: 10
         reliability: reliable
-        durability: volatile
+        durability: transient_local
         deadline:
           sec: 9223372036
           nsec: 854775807
@@ -405,6 +405,72 @@ rosbag2_bagfile_information:
         avoid_ros_namespace_conventions: false
       type_description_hash: RIHS01_d5f8873a2f0146498f812d7885c7327ce27e463d36811d8792f35ee38c0d6c38
     message_count: 4
+  - topic_metadata:
+      name: /needle/command_received
+      type: std_msgs/msg/Header
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: keep_last
+        depth: 10
+        reliability: reliable
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: system_default
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_f49fb3ae2cf070f793645ff749683ac6b06203e41c891e17701b1cb597ce6a01
+    message_count: 28
+  - topic_metadata:
+      name: /sim/targeting_error
+      type: geometry_msgs/msg/Vector3Stamped
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: keep_last
+        depth: 50
+        reliability: best_effort
+        durability: volatile
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: system_default
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_d4829622288cbb443886e7ea94ea5671a3b1be6bab4ad04224432a65f7d7887a
+    message_count: 675
+  - topic_metadata:
+      name: /sim/needle_path
+      type: visualization_msgs/msg/MarkerArray
+      serialization_format: cdr
+      offered_qos_profiles:
+      - history: keep_last
+        depth: 10
+        reliability: reliable
+        durability: transient_local
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: system_default
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
+      type_description_hash: RIHS01_86cb8800b6fb05b5eff1abd7a56f62a5641d3ae9a1c29e78e67e704f1d067dcf
+    message_count: 27
   compression_format: ''
   compression_mode: ''
   files:
@@ -413,6 +479,6 @@ rosbag2_bagfile_information:
       nanoseconds_since_epoch: 0
     duration:
       nanoseconds: 27000000000
-    message_count: 5072
+    message_count: 5805
   custom_data: {}
   ros_distro: jazzy
