@@ -158,14 +158,7 @@ class Obstacle:
         """
         if self.motion is None:
             return self
-        delta = self.motion.offset(float(t))
-        return Obstacle(
-            self.name, self.kind,
-            box_min=None if self.box_min is None else self.box_min + delta,
-            box_max=None if self.box_max is None else self.box_max + delta,
-            center=None if self.center is None else self.center + delta,
-            radius=self.radius,
-            vertices=None if self.vertices is None else self.vertices + delta[1:])
+        return translated(self, self.motion.offset(float(t)))
 
 
 class ObstacleSet:

@@ -114,11 +114,14 @@ class MotionPredictor:
             self._cache[t] = self._predict(t)
         return self._cache[t].copy()
 
-    def _predict(self, t: float) -> np.ndarray:
+    def _ensure_fit(self) -> None:
         if self._fit is None:
             self._fit = self._fit_history()
             self._fitted_at = self._t[-1]
             self._bias = self._recent_bias()
+
+    def _predict(self, t: float) -> np.ndarray:
+        self._ensure_fit()
         return self._evaluate(t) + self._bias
 
     def around(self, t: float, half_window: float) -> np.ndarray | None:
@@ -133,7 +136,7 @@ class MotionPredictor:
         near = [i for i, stamp in enumerate(self._t) if abs(stamp - t) <= half_window]
         if len(near) < 4:
             return None
-        self.predict(t)  # the fit of the newest data
+        self._ensure_fit()
         residual = np.mean([self._p[i] - self._evaluate(self._t[i]) for i in near], axis=0)
         return self._evaluate(t) + residual
 
