@@ -14,11 +14,13 @@ kappa_max, the replanner's command, stamped one interval ahead). After each cloc
 orchestrator waits until every gate due by then has shown its stamp, so no node falls behind
 and none misses a tick, whatever the speed: the run is exact (no tracker sample lost, the
 messages of the in-process loop). The step is the largest that divides the replanning
-interval and every gate period, except the device's, which publishes each tick it stepped
-over (40 ms with the shipped parameters: one tracker period, so each step's sample is out
-before the next step, and an interval's samples before its boundary). `--speed` caps the
-pace in simulated seconds per wall second; by default the clock goes as fast as the nodes
-keep up. A node that stays silent (a tracker gap, a fault) does not hold the clock: after
+interval and every gate period, except those of the nodes that handle each tick they
+stepped over (the device's truth, the tracker's samples, which follow the truth): one
+replanning interval with the shipped nodes, each interval's samples out before its boundary
+is handled, after a first step of one tracker period (time 0 is no jump of a node's clock).
+`--speed` caps the pace in simulated seconds per wall second, and then the clock steps at
+every gate's period (40 ms, one tracker period), so a run watched live moves smoothly; by
+default the clock goes as fast as the nodes keep up. A node that stays silent (a tracker gap, a fault) does not hold the clock: after
 `--stall-timeout` its gate opens until it publishes again, and the run says so (the
 replanner's, whose command is for the next interval, holds the clock once more, for as long,
 at the start of that interval: a command arriving after it would be refused). `--free-run`
@@ -173,6 +175,13 @@ class TimerPlan:
     gate_periods_ns: dict[str, int]
     delta_s: float
     gate_ahead_ns: dict[str, int] = field(default_factory=dict)
+    first_step_ns: int = 0
+
+    def next_ns(self, t_ns: int) -> int:
+        """Return the clock's time after `t_ns` [ns]: one first_step_ns from 0, then steps."""
+        if t_ns == 0 and 0 < self.first_step_ns < self.step_ns:
+            return self.first_step_ns
+        return (t_ns // self.step_ns + 1) * self.step_ns
 
     def gate_ticks(self, specs: Sequence[NodeSpec]) -> dict[str, int]:
         """Return each gate's tick before its first one [ns] (-period without a tick at 0)."""
@@ -182,12 +191,16 @@ class TimerPlan:
 
 
 def timer_plan(scene, params: Mapping, delta_s: float | None,
-               specs: Sequence[NodeSpec]) -> TimerPlan:
+               specs: Sequence[NodeSpec], coarse: bool = True) -> TimerPlan:
     """
     Return the clock step and the gate periods of a run.
 
     The step divides the replanning interval and the period of every gate that does not catch
-    up; a gate that catches up is checked at every step (for its newest tick by then).
+    up; a gate that catches up is checked at every step (for its newest tick by then). With
+    the shipped nodes every gate but the replanner's and the estimator's catches up, so the
+    step is the replanning interval: 25 times fewer steps than one per tracker period, each
+    step's samples going out together (exact all the same: every node orders by stamps).
+    `coarse=False` (a paced run, watched live) steps at every gate's period instead.
 
     :param scene: the run's scene (its tracking rate)
     :param params: the parameters file (load_params_file)
@@ -212,11 +225,14 @@ def timer_plan(scene, params: Mapping, delta_s: float | None,
         periods[gate.topic] = period
         if not gate.catches_up:
             strict.append(period)
-    step = clock_step_ns(strict)
+    fine = clock_step_ns(strict + list(periods.values()))
+    step = clock_step_ns(strict) if coarse else fine
     ahead = {s.gate.topic: seconds_to_ns(delta_s) for s in specs
              if s.gate is not None and s.gate.ahead}
+    # Time 0 is no jump of a node's clock: the nodes handle their ticks at 0 at the first
+    # step, which must come before the first interval begins (its command is due by then).
     return TimerPlan(step, {topic: seconds_to_ns(p) for topic, p in periods.items()},
-                     float(delta_s), ahead)
+                     float(delta_s), ahead, fine)
 
 
 # --- Environment and processes ----------------------------------------------------------------
@@ -475,7 +491,9 @@ class ClosedLoopRun:
         self.config = config
         self.scene = load_scene(config.scene_file, config.world)
         self.params = load_params_file(config.params_file)
-        self.plan = timer_plan(self.scene, self.params, config.delta_s, config.specs)
+        # A paced run steps at every gate's period: what is watched live moves smoothly.
+        self.plan = timer_plan(self.scene, self.params, config.delta_s, config.specs,
+                               coarse=config.speed is None)
         self.processes: list[NodeProcess] = []
         self._progress = Progress(progress, self.scene.target_names())
         self._progress_stream = progress
@@ -879,7 +897,7 @@ class ClosedLoopRun:
             if t >= timeout_ns:
                 status = 'timeout'
                 break
-            t += step
+            t = plan.next_ns(t)
             # A stalled ahead gate (the replanner waiting for data falls back only as
             # simulated time passes) still holds the clock at the interval its message is for:
             # entering it without the command would make the device refuse it as late.

@@ -68,7 +68,7 @@ class StandInNode(Node):
         self._period_ns = plan.gate_periods_ns[self.spec.gate.topic]
         self._next_tick_ns = 0 if self.spec.gate.at_zero else self._period_ns
         self._ahead_ns = plan.gate_ahead_ns.get(self.spec.gate.topic, 0)
-        self.create_timer(plan.step_ns / 1e9, self._on_gate_tick)
+        self.create_timer(plan.first_step_ns / 1e9, self._on_gate_tick)  # the finest step
         self.create_timer(1.0, self._on_diagnostics)
 
     def _now(self) -> float:

@@ -44,16 +44,26 @@ def test_timer_plan_from_scene_and_parameters():
               '/**/insertion_device': {'ros__parameters': {'publish_period': 0.01}}}
     plan = orch.timer_plan(scene, params, None, orch.NODE_SPECS)
     assert plan.delta_s == 2.0
-    # The device catches up missed ticks: its 10 ms need not divide the 40 ms step.
-    assert plan.step_ns == 40_000_000
+    # The device and the tracker catch up the ticks they stepped over: the step is the
+    # replanning interval, after a first step of the finest gate period (time 0 is no jump).
+    assert plan.step_ns == 2 * 10**9
+    assert plan.first_step_ns == 10_000_000
     assert plan.gate_periods_ns == {'/sim/tip_pose': 10_000_000,
                                     '/needle/tracker_status': 40_000_000,
                                     '/needle/kappa_max': 2 * 10**9,
                                     '/needle/command': 2 * 10**9}
+    times = [0]
+    for _ in range(3):
+        times.append(plan.next_ns(times[-1]))
+    assert times == [0, 10_000_000, 2 * 10**9, 4 * 10**9]
+    # A paced run steps at the finest gate period throughout.
+    paced = orch.timer_plan(scene, params, None, orch.NODE_SPECS, coarse=False)
+    assert paced.step_ns == 10_000_000 and paced.next_ns(0) == paced.next_ns(-1) + 10_000_000
     # The command line's --delta wins, and the step divides it.
     plan = orch.timer_plan(scene, {}, 0.5, orch.NODE_SPECS)
-    assert (plan.delta_s, plan.step_ns) == (0.5, 20_000_000)
+    assert (plan.delta_s, plan.step_ns, plan.first_step_ns) == (0.5, 500_000_000, 20_000_000)
     assert plan.gate_periods_ns['/sim/tip_pose'] == 40_000_000  # default: the tracking period
+    assert orch.timer_plan(scene, {}, 0.5, orch.NODE_SPECS, coarse=False).step_ns == 20_000_000
 
 
 def test_node_parameters_wildcards_then_node_blocks():
@@ -217,8 +227,11 @@ def test_lockstep_run_with_standins(tmp_path):
               for m in contents.topic('/needle/tip_pose')]
     clock = contents.topic('/clock')
     end = clock[-1].message.clock.sec + clock[-1].message.clock.nanosec * 1e-9
-    assert done <= end <= done + 0.04  # stopped within a step of procedure_done
-    assert len(clock) == round(25 * end) + 1  # 40 ms steps from 0
+    assert end == pytest.approx(done)  # stopped at the step of procedure_done
+    # A first step of one tracker period (time 0 is no jump), then one interval per step:
+    # each node handles every tick it stepped over.
+    times = [m.message.clock.sec + m.message.clock.nanosec * 1e-9 for m in clock]
+    assert times == pytest.approx([0.0, 0.04] + [float(k) for k in range(1, round(end) + 1)])
     assert len(stamps) == round(25 * end) + 1  # from t = 0
     assert stamps == pytest.approx([0.04 * k for k in range(len(stamps))], abs=1e-9)
     assert len(contents.topic('/sim/tip_pose')) == round(25 * end) + 1  # the tracking period

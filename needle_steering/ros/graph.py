@@ -118,7 +118,7 @@ NODE_SPECS = (
     NodeSpec('ultrasound_tracker', 'needle_steering.ros.ultrasound_tracker_node',
              publishes=(TIP_POSE, TARGETS, OBSTACLES, TRACKER_STATUS, DIAGNOSTICS),
              subscribes=(SIM_TIP_POSE, SIM_TARGETS),
-             gate=Gate(TRACKER_STATUS, 'tracking')),
+             gate=Gate(TRACKER_STATUS, 'tracking', catches_up=True)),
     NodeSpec('curvature_estimator', 'needle_steering.ros.curvature_estimator_node',
              publishes=(KAPPA, DUTY, DIAGNOSTICS),
              subscribes=(TIP_POSE, JOINT_STATES, TRACKER_STATUS),
