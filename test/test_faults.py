@@ -169,13 +169,13 @@ def assert_count_by_status(contents, node: str, key: str, stamps: np.ndarray) ->
     """
     Check a node's counter against the events at `stamps` [s] (one per counted message).
 
-    The newest status of the node, at time T, counts every message stamped before the
-    tracker sample before T, and at most those stamped up to T (the sample at T may come
-    after the status).
+    The newest status of the node, at time T, counts every message stamped up to the clock
+    step before T (a full-speed run steps one interval: the samples of the step that ends
+    at T may come after the status), and at most those stamped up to T.
     """
     at, values = newest_status(contents, node)
     count = int(values[key])
-    assert np.sum(stamps < at - TRACKER_PERIOD + 1e-9) <= count <= np.sum(stamps <= at + 1e-9), (
+    assert np.sum(stamps <= at - DELTA + 1e-9) <= count <= np.sum(stamps <= at + 1e-9), (
         node, key, count, at)
 
 

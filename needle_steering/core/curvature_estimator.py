@@ -52,10 +52,20 @@ from collections import deque
 from dataclasses import dataclass
 import math
 
-from filterpy.kalman import predict, update
 import numpy as np
 
 from .duty_cycle import DutyCycleLearner, DutyCycleModel
+
+def _kalman():
+    """
+    Return filterpy's functional predict and update.
+
+    Imported when the first estimator is built: filterpy.kalman imports scipy.stats (about
+    1 s), which the nodes that only need CurvatureEstimate (ros/conversions) should not pay.
+    """
+    from filterpy.kalman import predict, update
+    return predict, update
+
 
 _MAD_TO_STD = 1.4826  # std of a normal distribution per median absolute deviation
 # [m]: far below an ultrasound tracker's noise, above the chain model's own misfit (the spins
@@ -448,6 +458,7 @@ class CurvatureEstimator:
         """
         if not (kappa0_prior > 0.0 and math.isfinite(kappa0_prior)):
             raise ValueError('kappa0_prior must be positive')
+        self._kf_predict, self._kf_update = _kalman()
         if window_intervals < 1 or min_window < 1 or min_points < 5:
             raise ValueError('window_intervals and min_window must be >= 1, min_points >= 5')
         self._kappa0 = float(kappa0_prior)
@@ -580,7 +591,7 @@ class CurvatureEstimator:
     def _close(self, points: np.ndarray, stamps: np.ndarray, start: float, end: float,
                alpha: float, phi: float) -> CurvatureEstimate:
         # One predict per interval: a random walk for depth-banded tissue.
-        self._x, self._p = predict(self._x, self._p, F=np.eye(1),
+        self._x, self._p = self._kf_predict(self._x, self._p, F=np.eye(1),
                                    Q=np.array([[self._process_std ** 2]]))
         alpha, phi = float(alpha), float(phi)
         if math.isfinite(end):
@@ -676,7 +687,8 @@ class CurvatureEstimator:
                 return self._reject(stamp, 'gate', z)
             self._p = self._p + innovation * innovation
         self._gated = 0
-        self._x, self._p = update(self._x, self._p, np.array([z]), np.array([[r]]), H=np.eye(1))
+        self._x, self._p = self._kf_update(self._x, self._p, np.array([z]), np.array([[r]]),
+                                           H=np.eye(1))
         self._estimate = CurvatureEstimate(float(self._x[0]), float(self._p[0, 0]), stamp, True,
                                            z)
         return self._estimate
