@@ -20,13 +20,14 @@ replanning interval with the shipped nodes, each interval's samples out before i
 is handled, after a first step of one tracker period (time 0 is no jump of a node's clock).
 `--speed` caps the pace in simulated seconds per wall second, and then the clock steps at
 every gate's period (40 ms, one tracker period), so a run watched live moves smoothly; by
-default the clock goes as fast as the nodes keep up. A node that stays silent (a tracker gap, a fault) does not hold the clock: after
-`--stall-timeout` its gate opens until it publishes again, and the run says so (the
-replanner's, whose command is for the next interval, holds the clock once more, for as long,
-at the start of that interval: a command arriving after it would be refused). `--free-run`
-drops the gates: the clock then runs at `--speed` regardless, the nodes may fall behind (the
-run counts the tracker samples that went unrecorded) and the replanner may miss deadlines,
-which it reports in /diagnostics and this command repeats.
+default the clock goes as fast as the nodes keep up. A node that stays silent (a tracker gap,
+a fault) does not hold the clock: after `--stall-timeout` its gate opens until it publishes
+again, and the run says so (the replanner's, whose command is for the next interval, holds
+the clock once more, for as long, at the start of that interval: a command arriving after it
+would be refused). `--free-run` drops the gates: the clock then runs at `--speed`
+regardless, the nodes may fall behind (the run counts the tracker samples that went
+unrecorded) and the replanner may miss deadlines, which it reports in /diagnostics and this
+command repeats.
 
 The node graph is ros/graph.py's table. Managed nodes (the insertion device) are configured
 and activated first, through their lifecycle services; the clock starts only once they are
@@ -879,7 +880,7 @@ class ClosedLoopRun:
         self._phase('endpoints_matched')
         self.snapshot_graph(driver, 'connected')
         self.startup_s = time.monotonic() - self._wall0
-        step, timeout_ns = plan.step_ns, seconds_to_ns(config.timeout_s)
+        timeout_ns = seconds_to_ns(config.timeout_s)
         gates = [topic for topic in gates if config.gated and topic in plan.gate_periods_ns]
         receipts = self.receipts()
         waited = plan.gate_ticks(config.specs)  # the newest tick waited for, per gate [ns]

@@ -56,6 +56,7 @@ import numpy as np
 
 from .duty_cycle import DutyCycleLearner, DutyCycleModel
 
+
 def _kalman():
     """
     Return filterpy's functional predict and update.
@@ -592,7 +593,7 @@ class CurvatureEstimator:
                alpha: float, phi: float) -> CurvatureEstimate:
         # One predict per interval: a random walk for depth-banded tissue.
         self._x, self._p = self._kf_predict(self._x, self._p, F=np.eye(1),
-                                   Q=np.array([[self._process_std ** 2]]))
+                                            Q=np.array([[self._process_std ** 2]]))
         alpha, phi = float(alpha), float(phi)
         if math.isfinite(end):
             self._last_stamp = end

@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 TWO_PI = 2.0 * np.pi
 
@@ -268,6 +267,7 @@ def tip_twist(v: float, omega: float, curvature: float) -> np.ndarray:
 def integrate_unicycle(pose: np.ndarray, v: float, omega: float, curvature: float,
                        duration: float) -> np.ndarray:
     """Return g(t) = g(0) exp(t V^b) for constant inputs (eq. 3.14)."""
+    from scipy.linalg import expm  # here: scipy.linalg costs every node 0.2-0.5 s of start-up
     return np.asarray(pose, dtype=float) @ expm(duration * tip_twist(v, omega, curvature))
 
 

@@ -33,6 +33,7 @@ from ..core.kinematics import interval_profile, make_pose, Phase
 from ..core.quaternions import (quaternions_from_rotations,  # noqa: F401 (re-exported)
                                 rotations_from_quaternions)
 from ..core.scene import Obstacle
+from . import cdr
 from .interfaces import message_type, type_name  # noqa: F401 (re-exported)
 
 WORLD_FRAME = 'world'
@@ -99,6 +100,12 @@ def tracker_status_to_msg(stamp_ns: int, delivered_ns: int | None) -> TimeRefere
     return msg
 
 
+def tracker_status_to_cdr(stamp_ns: int, delivered_ns: int | None) -> bytes:
+    """Return tracker_status_to_msg's message as CDR bytes (ros/cdr.py: the hot path)."""
+    return cdr.time_reference(stamp_ns, WORLD_FRAME, 0 if delivered_ns is None else delivered_ns,
+                              'none' if delivered_ns is None else 'delivered')
+
+
 def tracker_status_from_msg(msg: Any) -> tuple[int, int | None]:
     """Return (processed stamp [ns], newest delivered stamp [ns] or None) of a status."""
     delivered = None if msg.source == 'none' else stamp_to_nanoseconds(msg.time_ref)
@@ -152,6 +159,18 @@ def pose_to_msg(pose: np.ndarray, stamp: Any, frame_id: str = WORLD_FRAME) -> Po
     return msg
 
 
+def _pose7(poses: np.ndarray) -> list[list[float]]:
+    """Return 4x4 poses as (x, y, z, qx, qy, qz, qw) rows."""
+    poses = np.asarray(poses, dtype=float).reshape(-1, 4, 4)
+    quats = quaternions_from_rotations(poses[:, :3, :3])
+    return np.concatenate([poses[:, :3, 3], quats], axis=1).tolist()
+
+
+def pose_to_cdr(pose: np.ndarray, stamp_ns: int, frame_id: str = WORLD_FRAME) -> bytes:
+    """Return pose_to_msg's PoseStamped as CDR bytes (ros/cdr.py: the hot path)."""
+    return cdr.pose_stamped(stamp_ns, frame_id, _pose7(pose)[0])
+
+
 def pose_from_msg(msg: Any) -> np.ndarray:
     """Return the 4x4 pose of a PoseStamped (or a Pose); the quaternion is normalized."""
     pose = msg.pose if hasattr(msg, 'pose') else msg
@@ -172,6 +191,14 @@ def positions_to_pose_array(positions: np.ndarray, stamp: Any,
     msg.header.frame_id = frame_id
     msg.poses = _pose_msgs(poses)
     return msg
+
+
+def positions_to_cdr(positions: np.ndarray, stamp_ns: int,
+                     frame_id: str = WORLD_FRAME) -> bytes:
+    """Return positions_to_pose_array's PoseArray as CDR bytes (ros/cdr.py: the hot path)."""
+    positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    return cdr.pose_array(stamp_ns, frame_id, [p + [0.0, 0.0, 0.0, 1.0]
+                                               for p in positions.tolist()])
 
 
 def positions_from_pose_array(msg: Any) -> np.ndarray:
@@ -580,6 +607,17 @@ def joint_state_to_msg(depth: float, rotation: float, stamp: Any) -> JointState:
     msg.name = list(COMMAND_JOINTS)
     msg.position = [float(depth), float(rotation)]
     return msg
+
+
+def joint_state_to_cdr(depth: float, rotation: float, velocity: Sequence[float],
+                       stamp_ns: int) -> bytes:
+    """
+    Return joint_state_to_msg's JointState, with the joints' velocities, as CDR bytes.
+
+    :param velocity: insertion [m/s] and shaft [rad/s] velocities
+    """
+    return cdr.joint_state(stamp_ns, '', COMMAND_JOINTS, (float(depth), float(rotation)),
+                           [float(v) for v in velocity])
 
 
 def joint_reading(msg: Any) -> tuple[int, float, float, float, float] | None:

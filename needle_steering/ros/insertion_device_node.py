@@ -75,9 +75,8 @@ import yaml
 from . import graph
 from .clock_ticks import create_ticks
 from .conversions import (command_from_msg, diagnostics_to_msg, event_to_msg,
-                          interval_command_from_msg, joint_state_to_msg, nanoseconds_to_stamp,
-                          pose_from_msg, pose_to_msg, positions_to_pose_array,
-                          stamp_to_nanoseconds)
+                          interval_command_from_msg, joint_state_to_cdr, pose_from_msg,
+                          pose_to_cdr, positions_to_cdr, stamp_to_nanoseconds)
 from .node_main import (declare_delta, declare_reliable_sensors, declare_seed, declare_world,
                         Endpoints, float_range, load_scene_file, read_only, run_node)
 from ..core.anatomy import Anatomy
@@ -358,11 +357,10 @@ class InsertionDeviceNode(LifecycleNode):
 
     def _publish_truth(self, tick_ns: int) -> None:
         t = tick_ns / _NS_PER_S
-        stamp = nanoseconds_to_stamp(tick_ns)
         pose = self._sim.pose_at(t)
-        self._last_truth = pose_to_msg(pose, stamp)
+        self._last_truth = pose_to_cdr(pose, tick_ns)  # bytes: the hot path (ros/cdr.py)
         self._tip_pub.publish(self._last_truth)
-        self._targets_pub.publish(positions_to_pose_array(self._sim.targets_at(t), stamp))
+        self._targets_pub.publish(positions_to_cdr(self._sim.targets_at(t), tick_ns))
         obstacles = self._sim.obstacles_at(t)
         if not len(obstacles):
             return
@@ -455,9 +453,8 @@ class InsertionDeviceNode(LifecycleNode):
         """Publish the joint states stamped at or before `until_ns`, in stamp order."""
         while self._encoder and self._encoder[0][0] <= until_ns:
             stamp_ns, depth, rotation, speed, omega = self._encoder.pop(0)
-            msg = joint_state_to_msg(depth, rotation, nanoseconds_to_stamp(stamp_ns))
-            msg.velocity = [float(speed), float(omega)]
-            self._joints_pub.publish(msg)
+            self._joints_pub.publish(joint_state_to_cdr(depth, rotation, (speed, omega),
+                                                        stamp_ns))
 
     def _publish_diagnostics(self, refusal: str = '') -> None:
         level, message = 'OK', 'executing commands'

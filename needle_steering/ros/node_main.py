@@ -12,7 +12,7 @@ try:
 except ImportError:  # an older Jazzy rclpy than the wheels' 7.1.6
     EventsExecutor = None
 
-from . import graph
+from . import cdr, graph
 from .conversions import message_type
 from .matches import MatchReporter
 from .qos import subscription_qos, TOPIC_QOS, TOPIC_TYPES
@@ -55,6 +55,12 @@ class Endpoints:
             raise ValueError(f'{self._spec.name} does not subscribe to {topic} (ros/graph.py)')
         if qos is None:
             qos = subscription_qos(topic, self._reliable_sensors)
+        reader = cdr.READERS.get(TOPIC_TYPES[topic])
+        if reader is not None and 'raw' not in kwargs:
+            # The hot messages come as bytes and are read by ros/cdr.py (4-20x cheaper than
+            # rclpy's conversion); the callback gets an object with the message's fields.
+            callback = _reading(reader, callback)
+            kwargs['raw'] = True
         endpoint = self._node.create_subscription(
             message_type(TOPIC_TYPES[topic]), graph.relative(topic), callback, qos, **kwargs)
         self._matches.add('sub', topic, endpoint)
@@ -63,6 +69,13 @@ class Endpoints:
     def destroy(self) -> None:
         """Stop reporting matches (before the endpoints are destroyed)."""
         self._matches.destroy()
+
+
+def _reading(reader, callback):
+    """Return a raw subscription's callback: `callback(reader(data))`."""
+    def on_data(data: bytes) -> None:
+        callback(reader(data))
+    return on_data
 
 
 def declare_reliable_sensors(node) -> bool:

@@ -64,8 +64,8 @@ from rclpy.node import Node
 
 from . import graph
 from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_markers,
-                          pose_from_msg, pose_to_msg, positions_from_pose_array,
-                          positions_to_pose_array, stamp_to_nanoseconds, tracker_status_to_msg)
+                          pose_from_msg, pose_to_cdr, positions_from_pose_array,
+                          positions_to_cdr, stamp_to_nanoseconds, tracker_status_to_cdr)
 from .node_main import declare_seed, declare_world_scene, Endpoints, run_node
 from .qos import recording_qos, TOPIC_QOS
 from ..core.anatomy import Anatomy
@@ -289,12 +289,13 @@ class UltrasoundTrackerNode(Node):
                     RESUME_REPEATS_S[0], self._repeat_first,
                     clock=Clock(clock_type=ClockType.STEADY_TIME))
         # The status last: once the orchestrator's gate sees it, the tick's samples are out.
-        self._status_pub.publish(tracker_status_to_msg(now_ns, self._delivered_ns))
+        self._status_pub.publish(tracker_status_to_cdr(now_ns, self._delivered_ns))
 
     def _publish_sample(self, measured: np.ndarray, targets: np.ndarray, obstacles,
                         stamp) -> None:
-        self._tip_pub.publish(pose_to_msg(measured, stamp))
-        self._targets_pub.publish(positions_to_pose_array(targets, stamp))
+        stamp_ns = stamp_to_nanoseconds(stamp)
+        self._tip_pub.publish(pose_to_cdr(measured, stamp_ns))  # bytes: ros/cdr.py
+        self._targets_pub.publish(positions_to_cdr(targets, stamp_ns))
         self._obstacles_pub.publish(obstacles_to_markers(obstacles, stamp))
 
     def _repeat_first(self) -> None:

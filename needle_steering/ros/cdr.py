@@ -1,0 +1,214 @@
+"""
+The CDR bytes of the lockstep loop's hot messages, written and read without rclpy's types.
+
+Every tracker period the device, the tracker and their subscribers exchange a few poses, a
+tracker status and joint states. rclpy builds a Python message field by field and converts it
+to C to publish it, and converts each received one back (measured on this machine: 120 us to
+receive a PoseStamped, 190 us a PoseArray of 7, where decoding the bytes takes a few us);
+across the loop's 30 000 such messages that was the largest share of a run's CPU
+(BENCHMARKS.md, issue 11). So the nodes publish these as serialized bytes (rclpy publishes
+bytes as they are) and take them from raw subscriptions, through this module.
+
+The layout is plain CDR, little endian (the encapsulation header 00 01 00 00, then each field
+aligned to its size from the payload's start; a string is its uint32 length with the NUL,
+its bytes and the NUL; a sequence its uint32 count and its elements). The encoders give
+rclpy's serialize_message bytes for the same message but for the padding, which is zero here
+(rclpy leaves it as it was in memory; test_cdr.py holds the rest to it), and the decoders
+return light objects with the messages' field names, so conversions.py's `*_from_msg`
+functions read them as they read rclpy's and rosbags' messages.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+import struct
+from types import SimpleNamespace
+
+_HEADER_LE = b'\x00\x01\x00\x00'
+_NS_PER_S = 10**9
+_U32 = struct.Struct('<I')
+_STAMP = struct.Struct('<iI')
+_POSE = struct.Struct('<7d')
+_LAYOUTS: dict[str, struct.Struct] = {}
+
+
+# --- Writing -----------------------------------------------------------------------------------
+
+def _string(text: str) -> bytes:
+    data = text.encode() + b'\x00'
+    return _U32.pack(len(data)) + data
+
+
+class _Writer:
+    """Append fields at their CDR alignment (offsets count from the payload's start)."""
+
+    __slots__ = ('parts', 'size')
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = []
+        self.size = 0
+
+    def put(self, data: bytes, alignment: int = 1) -> None:
+        pad = -self.size % alignment
+        if pad:
+            self.parts.append(b'\x00' * pad)
+        self.parts.append(data)
+        self.size += pad + len(data)
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        sec, nanosec = divmod(int(stamp_ns), _NS_PER_S)
+        self.put(_STAMP.pack(sec, nanosec), 4)
+        self.put(_string(frame_id), 4)
+
+    def string(self, text: str) -> None:
+        self.put(_string(text), 4)
+
+    def doubles(self, values: Sequence[float]) -> None:
+        """A sequence<double>: its count, then the values aligned to 8."""
+        self.put(_U32.pack(len(values)), 4)
+        if len(values):
+            self.put(struct.pack(f'<{len(values)}d', *values), 8)
+
+    def message(self) -> bytes:
+        return _HEADER_LE + b''.join(self.parts)
+
+
+def pose_stamped(stamp_ns: int, frame_id: str, pose7: Sequence[float]) -> bytes:
+    """
+    Return a geometry_msgs/PoseStamped.
+
+    :param pose7: position x, y, z [m] and quaternion x, y, z, w
+    """
+    writer = _Writer()
+    writer.header(stamp_ns, frame_id)
+    writer.put(_POSE.pack(*pose7), 8)
+    return writer.message()
+
+
+def pose_array(stamp_ns: int, frame_id: str, poses7: Sequence[Sequence[float]]) -> bytes:
+    """Return a geometry_msgs/PoseArray of poses given as (x, y, z, qx, qy, qz, qw)."""
+    writer = _Writer()
+    writer.header(stamp_ns, frame_id)
+    writer.put(_U32.pack(len(poses7)), 4)
+    if len(poses7):
+        writer.put(b''.join(_POSE.pack(*pose) for pose in poses7), 8)
+    return writer.message()
+
+
+def time_reference(stamp_ns: int, frame_id: str, time_ref_ns: int, source: str) -> bytes:
+    """Return a sensor_msgs/TimeReference."""
+    writer = _Writer()
+    writer.header(stamp_ns, frame_id)
+    writer.put(_STAMP.pack(*divmod(int(time_ref_ns), _NS_PER_S)), 4)
+    writer.string(source)
+    return writer.message()
+
+
+def joint_state(stamp_ns: int, frame_id: str, names: Sequence[str],
+                position: Sequence[float], velocity: Sequence[float],
+                effort: Sequence[float] = ()) -> bytes:
+    """Return a sensor_msgs/JointState."""
+    writer = _Writer()
+    writer.header(stamp_ns, frame_id)
+    writer.put(_U32.pack(len(names)), 4)
+    for name in names:
+        writer.string(name)
+    for values in (position, velocity, effort):
+        writer.doubles([float(v) for v in values])
+    return writer.message()
+
+
+# --- Reading -----------------------------------------------------------------------------------
+
+class _Reader:
+    """Read fields at their CDR alignment from a little- or big-endian message."""
+
+    __slots__ = ('data', 'offset', 'order')
+
+    def __init__(self, data: bytes | memoryview) -> None:
+        data = bytes(data)
+        if len(data) < 4 or data[:2] not in (b'\x00\x00', b'\x00\x01'):
+            raise ValueError('not a CDR message (bad encapsulation header)')
+        self.data = data
+        self.order = '<' if data[1] else '>'
+        self.offset = 0  # from the payload's start (after the 4 header bytes)
+
+    def take(self, fmt: str, alignment: int) -> tuple:
+        self.offset += -self.offset % alignment
+        key = self.order + fmt
+        layout = _LAYOUTS.get(key)
+        if layout is None:
+            layout = _LAYOUTS[key] = struct.Struct(key)
+        values = layout.unpack_from(self.data, 4 + self.offset)
+        self.offset += layout.size
+        return values
+
+    def count(self) -> int:
+        return self.take('I', 4)[0]
+
+    def string(self) -> str:
+        length = self.count()
+        start = 4 + self.offset
+        if length < 1 or start + length > len(self.data):
+            raise ValueError('bad CDR string')
+        self.offset += length
+        return self.data[start:start + length - 1].decode()
+
+    def header(self) -> SimpleNamespace:
+        sec, nanosec = self.take('iI', 4)
+        return SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nanosec),
+                               frame_id=self.string())
+
+    def doubles(self) -> list[float]:
+        n = self.count()
+        return list(self.take(f'{n}d', 8)) if n else []
+
+
+def _pose(values: Sequence[float]) -> SimpleNamespace:
+    x, y, z, qx, qy, qz, qw = values
+    return SimpleNamespace(position=SimpleNamespace(x=x, y=y, z=z),
+                           orientation=SimpleNamespace(x=qx, y=qy, z=qz, w=qw))
+
+
+def read_pose_stamped(data: bytes | memoryview) -> SimpleNamespace:
+    """Return a PoseStamped's fields (header.stamp.sec, pose.position.x, ...)."""
+    reader = _Reader(data)
+    header = reader.header()
+    return SimpleNamespace(header=header, pose=_pose(reader.take('7d', 8)))
+
+
+def read_pose_array(data: bytes | memoryview) -> SimpleNamespace:
+    """Return a PoseArray's fields (header, poses[i].position.x, ...)."""
+    reader = _Reader(data)
+    header = reader.header()
+    n = reader.count()
+    values = reader.take(f'{7 * n}d', 8) if n else ()
+    return SimpleNamespace(header=header,
+                           poses=[_pose(values[7 * i:7 * i + 7]) for i in range(n)])
+
+
+def read_time_reference(data: bytes | memoryview) -> SimpleNamespace:
+    """Return a TimeReference's fields (header, time_ref.sec, source)."""
+    reader = _Reader(data)
+    header = reader.header()
+    sec, nanosec = reader.take('iI', 4)
+    return SimpleNamespace(header=header, time_ref=SimpleNamespace(sec=sec, nanosec=nanosec),
+                           source=reader.string())
+
+
+def read_joint_state(data: bytes | memoryview) -> SimpleNamespace:
+    """Return a JointState's fields (header, name, position, velocity, effort)."""
+    reader = _Reader(data)
+    header = reader.header()
+    names = [reader.string() for _ in range(reader.count())]
+    return SimpleNamespace(header=header, name=names, position=reader.doubles(),
+                           velocity=reader.doubles(), effort=reader.doubles())
+
+
+# Interface type -> reader, for the raw subscriptions of node_main.Endpoints.
+READERS = {
+    'geometry_msgs/msg/PoseStamped': read_pose_stamped,
+    'geometry_msgs/msg/PoseArray': read_pose_array,
+    'sensor_msgs/msg/TimeReference': read_time_reference,
+    'sensor_msgs/msg/JointState': read_joint_state,
+}

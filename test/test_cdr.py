@@ -1,0 +1,137 @@
+"""
+ros/cdr.py against rclpy's serializer: the same message, the same length, read both ways.
+
+Only the padding may differ: rclpy leaves its alignment bytes as they were in memory.
+"""
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from geometry_msgs.msg import Pose, PoseArray, PoseStamped  # noqa: E402
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+from sensor_msgs.msg import JointState, TimeReference  # noqa: E402
+
+from needle_steering.ros import cdr  # noqa: E402
+from needle_steering.ros.conversions import nanoseconds_to_stamp  # noqa: E402
+
+
+def same_message(data, msg):
+    """Whether our bytes are rclpy's message: its payload's length, rclpy reads them as msg."""
+    from needle_steering.bagio import decode_cdr, jazzy_typestore
+    from needle_steering.ros.interfaces import type_name
+    # rclpy's bytes may end in stray ones (its size estimate): the payload's length counts.
+    _, length = decode_cdr(jazzy_typestore(), serialize_message(msg), type_name(type(msg)))
+    return len(data) == length and deserialize_message(data, type(msg)) == msg
+
+
+STAMPS = (0, 40_000_000, 177 * 10**9 + 123, 2**31 * 10**9 - 1)
+FRAMES = ('world', '', 'a_longer_frame_id')
+
+
+def _pose(values):
+    pose = Pose()
+    (pose.position.x, pose.position.y, pose.position.z, pose.orientation.x,
+     pose.orientation.y, pose.orientation.z, pose.orientation.w) = [float(v) for v in values]
+    return pose
+
+
+@pytest.mark.parametrize('stamp_ns', STAMPS)
+@pytest.mark.parametrize('frame', FRAMES)
+def test_pose_stamped_bytes_are_rclpys(stamp_ns, frame):
+    values = np.random.default_rng(stamp_ns % 97).normal(size=7)
+    msg = PoseStamped()
+    msg.header.stamp, msg.header.frame_id = nanoseconds_to_stamp(stamp_ns), frame
+    msg.pose = _pose(values)
+    data = cdr.pose_stamped(stamp_ns, frame, values.tolist())
+    assert same_message(data, msg)
+    back = cdr.read_pose_stamped(serialize_message(msg))
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == divmod(stamp_ns, 10**9)
+    assert back.header.frame_id == frame
+    assert [back.pose.position.x, back.pose.orientation.w] == [values[0], values[6]]
+
+
+@pytest.mark.parametrize('count', (0, 1, 7))
+@pytest.mark.parametrize('frame', FRAMES)
+def test_pose_array_bytes_are_rclpys(count, frame):
+    poses = np.random.default_rng(count).normal(size=(count, 7))
+    msg = PoseArray()
+    msg.header.stamp, msg.header.frame_id = nanoseconds_to_stamp(STAMPS[2]), frame
+    msg.poses = [_pose(p) for p in poses]
+    data = cdr.pose_array(STAMPS[2], frame, poses.tolist())
+    assert same_message(data, msg)
+    back = cdr.read_pose_array(serialize_message(msg))
+    assert [[p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y,
+             p.orientation.z, p.orientation.w] for p in back.poses] == poses.tolist()
+
+
+@pytest.mark.parametrize('frame', FRAMES)
+@pytest.mark.parametrize('source', ('none', 'delivered', ''))
+def test_time_reference_bytes_are_rclpys(frame, source):
+    msg = TimeReference()
+    msg.header.stamp, msg.header.frame_id = nanoseconds_to_stamp(STAMPS[1]), frame
+    msg.time_ref, msg.source = nanoseconds_to_stamp(STAMPS[2]), source
+    data = cdr.time_reference(STAMPS[1], frame, STAMPS[2], source)
+    assert same_message(data, msg)
+    back = cdr.read_time_reference(serialize_message(msg))
+    assert (back.time_ref.sec, back.time_ref.nanosec, back.source) == (177, 123, source)
+
+
+@pytest.mark.parametrize('names, velocity, effort', [
+    (('insertion', 'rotation'), (0.002, -3.5), ()),
+    (('insertion', 'rotation'), (), ()),
+    (('a',), (1.0,), (2.0,)),
+    ((), (), ())])
+def test_joint_state_bytes_are_rclpys(names, velocity, effort):
+    position = [0.1 * (i + 1) for i in range(len(names))]
+    msg = JointState()
+    msg.header.stamp = nanoseconds_to_stamp(STAMPS[2])
+    msg.name, msg.position = list(names), position
+    msg.velocity, msg.effort = [float(v) for v in velocity], [float(v) for v in effort]
+    data = cdr.joint_state(STAMPS[2], '', names, position, velocity, effort)
+    assert same_message(data, msg)
+    back = cdr.read_joint_state(serialize_message(msg))
+    assert (back.name, back.position, back.velocity, back.effort) == (
+        list(names), position, list(velocity), list(effort))
+
+
+def test_readers_take_rclpys_bytes_and_refuse_garbage():
+    msg = deserialize_message(cdr.pose_array(5, 'world', [[1, 2, 3, 0, 0, 0, 1]]), PoseArray)
+    assert msg.poses[0].position.z == 3.0  # rclpy reads ours
+    for reader in cdr.READERS.values():
+        with pytest.raises(ValueError):
+            reader(b'\x07\x07\x00\x00')
+    with pytest.raises(Exception):
+        cdr.read_pose_stamped(cdr.pose_stamped(1, 'world', [0.0] * 7)[:40])  # truncated
+
+
+def test_conversions_give_the_same_messages_as_bytes():
+    from needle_steering.core.kinematics import make_pose
+    from needle_steering.ros import conversions as conv
+    from scipy.spatial.transform import Rotation
+
+    ns = STAMPS[2]
+    stamp = nanoseconds_to_stamp(ns)
+    pose = make_pose(Rotation.from_rotvec([0.2, -0.4, 1.1]).as_matrix(), [0.01, -0.02, 0.05])
+    assert deserialize_message(conv.pose_to_cdr(pose, ns), PoseStamped) == conv.pose_to_msg(
+        pose, stamp)
+    positions = np.random.default_rng(1).normal(size=(7, 3))
+    assert deserialize_message(conv.positions_to_cdr(positions, ns), PoseArray) == (
+        conv.positions_to_pose_array(positions, stamp))
+    for delivered in (None, STAMPS[1]):
+        assert deserialize_message(conv.tracker_status_to_cdr(ns, delivered), TimeReference) == (
+            conv.tracker_status_to_msg(ns, delivered))
+    joints = conv.joint_state_to_msg(0.03, 1.5, stamp)
+    joints.velocity = [0.002, -3.0]
+    assert deserialize_message(conv.joint_state_to_cdr(0.03, 1.5, (0.002, -3.0), ns),
+                               JointState) == joints
+    # And what the readers return, the *_from_msg functions read as rclpy's messages.
+    assert conv.pose_from_msg(cdr.read_pose_stamped(conv.pose_to_cdr(pose, ns))) == (
+        pytest.approx(pose, abs=1e-15))
+    assert conv.positions_from_pose_array(cdr.read_pose_array(conv.positions_to_cdr(
+        positions, ns))).tolist() == positions.tolist()
+    assert conv.tracker_status_from_msg(cdr.read_time_reference(
+        conv.tracker_status_to_cdr(ns, STAMPS[1]))) == (ns, STAMPS[1])
+    assert conv.joint_reading(cdr.read_joint_state(conv.joint_state_to_cdr(
+        0.03, 1.5, (0.002, -3.0), ns))) == conv.joint_reading(joints)
