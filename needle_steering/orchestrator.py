@@ -178,10 +178,15 @@ class TimerPlan:
     gate_ahead_ns: dict[str, int] = field(default_factory=dict)
     first_step_ns: int = 0
 
-    def next_ns(self, t_ns: int) -> int:
-        """Return the clock's time after `t_ns` [ns]: one first_step_ns from 0, then steps."""
-        if t_ns == 0 and 0 < self.first_step_ns < self.step_ns:
-            return self.first_step_ns
+    def next_ns(self, t_ns: int, fine: bool = False) -> int:
+        """
+        Return the clock's time after `t_ns` [ns]: one first_step_ns from 0, then steps.
+
+        :param fine: step first_step_ns instead (the finest gate period: a node's fallback
+            timer fires at its time, not at the next interval)
+        """
+        if (fine or t_ns == 0) and 0 < self.first_step_ns < self.step_ns:
+            return (t_ns // self.first_step_ns + 1) * self.first_step_ns
         return (t_ns // self.step_ns + 1) * self.step_ns
 
     def gate_ticks(self, specs: Sequence[NodeSpec]) -> dict[str, int]:
@@ -887,6 +892,10 @@ class ClosedLoopRun:
         stalls = dict.fromkeys(gates, 0)
         open_gate: dict[str, int] = {}  # topic -> arrivals when its gate opened
         owed: dict[str, int] = {}  # stalled ahead gate -> the stamp it has not delivered [ns]
+        # After a stall the clock steps finely until the next interval but one: a node waiting
+        # for data falls back `fallback_s` after a boundary, in simulated time (a whole
+        # interval's step would pass its deadline: the device would refuse the command late).
+        fine_until = 0
         t = 0
         driver.publish_clock(t)
         start = time.monotonic()
@@ -898,7 +907,7 @@ class ClosedLoopRun:
             if t >= timeout_ns:
                 status = 'timeout'
                 break
-            t = plan.next_ns(t)
+            t = plan.next_ns(t, fine=t < fine_until or bool(owed))
             # A stalled ahead gate (the replanner waiting for data falls back only as
             # simulated time passes) still holds the clock at the interval its message is for:
             # entering it without the command would make the device refuse it as late.
@@ -912,6 +921,7 @@ class ClosedLoopRun:
                                       or driver.progress_ns(COMMAND_RECEIVED) >= stamp)),
                                   config.stall_timeout_s):
                     stalls[topic] += 1
+                    fine_until = max(fine_until, (t // plan.step_ns + 2) * plan.step_ns)
             if config.speed is not None:
                 pause = start + t / NS_PER_S / config.speed - time.monotonic()
                 if pause > 0.0:
@@ -949,6 +959,7 @@ class ClosedLoopRun:
                     open_gate[topic] = driver.arrivals(topic)
                     if plan.gate_ahead_ns.get(topic):
                         owed[topic] = stamp
+                    fine_until = max(fine_until, (t // plan.step_ns + 2) * plan.step_ns)
             self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start))
         wall = time.monotonic() - start
         self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start), force=True)

@@ -56,6 +56,9 @@ def test_timer_plan_from_scene_and_parameters():
     for _ in range(3):
         times.append(plan.next_ns(times[-1]))
     assert times == [0, 10_000_000, 2 * 10**9, 4 * 10**9]
+    # After a stall, fine steps (a node's fallback timer fires at its time).
+    assert plan.next_ns(4 * 10**9, fine=True) == 4 * 10**9 + 10_000_000
+    assert plan.next_ns(4 * 10**9 + 10_000_000) == 6 * 10**9
     # A paced run steps at the finest gate period throughout.
     paced = orch.timer_plan(scene, params, None, orch.NODE_SPECS, coarse=False)
     assert paced.step_ns == 10_000_000 and paced.next_ns(0) == paced.next_ns(-1) + 10_000_000

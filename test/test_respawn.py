@@ -55,7 +55,8 @@ def test_dead_tracker_is_restarted_while_the_clock_holds(tmp_path):
     params = {'ultrasound_tracker': {'die_at': 1.5}}  # SIGKILL itself; not once restarted
     result = run_cli([str(SCENE), '--record', str(bag)] + standin_args(params, tmp_path))
     assert result.returncode == 0, result.stderr
-    assert 'node ultrasound_tracker died at 1.5' in result.stderr  # (1.52: seen a step on)
+    # Seen at the first clock step past 1.5 s: one interval (1 s) on at full speed.
+    assert 'node ultrasound_tracker died at 2.00 s' in result.stderr
     assert 'restarted (1 of 3)' in result.stderr
     died, restarted = node_events(bag)
     assert died['event'] == 'node_died' and died['node'] == 'ultrasound_tracker'
@@ -64,11 +65,11 @@ def test_dead_tracker_is_restarted_while_the_clock_holds(tmp_path):
     assert restarted['pid'] == json.loads(
         (bag / 'logs' / 'processes.json').read_text())[1]['pid']
     # Lockstep: no simulated time passed while the tracker was down.
-    assert 1.5 <= died['stamp'] == restarted['stamp'] < 1.6
+    assert died['stamp'] == restarted['stamp'] == 2.0
     levels = [level for level, message in orchestrator_statuses(bag)]
     assert levels == [2, 1]  # ERROR at the death, WARN once restarted
     assert (bag / 'logs' / 'ultrasound_tracker.restart1.log').exists()
-    assert 'node ultrasound_tracker died at 1.5' in result.stdout  # the report's line
+    assert 'node ultrasound_tracker died at 2.0' in result.stdout  # the report's line
     assert 'targets reached 2/2' in result.stdout
 
 

@@ -43,16 +43,22 @@ class TargetingMonitor:
 
     def __init__(self, node, target_names: Sequence[str]) -> None:
         """Create the publisher on `node` (the orchestrator's); call `on_message` per message."""
-        from geometry_msgs.msg import PoseArray, PoseStamped, Vector3Stamped
+        from geometry_msgs.msg import Vector3Stamped
         from rclpy.serialization import deserialize_message
         from std_msgs.msg import String
         from visualization_msgs.msg import MarkerArray
 
         from .graph import relative
         from .qos import TOPIC_QOS
-        self._types = {'/sim/tip_pose': PoseStamped, '/sim/targets': PoseArray,
-                       '/needle/events': String}
-        self._deserialize = deserialize_message
+        from builtin_interfaces.msg import Time
+
+        from . import cdr
+        # The truth at every tracker period: read by ros/cdr.py (rclpy's conversion costs
+        # this process, the recorder's, ~100 us a message); the events by rclpy.
+        self._types = {'/sim/tip_pose': cdr.read_pose_stamped,
+                       '/sim/targets': cdr.read_pose_array,
+                       '/needle/events': lambda data: deserialize_message(data, String)}
+        self._time = Time
         self._msg = Vector3Stamped
         self._names = list(target_names)
         self._reached: dict[int, int] = {}  # target index -> stamp reached [ns]
@@ -66,10 +72,10 @@ class TargetingMonitor:
 
     def on_message(self, topic: str, _log_ns: int, data: bytes) -> None:
         """Take a recorded message; publish after each true tip pose once targets are known."""
-        kind = self._types.get(topic)
-        if kind is None:
+        read = self._types.get(topic)
+        if read is None:
             return
-        msg = self._deserialize(data, kind)
+        msg = read(data)
         if topic == '/needle/events':
             self._on_event(msg.data)
         elif topic == '/sim/targets':
@@ -99,7 +105,7 @@ class TargetingMonitor:
             return
         marker = Marker(ns='needle_path', id=self._path_id, type=Marker.LINE_STRIP,
                         action=Marker.ADD, points=self._path)
-        marker.header.stamp = tip.header.stamp
+        marker.header.stamp = self._stamp(tip)
         marker.header.frame_id = 'world'
         marker.pose.orientation.w = 1.0
         marker.scale.x = PATH_WIDTH
@@ -108,6 +114,9 @@ class TargetingMonitor:
         self._path_id += 1
         self._path = [self._path[-1]]
 
+    def _stamp(self, tip):
+        return self._time(sec=tip.header.stamp.sec, nanosec=tip.header.stamp.nanosec)
+
     def _publish(self, tip) -> None:
         stamp_ns = tip.header.stamp.sec * _NS_PER_S + tip.header.stamp.nanosec
         position = np.array([tip.pose.position.x, tip.pose.position.y, tip.pose.position.z])
@@ -115,7 +124,7 @@ class TargetingMonitor:
         before = {k for k, t in self._reached.items() if t < stamp_ns}
         open_ = [k for k in range(len(distances)) if k not in before]
         out = self._msg()
-        out.header.stamp = tip.header.stamp
+        out.header.stamp = self._stamp(tip)
         out.header.frame_id = 'world'
         if open_:
             nearest = min(open_, key=lambda k: distances[k])
