@@ -49,10 +49,10 @@ from .datatypes import AnatomyMeasurement, AppliedInterval, Event, IntervalComma
 from .needle_sim import NeedleInTissue
 from .procedure import entry_aim, ProcedureConfig, ReplanningProcedure
 from .scene import ObstacleSet
-from .tracker import TrackerConfig, TrackerSample, UltrasoundTracker
+from .tracker import (DEFAULT_ORIENTATION_NOISE, TrackerConfig,  # noqa: F401 (re-exported)
+                      TrackerSample, UltrasoundTracker)
 from .world import DROPOUT_STREAM, PLANNER_STREAM, TISSUE_STREAM, TRACKER_STREAM
 
-DEFAULT_ORIENTATION_NOISE = math.radians(1.0)   # [rad], see the module docstring
 _EPS_T = 1e-9
 
 

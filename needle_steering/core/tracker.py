@@ -28,6 +28,10 @@ from scipy.spatial.transform import Rotation
 
 from .scene import Obstacle
 
+# Tracked orientations when the scene gives position noise only: an ultrasound tracker infers
+# the tip frame from the needle's shape (1 deg per rotation-vector axis; core.closed_loop).
+DEFAULT_ORIENTATION_NOISE = math.radians(1.0)  # [rad]
+
 
 @dataclass(frozen=True)
 class TrackerConfig:

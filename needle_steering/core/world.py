@@ -74,7 +74,7 @@ class TrackerTruth:
     :ivar dropout_rate: fraction of samples that never arrive
     :ivar position_noise: actual std per axis of tip, target and obstacle positions [m]
     :ivar orientation_noise: actual std per rotation-vector axis [rad]; 0: the closed loop's
-        default (closed_loop.DEFAULT_ORIENTATION_NOISE)
+        default (tracker.DEFAULT_ORIENTATION_NOISE)
     """
 
     rate_hz: float = 25.0

@@ -69,8 +69,8 @@ from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to
 from .node_main import declare_seed, declare_world_scene, Endpoints, run_node
 from .qos import recording_qos, TOPIC_QOS
 from ..core.anatomy import Anatomy
-from ..core.closed_loop import DEFAULT_ORIENTATION_NOISE
-from ..core.tracker import TrackerConfig, TrackerSample, UltrasoundTracker
+from ..core.tracker import (DEFAULT_ORIENTATION_NOISE, TrackerConfig, TrackerSample,
+                            UltrasoundTracker)
 from ..core.world import DROPOUT_STREAM, FAULT_STREAM, TRACKER_STREAM
 
 NODE_NAME = 'ultrasound_tracker'
