@@ -23,7 +23,9 @@ def same_message(data, msg):
     from needle_steering.ros.interfaces import type_name
     # rclpy's bytes may end in stray ones (its size estimate): the payload's length counts.
     _, length = decode_cdr(jazzy_typestore(), serialize_message(msg), type_name(type(msg)))
-    return len(data) == length and deserialize_message(data, type(msg)) == msg
+    # As rclpy reads its own bytes (float32 fields come back rounded).
+    expected = deserialize_message(serialize_message(msg), type(msg))
+    return len(data) == length and deserialize_message(data, type(msg)) == expected
 
 
 STAMPS = (0, 40_000_000, 177 * 10**9 + 123, 2**31 * 10**9 - 1)
@@ -135,3 +137,33 @@ def test_conversions_give_the_same_messages_as_bytes():
         conv.tracker_status_to_cdr(ns, STAMPS[1]))) == (ns, STAMPS[1])
     assert conv.joint_reading(cdr.read_joint_state(conv.joint_state_to_cdr(
         0.03, 1.5, (0.002, -3.0), ns))) == conv.joint_reading(joints)
+
+
+def test_obstacle_markers_as_bytes_are_rclpys_and_read_back():
+    from visualization_msgs.msg import MarkerArray
+
+    from needle_steering.core.scene import Obstacle
+    from needle_steering.ros import conversions as conv
+
+    obstacles = [
+        Obstacle('vessel', 'sphere', center=np.array([0.01, -0.02, 0.05]), radius=0.004),
+        Obstacle('bone', 'box', box_min=np.array([-0.01, 0.0, 0.03]),
+                 box_max=np.array([0.02, 0.01, 0.04])),
+        Obstacle('planar', 'box', box_min=np.array([-np.inf, 0.0, 0.03]),
+                 box_max=np.array([np.inf, 0.01, 0.04])),
+        Obstacle('gland', 'polygon', vertices=np.array([[0.0, 0.0], [0.01, 0.0],
+                                                        [0.0, 0.02]]))]
+    ns = STAMPS[2]
+    msg = conv.obstacles_to_markers(obstacles, nanoseconds_to_stamp(ns))
+    data = conv.obstacles_to_cdr(obstacles, ns)
+    assert same_message(data, msg)
+    assert same_message(conv.obstacles_to_cdr([], ns), MarkerArray())
+    for raw in (data, serialize_message(msg)):
+        back = conv.markers_to_obstacles(cdr.read_marker_array(raw))
+        expected = conv.markers_to_obstacles(msg)
+        assert [o.name for o in back] == [o.name for o in expected]
+        assert [o.kind for o in back] == ['sphere', 'box', 'box', 'polygon']
+        for got, want in zip(back, expected):
+            for field in ('center', 'radius', 'box_min', 'box_max', 'vertices'):
+                if getattr(want, field) is not None:
+                    assert np.array_equal(getattr(got, field), getattr(want, field))

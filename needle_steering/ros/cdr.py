@@ -118,6 +118,40 @@ def joint_state(stamp_ns: int, frame_id: str, names: Sequence[str],
     return writer.message()
 
 
+def marker_array(markers: Sequence) -> bytes:
+    """
+    Return a visualization_msgs/MarkerArray of plain markers.
+
+    Each marker gives `stamp_ns`, `frame_id`, `ns`, `id`, `type`, `action`, `pose7`,
+    `scale` (3), `color` (r, g, b, a), `points` ((x, y, z), ...) and `text`; the rest is
+    empty (no lifetime, colors, texture, uv coordinates or mesh; not frame locked).
+    """
+    writer = _Writer()
+    writer.put(_U32.pack(len(markers)), 4)
+    for m in markers:
+        writer.header(m.stamp_ns, m.frame_id)
+        writer.string(m.ns)
+        writer.put(struct.pack('<3i', m.id, m.type, m.action), 4)
+        writer.put(struct.pack('<10d', *m.pose7, *m.scale), 8)
+        writer.put(struct.pack('<4f', *m.color), 4)
+        writer.put(_STAMP.pack(0, 0) + b'\x00', 4)  # lifetime, frame_locked
+        writer.put(_U32.pack(len(m.points)), 4)
+        if len(m.points):
+            writer.put(b''.join(struct.pack('<3d', *p) for p in m.points), 8)
+        writer.put(_U32.pack(0), 4)  # colors
+        writer.string('')  # texture_resource
+        writer.header(0, '')  # texture: CompressedImage header, format, data
+        writer.string('')
+        writer.put(_U32.pack(0), 4)
+        writer.put(_U32.pack(0), 4)  # uv_coordinates
+        writer.string(m.text)
+        writer.string('')  # mesh_resource
+        writer.string('')  # mesh_file: filename, data
+        writer.put(_U32.pack(0), 4)
+        writer.put(b'\x00')  # mesh_use_embedded_materials
+    return writer.message()
+
+
 # --- Reading -----------------------------------------------------------------------------------
 
 class _Reader:
@@ -205,10 +239,55 @@ def read_joint_state(data: bytes | memoryview) -> SimpleNamespace:
                            velocity=reader.doubles(), effort=reader.doubles())
 
 
+def _bytes(reader: _Reader) -> bytes:
+    n = reader.count()
+    start = 4 + reader.offset
+    if start + n > len(reader.data):
+        raise ValueError('bad CDR byte sequence')
+    reader.offset += n
+    return reader.data[start:start + n]
+
+
+def read_marker_array(data: bytes | memoryview) -> SimpleNamespace:
+    """Return a MarkerArray's fields (markers[i].ns, .id, .type, .pose, .points, .text, ...)."""
+    reader = _Reader(data)
+    markers = []
+    for _ in range(reader.count()):
+        m = SimpleNamespace(header=reader.header(), ns=reader.string())
+        m.id, m.type, m.action = reader.take('3i', 4)
+        m.pose = _pose(reader.take('7d', 8))
+        x, y, z = reader.take('3d', 8)
+        m.scale = SimpleNamespace(x=x, y=y, z=z)
+        r, g, b, a = reader.take('4f', 4)
+        m.color = SimpleNamespace(r=r, g=g, b=b, a=a)
+        sec, nanosec, locked = reader.take('iIB', 4)
+        m.lifetime, m.frame_locked = SimpleNamespace(sec=sec, nanosec=nanosec), bool(locked)
+        n = reader.count()
+        flat = reader.take(f'{3 * n}d', 8) if n else ()
+        m.points = [SimpleNamespace(x=flat[3 * i], y=flat[3 * i + 1], z=flat[3 * i + 2])
+                    for i in range(n)]
+        n = reader.count()
+        flat = reader.take(f'{4 * n}f', 4) if n else ()
+        m.colors = [SimpleNamespace(r=flat[4 * i], g=flat[4 * i + 1], b=flat[4 * i + 2],
+                                    a=flat[4 * i + 3]) for i in range(n)]
+        m.texture_resource = reader.string()
+        m.texture = SimpleNamespace(header=reader.header(), format=reader.string(),
+                                    data=_bytes(reader))
+        n = reader.count()
+        flat = reader.take(f'{2 * n}f', 4) if n else ()
+        m.uv_coordinates = [SimpleNamespace(u=flat[2 * i], v=flat[2 * i + 1]) for i in range(n)]
+        m.text, m.mesh_resource = reader.string(), reader.string()
+        m.mesh_file = SimpleNamespace(filename=reader.string(), data=_bytes(reader))
+        m.mesh_use_embedded_materials = bool(reader.take('B', 1)[0])
+        markers.append(m)
+    return SimpleNamespace(markers=markers)
+
+
 # Interface type -> reader, for the raw subscriptions of node_main.Endpoints.
 READERS = {
     'geometry_msgs/msg/PoseStamped': read_pose_stamped,
     'geometry_msgs/msg/PoseArray': read_pose_array,
     'sensor_msgs/msg/TimeReference': read_time_reference,
     'sensor_msgs/msg/JointState': read_joint_state,
+    'visualization_msgs/msg/MarkerArray': read_marker_array,
 }

@@ -12,6 +12,7 @@ from collections.abc import Mapping, Sequence
 from fractions import Fraction
 import json
 import math
+from types import SimpleNamespace
 from typing import Any
 
 from builtin_interfaces.msg import Duration, Time
@@ -294,6 +295,32 @@ def _marker(stamp: Time, frame_id: str, ns: str, marker_id: int, kind: int,
     return marker
 
 
+def _obstacle_shapes(obstacles: Sequence[Obstacle]) -> list[tuple]:
+    """Return each obstacle's (marker type, position, scale, points) (obstacles_to_markers)."""
+    shapes = []
+    for obstacle in obstacles:
+        if obstacle.kind == 'sphere':
+            diameter = 2.0 * float(obstacle.radius)
+            shapes.append((Marker.SPHERE, [float(v) for v in obstacle.center],
+                           [diameter] * 3, []))
+        elif obstacle.kind == 'box':
+            low = np.asarray(obstacle.box_min, dtype=float)
+            high = np.asarray(obstacle.box_max, dtype=float)
+            bounded = np.isfinite(low) & np.isfinite(high)
+            low, high = np.where(bounded, low, 0.0), np.where(bounded, high, 0.0)
+            center = 0.5 * (low + high)
+            size = np.where(bounded, high - low, PLANAR_THICKNESS)
+            shapes.append((Marker.CUBE, center.tolist(), size.tolist(), []))
+        elif obstacle.kind == 'polygon':
+            vertices = np.asarray(obstacle.vertices, dtype=float)
+            closed = np.vstack([vertices, vertices[:1]])
+            shapes.append((Marker.LINE_STRIP, [0.0, 0.0, 0.0], [LINE_WIDTH, 0.0, 0.0],
+                           [(0.0, y, z) for y, z in closed.tolist()]))
+        else:
+            raise ValueError(f'obstacle {obstacle.name!r}: unknown kind {obstacle.kind!r}')
+    return shapes
+
+
 def obstacles_to_markers(obstacles: Sequence[Obstacle], stamp: Any,
                          frame_id: str = WORLD_FRAME) -> MarkerArray:
     """
@@ -306,36 +333,28 @@ def obstacles_to_markers(obstacles: Sequence[Obstacle], stamp: Any,
     """
     stamp_msg = _time_msg(stamp)
     msg = MarkerArray()
-    for index, obstacle in enumerate(obstacles):
-        if obstacle.kind == 'sphere':
-            marker = _marker(stamp_msg, frame_id, OBSTACLES_NS, index, Marker.SPHERE,
-                             _OBSTACLE_COLOR)
-            marker.pose.position = _point(obstacle.center)
-            diameter = 2.0 * float(obstacle.radius)
-            marker.scale.x = marker.scale.y = marker.scale.z = diameter
-        elif obstacle.kind == 'box':
-            marker = _marker(stamp_msg, frame_id, OBSTACLES_NS, index, Marker.CUBE,
-                             _OBSTACLE_COLOR)
-            low = np.asarray(obstacle.box_min, dtype=float)
-            high = np.asarray(obstacle.box_max, dtype=float)
-            bounded = np.isfinite(low) & np.isfinite(high)
-            low, high = np.where(bounded, low, 0.0), np.where(bounded, high, 0.0)
-            center = 0.5 * (low + high)
-            size = np.where(bounded, high - low, PLANAR_THICKNESS)
-            marker.pose.position = _point(center)
-            marker.scale.x, marker.scale.y, marker.scale.z = size.tolist()
-        elif obstacle.kind == 'polygon':
-            marker = _marker(stamp_msg, frame_id, OBSTACLES_NS, index, Marker.LINE_STRIP,
-                             _OBSTACLE_COLOR)
-            vertices = np.asarray(obstacle.vertices, dtype=float)
-            closed = np.vstack([vertices, vertices[:1]])
-            marker.points = [_point((0.0, y, z)) for y, z in closed.tolist()]
-            marker.scale.x = LINE_WIDTH
-        else:
-            raise ValueError(f'obstacle {obstacle.name!r}: unknown kind {obstacle.kind!r}')
+    for index, (obstacle, (kind, position, scale, points)) in enumerate(
+            zip(obstacles, _obstacle_shapes(obstacles))):
+        marker = _marker(stamp_msg, frame_id, OBSTACLES_NS, index, kind, _OBSTACLE_COLOR)
+        marker.pose.position = _point(position)
+        marker.scale.x, marker.scale.y, marker.scale.z = scale
+        marker.points = [_point(p) for p in points]
         marker.text = obstacle.name
         msg.markers.append(marker)
     return msg
+
+
+def obstacles_to_cdr(obstacles: Sequence[Obstacle], stamp_ns: int,
+                     frame_id: str = WORLD_FRAME) -> bytes:
+    """Return obstacles_to_markers' MarkerArray as CDR bytes (ros/cdr.py: the hot path)."""
+    color = (_OBSTACLE_COLOR.r, _OBSTACLE_COLOR.g, _OBSTACLE_COLOR.b, _OBSTACLE_COLOR.a)
+    return cdr.marker_array([
+        SimpleNamespace(stamp_ns=stamp_ns, frame_id=frame_id, ns=OBSTACLES_NS, id=index,
+                        type=kind, action=Marker.ADD,
+                        pose7=position + [0.0, 0.0, 0.0, 1.0], scale=scale, color=color,
+                        points=points, text=obstacle.name)
+        for index, (obstacle, (kind, position, scale, points)) in enumerate(
+            zip(obstacles, _obstacle_shapes(obstacles)))])
 
 
 def markers_to_obstacles(msg: Any, planar: bool = False) -> list[Obstacle]:

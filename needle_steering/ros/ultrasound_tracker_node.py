@@ -63,7 +63,7 @@ from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 
 from . import graph
-from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_markers,
+from .conversions import (diagnostics_to_msg, nanoseconds_to_stamp, obstacles_to_cdr,
                           pose_from_msg, pose_to_cdr, positions_from_pose_array,
                           positions_to_cdr, stamp_to_nanoseconds, tracker_status_to_cdr)
 from .node_main import declare_seed, declare_world_scene, Endpoints, run_node
@@ -296,7 +296,7 @@ class UltrasoundTrackerNode(Node):
         stamp_ns = stamp_to_nanoseconds(stamp)
         self._tip_pub.publish(pose_to_cdr(measured, stamp_ns))  # bytes: ros/cdr.py
         self._targets_pub.publish(positions_to_cdr(targets, stamp_ns))
-        self._obstacles_pub.publish(obstacles_to_markers(obstacles, stamp))
+        self._obstacles_pub.publish(obstacles_to_cdr(obstacles, stamp_ns))
 
     def _repeat_first(self) -> None:
         """Send a resumed tracker's first sample again (RESUME_REPEATS_S)."""
