@@ -806,7 +806,9 @@ class ClosedLoopRun:
             except KeyboardInterrupt:
                 outcome = RunOutcome('interrupted', 'interrupted', sim_time_s=self._sim_time_s)
             finally:
+                self._phase('run_ended')
                 outcome.exit_codes = stop_processes(self.processes)
+                self._phase('nodes_stopped')
                 if self.respawn is not None:
                     outcome.restarts = list(self.respawn.history)
                 stop_spinning.set()  # the spinner's loop ends within one spin timeout
@@ -817,6 +819,7 @@ class ClosedLoopRun:
                     outcome.deadline_misses = driver.deadline_misses
                     outcome.message_counts = driver.message_counts
                     driver.destroy_node()  # closes the bag: metadata.yaml, readable
+                    self._phase('bag_closed')
                 rclpy.try_shutdown(context=context)
                 if self.live is not None:
                     self.live.stop()
@@ -845,9 +848,10 @@ class ClosedLoopRun:
                   flush=True)
 
     def _phase(self, name: str) -> None:
-        """Note a start-up phase's wall time since execute() (logs/startup.json)."""
+        """Note a phase's wall time since execute() (logs/startup.json; the end's too)."""
         self.phases[name] = round(time.monotonic() - self._wall0, 3)
-        _write_json(self.config.log_dir / 'startup.json', self.phases)
+        if self.config.log_dir.is_dir():  # not before the bag's directory exists
+            _write_json(self.config.log_dir / 'startup.json', self.phases)
 
     def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
         config, plan = self.config, self.plan
