@@ -167,3 +167,20 @@ def test_obstacle_markers_as_bytes_are_rclpys_and_read_back():
             for field in ('center', 'radius', 'box_min', 'box_max', 'vertices'):
                 if getattr(want, field) is not None:
                     assert np.array_equal(getattr(got, field), getattr(want, field))
+
+
+def test_plan_path_and_tree_as_bytes_are_rclpys():
+    from needle_steering.ros import conversions as conv
+
+    ns = STAMPS[2]
+    positions = np.random.default_rng(2).normal(size=(40, 3))
+    assert same_message(conv.positions_to_path_cdr(positions, ns),
+                        conv.positions_to_path(positions, nanoseconds_to_stamp(ns)))
+    segments = [np.random.default_rng(k).normal(size=(k + 2, 3)) for k in range(3)]
+    for tree in (segments, []):
+        assert same_message(conv.plan_tree_to_cdr(tree, ns),
+                            conv.plan_tree_to_markers(tree, nanoseconds_to_stamp(ns)))
+    back = conv.markers_to_plan_tree(cdr.read_marker_array(conv.plan_tree_to_cdr(segments, ns)))
+    assert [b.tolist() for b in back] == [s.tolist() for s in segments]
+    with pytest.raises(ValueError, match='at least 2 points'):
+        conv.plan_tree_to_cdr([np.zeros((1, 3))], ns)

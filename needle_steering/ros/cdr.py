@@ -95,6 +95,17 @@ def pose_array(stamp_ns: int, frame_id: str, poses7: Sequence[Sequence[float]]) 
     return writer.message()
 
 
+def path(stamp_ns: int, frame_id: str, poses7: Sequence[Sequence[float]]) -> bytes:
+    """Return a nav_msgs/Path whose every PoseStamped carries the path's stamp and frame."""
+    writer = _Writer()
+    writer.header(stamp_ns, frame_id)
+    writer.put(_U32.pack(len(poses7)), 4)
+    for pose in poses7:
+        writer.header(stamp_ns, frame_id)
+        writer.put(_POSE.pack(*pose), 8)
+    return writer.message()
+
+
 def time_reference(stamp_ns: int, frame_id: str, time_ref_ns: int, source: str) -> bytes:
     """Return a sensor_msgs/TimeReference."""
     writer = _Writer()

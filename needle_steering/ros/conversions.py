@@ -237,6 +237,13 @@ def positions_to_path(positions: np.ndarray, stamp: Any, frame_id: str = WORLD_F
                                    positions), stamp, frame_id)
 
 
+def positions_to_path_cdr(positions: np.ndarray, stamp_ns: int,
+                          frame_id: str = WORLD_FRAME) -> bytes:
+    """Return positions_to_path's Path as CDR bytes (ros/cdr.py: hundreds of poses)."""
+    positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    return cdr.path(stamp_ns, frame_id, [p + [0.0, 0.0, 0.0, 1.0] for p in positions.tolist()])
+
+
 def poses_from_path(msg: Any) -> np.ndarray:
     """Return the poses of a Path, shape (n, 4, 4)."""
     return _poses_from_msgs([stamped.pose for stamped in msg.poses])
@@ -413,6 +420,26 @@ def plan_tree_to_markers(segments: Sequence[np.ndarray], stamp: Any,
         marker.scale.x = LINE_WIDTH
         msg.markers.append(marker)
     return msg
+
+
+def plan_tree_to_cdr(segments: Sequence[np.ndarray], stamp_ns: int,
+                     frame_id: str = WORLD_FRAME) -> bytes:
+    """Return plan_tree_to_markers' MarkerArray as CDR bytes (ros/cdr.py)."""
+    color = (_PLAN_COLOR.r, _PLAN_COLOR.g, _PLAN_COLOR.b, _PLAN_COLOR.a)
+    identity = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    markers = [SimpleNamespace(stamp_ns=stamp_ns, frame_id=frame_id, ns=PLAN_NS, id=0,
+                               type=Marker.LINE_LIST, action=Marker.DELETEALL, pose7=identity,
+                               scale=[0.0, 0.0, 0.0], color=color, points=[], text='')]
+    for index, points in enumerate(segments):
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        if len(points) < 2:
+            raise ValueError(f'segment {index}: a line needs at least 2 points')
+        pairs = np.stack([points[:-1], points[1:]], axis=1).reshape(-1, 3)
+        markers.append(SimpleNamespace(
+            stamp_ns=stamp_ns, frame_id=frame_id, ns=PLAN_NS, id=index, type=Marker.LINE_LIST,
+            action=Marker.ADD, pose7=identity, scale=[LINE_WIDTH, 0.0, 0.0], color=color,
+            points=pairs.tolist(), text=''))
+    return cdr.marker_array(markers)
 
 
 def markers_to_plan_tree(msg: Any) -> list[np.ndarray]:

@@ -55,9 +55,9 @@ from . import graph
 from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, duty_from_msg, event_to_msg,
                           interval_command_to_msg, kappa_from_msg, markers_to_obstacles,
-                          nanoseconds_to_stamp, plan_tree_to_markers, pose_from_msg,
-                          pose_to_msg, positions_from_pose_array, positions_to_path,
-                          seconds_to_stamp, stamp_to_nanoseconds, tracker_status_from_msg)
+                          plan_tree_to_cdr, pose_from_msg, pose_to_msg,
+                          positions_from_pose_array, positions_to_path_cdr, seconds_to_stamp,
+                          stamp_to_nanoseconds, tracker_status_from_msg)
 from .node_main import (declare_delta, declare_preoperative_scene, declare_seed, Endpoints,
                         float_range, read_only, run_node)
 from .qos import recording_qos, TOPIC_QOS
@@ -435,7 +435,6 @@ class ReplannerNode(Node):
         """Update the procedure at the next boundary and publish what it gives."""
         t_ns = self._next_ns
         t = t_ns / _NS_PER_S
-        stamp = nanoseconds_to_stamp(t_ns)
         wall0 = time.perf_counter()
         if self._updates == 0:
             self._events_pub.publish(event_to_msg({
@@ -475,8 +474,9 @@ class ReplannerNode(Node):
             self.get_logger().warning(
                 f'deadline missed at {t:g} s: command out {late_s:.3f} s (node clock) and '
                 f'{wall_s:.3f} s (wall) after the boundary, limit {0.5 * self._delta:g} s')
-        self._plan_pub.publish(positions_to_path(self._procedure.planned_path(), stamp))
-        self._markers_pub.publish(plan_tree_to_markers(self._procedure.tree_segments(), stamp))
+        # Hundreds of poses each: as bytes (ros/cdr.py), 10x cheaper than rclpy's messages.
+        self._plan_pub.publish(positions_to_path_cdr(self._procedure.planned_path(), t_ns))
+        self._markers_pub.publish(plan_tree_to_cdr(self._procedure.tree_segments(), t_ns))
         self._publish_status('WARN' if missed else 'OK',
                              'deadline missed' if missed else 'replanning',
                              {'replan_latency_s': self._procedure.replan_latencies[-1],
