@@ -197,3 +197,30 @@ class Anatomy:
         if self._static_set is not None:
             return self._static_set
         return ObstacleSet(self.obstacles_at(t))
+
+
+class TrueClearance:
+    """Signed distances of tip positions to the moving true obstacles (the world side)."""
+
+    def __init__(self, world: World, anatomy: Anatomy) -> None:
+        """Take the world's obstacles and the anatomy that moves them."""
+        self._sets = [(ObstacleSet([o.at(0.0)]), o.motion is not None) for o in world.obstacles]
+        self._anatomy = anatomy
+        self._at_zero = anatomy.obstacle_offsets(np.zeros(1))[0]
+        self.names = tuple(o.name for o in world.obstacles)
+
+    def distances(self, stamps: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """
+        Return the distance of each tip position to each obstacle, (n, m) [m] (< 0 inside).
+
+        :param stamps: (n,) [s]
+        :param points: (n, 3) [m], the tip at each stamp
+        """
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        out = np.empty((len(points), len(self._sets)))
+        offsets = self._anatomy.obstacle_offsets(stamps) if self._sets else None
+        for j, (obstacles, moving) in enumerate(self._sets):
+            # Distance to an obstacle moved by m(t) is the distance of p - m(t) to it at 0.
+            shifted = points if not moving else points - (offsets[:, j] - self._at_zero[j])
+            out[:, j] = obstacles.distance(shifted)
+        return out

@@ -43,12 +43,11 @@ import math
 
 import numpy as np
 
-from .anatomy import Anatomy
+from .anatomy import Anatomy, TrueClearance
 from .curvature_estimator import CurvatureEstimator
 from .datatypes import AnatomyMeasurement, AppliedInterval, Event, IntervalCommand, TipMeasurement
 from .needle_sim import NeedleInTissue
 from .procedure import entry_aim, ProcedureConfig, ReplanningProcedure
-from .scene import ObstacleSet
 from .tracker import (DEFAULT_ORIENTATION_NOISE, TrackerConfig,  # noqa: F401 (re-exported)
                       TrackerSample, UltrasoundTracker)
 from .world import DROPOUT_STREAM, PLANNER_STREAM, TISSUE_STREAM, TRACKER_STREAM
@@ -142,18 +141,14 @@ class _Clearance:
     """Smallest signed distance of tip positions to the moving true obstacles."""
 
     def __init__(self, world, anatomy: Anatomy) -> None:
-        self._sets = [(ObstacleSet([o.at(0.0)]), o.motion is not None) for o in world.obstacles]
-        self._anatomy = anatomy
-        self._at_zero = anatomy.obstacle_offsets(np.zeros(1))[0]
+        self._true = TrueClearance(world, anatomy)
         self.value = math.inf
 
     def add(self, stamps: np.ndarray, points: np.ndarray) -> None:
         """Take tip positions (n, 3) [m] at stamps (n,) [s] into the minimum."""
-        offsets = self._anatomy.obstacle_offsets(stamps) if self._sets else None
-        for j, (obstacles, moving) in enumerate(self._sets):
-            # Distance to an obstacle moved by m(t) is the distance of p - m(t) to it at 0.
-            shifted = points if not moving else points - (offsets[:, j] - self._at_zero[j])
-            self.value = min(self.value, float(obstacles.distance(shifted).min()))
+        distances = self._true.distances(stamps, points)
+        if distances.size:
+            self.value = min(self.value, float(distances.min()))
 
 
 def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float = 1.0,

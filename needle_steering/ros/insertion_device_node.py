@@ -79,7 +79,7 @@ from .conversions import (command_from_msg, diagnostics_to_msg, event_to_msg,
                           pose_to_cdr, positions_to_cdr, stamp_to_nanoseconds)
 from .node_main import (declare_delta, declare_reliable_sensors, declare_seed, declare_world,
                         Endpoints, float_range, load_scene_file, read_only, run_node)
-from ..core.anatomy import Anatomy
+from ..core.anatomy import Anatomy, TrueClearance
 from ..core.datatypes import IntervalCommand
 from ..core.encoders import encoder_readings
 from ..core.needle_sim import NeedleInTissue
@@ -168,6 +168,7 @@ class InsertionDeviceNode(LifecycleNode):
         self._sim = NeedleInTissue(self._scene, np.random.default_rng([self._seed, RNG_STREAM]),
                                    max_depth, self._max_speed,
                                    Anatomy(self._scene.world, self._seed))
+        self._clearance = TrueClearance(self._scene.world, self._sim.anatomy)
         self._delta_ns = round(self._delta * _NS_PER_S)
         tracker_ns = round(_NS_PER_S / self._scene.tracking.rate_hz)
         publish_period = self._publish_period
@@ -347,37 +348,51 @@ class InsertionDeviceNode(LifecycleNode):
                                       f'from {self._next_tick_ns / _NS_PER_S:g} s skipped')
             self._next_tick_ns = now_ns // self._period_ns * self._period_ns
         while self._next_tick_ns <= now_ns:
-            tick_ns = self._next_tick_ns
-            self._next_tick_ns += self._period_ns
-            self._publish_encoder(tick_ns - 1)  # what happened before this tick
-            self._publish_truth(tick_ns)
-            if tick_ns % self._delta_ns == 0:
-                self._boundary(tick_ns)
-            self._publish_encoder(tick_ns)
+            # The ticks up to the next boundary (its truth still the interval's) at once: the
+            # truth is vectorized over them, as core.closed_loop samples an interval's stamps.
+            ticks = [self._next_tick_ns]
+            while ticks[-1] % self._delta_ns and ticks[-1] + self._period_ns <= now_ns:
+                ticks.append(ticks[-1] + self._period_ns)
+            self._next_tick_ns = ticks[-1] + self._period_ns
+            truth = self._truth(ticks)
+            for tick_ns, (tip, targets, clearance) in zip(ticks, truth):
+                self._publish_encoder(tick_ns - 1)  # what happened before this tick
+                self._publish_truth(tick_ns, tip, targets, clearance)
+                if tick_ns % self._delta_ns == 0:
+                    self._boundary(tick_ns)
+                self._publish_encoder(tick_ns)
 
-    def _publish_truth(self, tick_ns: int) -> None:
-        t = tick_ns / _NS_PER_S
-        pose = self._sim.pose_at(t)
+    def _truth(self, ticks: list[int]) -> list[tuple]:
+        """Return the true (tip pose, targets, (clearance, obstacle index)) at each tick."""
+        t = np.array(ticks, dtype=float) / _NS_PER_S
+        poses, targets = self._sim.pose_at(t), self._sim.targets_at(t)
+        distances = self._clearance.distances(t, poses[:, :3, 3])
+        if distances.shape[1]:
+            nearest = np.argmin(distances, axis=1)
+            clearances = [(float(distances[k, j]), int(j)) for k, j in enumerate(nearest)]
+        else:
+            clearances = [None] * len(ticks)
+        return list(zip(poses, targets, clearances))
+
+    def _publish_truth(self, tick_ns: int, pose: np.ndarray, targets: np.ndarray,
+                       nearest: tuple[float, int] | None) -> None:
         self._last_truth = pose_to_cdr(pose, tick_ns)  # bytes: the hot path (ros/cdr.py)
         self._tip_pub.publish(self._last_truth)
-        self._targets_pub.publish(positions_to_cdr(self._sim.targets_at(t), tick_ns))
-        obstacles = self._sim.obstacles_at(t)
-        if not len(obstacles):
+        self._targets_pub.publish(positions_to_cdr(targets, tick_ns))
+        if nearest is None:
             return
-        distances = obstacles.distances(pose[:3, 3])
-        nearest = int(np.argmin(distances))
-        clearance = float(distances[nearest])
+        clearance, index = nearest
         self._min_clearance = min(self._min_clearance, clearance)
         inside = clearance < self._scene.safety_margin
         if inside and not self._in_margin:
+            name = self._clearance.names[index]
             self._counts['safety_violations'] += 1
             self._events_pub.publish(event_to_msg({
-                'event': 'safety_margin_violation', 'stamp': t,
-                'obstacle': obstacles.names[nearest], 'clearance_m': clearance,
+                'event': 'safety_margin_violation', 'stamp': tick_ns / _NS_PER_S,
+                'obstacle': name, 'clearance_m': clearance,
                 'safety_margin_m': self._scene.safety_margin}))
-            self.get_logger().error(f'true tip {clearance * 1e3:.3f} mm from obstacle '
-                                    f'{obstacles.names[nearest]} (safety margin '
-                                    f'{self._scene.safety_margin * 1e3:.3f} mm)')
+            self.get_logger().error(f'true tip {clearance * 1e3:.3f} mm from obstacle {name} '
+                                    f'(safety margin {self._scene.safety_margin * 1e3:.3f} mm)')
         self._in_margin = inside
 
     def _on_tip_matched(self, info) -> None:
