@@ -105,20 +105,20 @@ class StandInNode(Node):
             self._on_interval(t)  # its events before its command, as the real replanner
         stamp = conv.nanoseconds_to_stamp(tick_ns + self._ahead_ns)
         topic = self.spec.gate.topic
-        msg = conv.message_type(TOPIC_TYPES[topic])()
-        if isinstance(msg, PoseStamped):
-            position = self.scene.entry_position + np.array([0.0, 0.0, 1e-3 * t])
-            msg = conv.pose_to_msg(make_pose(np.eye(3), position), stamp)
-        msg.header.stamp = stamp
-        self.pubs[topic].publish(msg)
         if topic != '/needle/tip_pose' and '/needle/tip_pose' in self.pubs:
-            # The tracker's gate is its status (docs/world.md); its samples go out as well.
+            # The tracker's gate is its status (docs/world.md); its samples go out before it.
             position = self.scene.entry_position + np.array([0.0, 0.0, 1e-3 * t])
             self.pubs['/needle/tip_pose'].publish(
                 conv.pose_to_msg(make_pose(np.eye(3), position), stamp))
         if '/needle/joint_states' in self.pubs:
             joints = conv.joint_state_to_msg(1e-3 * t, 0.0, stamp)
             self.pubs['/needle/joint_states'].publish(joints)
+        msg = conv.message_type(TOPIC_TYPES[topic])()
+        if isinstance(msg, PoseStamped):
+            position = self.scene.entry_position + np.array([0.0, 0.0, 1e-3 * t])
+            msg = conv.pose_to_msg(make_pose(np.eye(3), position), stamp)
+        msg.header.stamp = stamp
+        self.pubs[topic].publish(msg)  # the gate last: once it is seen, the tick is out
 
     def _on_interval(self, t: float) -> None:
         self._ticks += 1
