@@ -62,8 +62,27 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Return the argument parser of every subcommand."""
+# The subcommands after `plan`: (name, help, module). Only the chosen one's module is imported
+# (build_parser): `run` starts its node processes ~0.5 s sooner without bench, study, ...
+_COMMANDS = (
+    ('bench', 'the benchmark suite (thesis tables and figures)', 'bench'),
+    ('simulate', 'closed-loop runs in one process (Monte Carlo)', 'simulate'),
+    ('report', 'state what happened in a recorded bag (docs/topics.md)', 'report_cli'),
+    ('run', 'the closed loop as ROS 2 node processes, recorded to a bag', 'orchestrator'),
+    ('replay', 'publish a recorded bag again, on its own clock', 'replay'),
+    ('study', 'many closed-loop runs on a (local or remote) Dask cluster', 'study'),
+    ('compare', 'compare two bags topic by topic (integration tests)', 'compare'),
+)
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """
+    Return the argument parser of every subcommand.
+
+    :param command: the subcommand given; only its options are built (every command is
+        still listed). None: all of them.
+    """
+    import importlib
     parser = _Parser(prog='needle-steering',
                      description='Bevel-tip needle steering: planning, closed loop, bags.')
     sub = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
@@ -81,39 +100,26 @@ def build_parser() -> argparse.ArgumentParser:
                    'and write the shortest found (wall time: not repeatable); default: one '
                    'round, the same plan for a seed')
     p.set_defaults(func=cmd_plan)
-    from . import bench
-    b = sub.add_parser('bench', help='the benchmark suite (thesis tables and figures)')
-    bench.add_arguments(b)
-    b.set_defaults(func=bench.run)
-    from . import report_cli, simulate
-    r = sub.add_parser('simulate', help='closed-loop runs in one process (Monte Carlo)')
-    simulate.add_arguments(r)
-    r.set_defaults(func=simulate.run)
-    r = sub.add_parser('report', help='state what happened in a recorded bag (docs/topics.md)')
-    report_cli.add_arguments(r)
-    r.set_defaults(func=report_cli.run)
-    from . import orchestrator, replay
-    r = sub.add_parser('run', help='the closed loop as ROS 2 node processes, recorded to a bag')
-    orchestrator.add_arguments(r)
-    r.set_defaults(func=orchestrator.run)
-    r = sub.add_parser('replay', help='publish a recorded bag again, on its own clock')
-    replay.add_arguments(r)
-    r.set_defaults(func=replay.run)
-    from . import study
-    r = sub.add_parser('study', help='many closed-loop runs on a (local or remote) Dask cluster')
-    study.add_arguments(r)
-    r.set_defaults(func=study.run)
-    from . import compare
-    r = sub.add_parser('compare', help='compare two bags topic by topic (integration tests)')
-    compare.add_arguments(r)
-    r.set_defaults(func=compare.run)
+    for name, text, module_name in _COMMANDS:
+        r = sub.add_parser(name, help=text)
+        if command is None or command == name:
+            module = importlib.import_module(f'.{module_name}', __package__)
+            module.add_arguments(r)
+            r.set_defaults(func=module.run)
     return parser
+
+
+def _command(argv: list[str]) -> str | None:
+    """Return the subcommand named in argv if it is one, else None (e.g. --help first)."""
+    first = next((a for a in argv if not a.startswith('-')), None)
+    return first if first in {name for name, _, _ in _COMMANDS} | {'plan'} else None
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; return the exit code."""
     from .core.scene import SceneError
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command(argv))
     args = parser.parse_args(argv)
     try:
         return args.func(args)
