@@ -794,6 +794,7 @@ class ClosedLoopRun:
                 self.matches = MatchWatcher(driver)
                 self.respawn.attach(driver, self.matches)
                 self._attach_monitors(driver)
+                self._phase('recorder_created')
                 executor.add_node(driver)
                 spinner.start()
                 self.start_processes(env)
