@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from needle_steering.core.quaternions import (quaternion_from_rotation,
-                                              quaternions_from_rotations,
+                                              quaternions_from_rotations, rotation_from_rotvec,
                                               rotations_from_quaternions)
 
 
@@ -38,3 +38,13 @@ def test_quaternion_to_matrix_normalizes_and_matches_scipy():
     for bad in ([0.0, 0.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 1.0]):
         with pytest.raises(ValueError, match='norm'):
             rotations_from_quaternions(np.array(bad))
+
+
+def test_rotation_vector_to_matrix_is_scipys_to_the_bit():
+    rng = np.random.default_rng(5)
+    # The tracker's noise (1-5 deg), the small-angle series (< 1e-3 rad), large turns.
+    for scale in (np.radians(1.0), np.radians(5.0), 1e-4, 1.0, 3.0):
+        for rotvec in rng.normal(0.0, scale, size=(2000, 3)):
+            assert np.array_equal(rotation_from_rotvec(rotvec),
+                                  Rotation.from_rotvec(rotvec).as_matrix()), rotvec
+    assert np.array_equal(rotation_from_rotvec([0.0, 0.0, 0.0]), np.eye(3))

@@ -81,3 +81,26 @@ def rotations_from_quaternions(quaternions: np.ndarray) -> np.ndarray:
     quaternions = np.asarray(quaternions, dtype=float)
     matrices = [rotation_from_quaternion(*q) for q in quaternions.reshape(-1, 4).tolist()]
     return np.array(matrices, dtype=float).reshape(quaternions.shape[:-1] + (3, 3))
+
+
+def rotation_from_rotvec(rotvec) -> np.ndarray:
+    """
+    Return the rotation matrix of a rotation vector (axis times angle [rad]), (3, 3).
+
+    scipy's from_rotvec(...).as_matrix() step by step (its small-angle series below 1e-3
+    rad, its quaternion-to-matrix products), so the result is the same to the bit
+    (test_quaternions.py checks it).
+    """
+    x, y, z = (float(c) for c in rotvec)
+    angle = math.sqrt(x * x + y * y + z * z)
+    if angle <= 1e-3:
+        a2 = angle * angle
+        scale = 0.5 - a2 / 48 + a2 * a2 / 3840
+    else:
+        scale = math.sin(angle / 2) / angle
+    qx, qy, qz, qw = scale * x, scale * y, scale * z, math.cos(angle / 2)
+    x2, y2, z2, w2 = qx * qx, qy * qy, qz * qz, qw * qw
+    xy, zw, xz, yw, yz, xw = qx * qy, qz * qw, qx * qz, qy * qw, qy * qz, qx * qw
+    return np.array([[x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+                     [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+                     [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2]])
