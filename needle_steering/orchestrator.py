@@ -848,6 +848,17 @@ class ClosedLoopRun:
                   'layout config/foxglove/needle_steering.json)', file=self._progress_stream,
                   flush=True)
 
+    def _note_nodes(self, driver, missing: list[str], what: str = 'connected') -> list[str]:
+        """Note when each node first lacks nothing in `missing` (startup.json); return it."""
+        for spec in self.config.specs:
+            phase = f'{spec.name}_{what}'
+            if phase not in self.phases and not any(
+                    m.startswith((spec.name + ' ', spec.name + ':')) or f'({spec.name} ' in m
+                    for m in missing):
+                if what == 'matched' or spec.name in self.present(driver):
+                    self._phase(phase)
+        return missing
+
     def _phase(self, name: str) -> None:
         """Note a phase's wall time since execute() (logs/startup.json; the end's too)."""
         self.phases[name] = round(time.monotonic() - self._wall0, 3)
@@ -876,14 +887,14 @@ class ClosedLoopRun:
         # Connected: the orchestrator's view of the graph is complete, and so is every node's
         # own (each endpoint matched with its peers, as the nodes report: ros/matches.py). A
         # message sent before its subscriber matched would be lost to it and hold the clock.
-        if not self._wait(driver, lambda: not self.missing(driver),
+        if not self._wait(driver, lambda: not self._note_nodes(driver, self.missing(driver)),
                           max(deadline - time.monotonic(), 0.0)):
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: '
                               + '; '.join(self.missing(driver)))
         self._phase('graph_connected')
-        if not self._wait(driver, lambda: not self.missing(driver) and not self.unmatched(),
-                          max(deadline - time.monotonic(), 0.0)):
+        if not self._wait(driver, lambda: not self.missing(driver) and not self._note_nodes(
+                driver, self.unmatched(), 'matched'), max(deadline - time.monotonic(), 0.0)):
             missing = self.missing(driver) + self.unmatched()
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))
