@@ -81,11 +81,12 @@ class BagWriter:
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
                  offered_qos: Mapping[str, list[dict]] | None = None,
                  trim: bool = True,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, exist_ok: bool = False) -> None:
         """
         Create the bag directory and start its MCAP file.
 
-        :param path: bag directory; must not exist yet (as with rosbag2)
+        :param path: bag directory; must not exist yet (as with rosbag2), unless `exist_ok`
+            (a directory without a bag in it: `run` writes its node logs there first)
         :param topics: topic -> interface type, e.g. 'geometry_msgs/msg/PoseStamped'
         :param chunk_size: a chunk is closed once it holds this many bytes [bytes]
         :param flush_period_s: a write closes the open chunk when this long has passed since
@@ -113,7 +114,9 @@ class BagWriter:
         self._counts = dict.fromkeys(self.topics, 0)
         self._start_ns: int | None = None
         self._end_ns = 0
-        self.path.mkdir(parents=True, exist_ok=False)
+        if exist_ok and ((self.path / 'metadata.yaml').exists() or self.mcap_path.exists()):
+            raise FileExistsError(f'{self.path}: holds a bag already')
+        self.path.mkdir(parents=True, exist_ok=exist_ok)
         # A 1-byte buffer passes every record batch (a whole chunk) straight to the OS.
         self._file = io.BufferedWriter(io.FileIO(self.mcap_path, 'xb'), buffer_size=1)
         self._writer = Writer(self._file, chunk_size=chunk_size,

@@ -695,6 +695,7 @@ class ClosedLoopRun:
         for spec in self.config.specs:
             self.processes.append(self._start_node(spec, {}, f'{spec.name}.log'))
         self._write_processes()
+        self._phase('processes_started')
 
     def _start_node(self, spec: NodeSpec, extra: Mapping[str, object],
                     log_name: str) -> NodeProcess:
@@ -783,10 +784,15 @@ class ClosedLoopRun:
             stop_spinning = threading.Event()
             spinner = threading.Thread(target=_spin, args=(executor, stop_spinning), daemon=True)
             try:
+                # The node processes first: their imports are the start-up's long pole, and
+                # nothing they publish before the clock starts is lost to a recorder that
+                # comes 0.4 s later (the events, matches and transitions are latched, and
+                # timers on simulated time wait for the clock).
+                config.log_dir.mkdir(parents=True, exist_ok=True)
+                self.start_processes(env)
                 watched = gates + ([COMMAND_RECEIVED] if self.receipts() else [])
                 driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, watched, context=context,
-                                         namespace=config.namespace)
-                config.log_dir.mkdir(parents=True, exist_ok=True)
+                                         namespace=config.namespace, exist_ok=True)
                 self.respawn = Respawner(config.specs, config.max_restarts, self._start_node,
                                          gated=config.gated,
                                          rejoin_timeout_s=config.startup_timeout_s,
@@ -797,7 +803,6 @@ class ClosedLoopRun:
                 self._phase('recorder_created')
                 executor.add_node(driver)
                 spinner.start()
-                self.start_processes(env)
                 outcome = self._drive(driver, gates)
             except NodeDied as exc:
                 outcome = RunOutcome('node_died', str(exc), dead_node=exc.process.name,
@@ -867,7 +872,6 @@ class ClosedLoopRun:
 
     def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
         config, plan = self.config, self.plan
-        self._phase('processes_started')
         # Managed nodes first: their endpoints come at configure, and the clock may only
         # start once they are active.
         # (A node that does not come up is reported with the rest of the graph below.)

@@ -182,6 +182,14 @@ def test_writer_refuses_misuse(tmp_path):
         writer.write('/a', 0, serialize_message(conv.String(data='x')))
     with pytest.raises(FileExistsError):
         bagio.BagWriter(path, {'/a': 'std_msgs/msg/String'})
+    with pytest.raises(FileExistsError, match='holds a bag'):
+        bagio.BagWriter(path, {'/a': 'std_msgs/msg/String'}, exist_ok=True)
+    # exist_ok: a directory with no bag in it yet (run's node logs come first).
+    (tmp_path / 'logs_first' / 'logs').mkdir(parents=True)
+    early = bagio.BagWriter(tmp_path / 'logs_first', {'/a': 'std_msgs/msg/String'},
+                            exist_ok=True)
+    early.close()
+    assert bagio.read_bag(tmp_path / 'logs_first').messages == []
     with pytest.raises(Exception, match='no_pkg'):
         bagio.BagWriter(tmp_path / 'unknown', {'/a': 'no_pkg/msg/Nope'})
     assert not (tmp_path / 'unknown').exists()

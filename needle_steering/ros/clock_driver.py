@@ -78,7 +78,8 @@ class ClockDriverNode(BagRecorderNode):
                  watched_topics: Iterable[str] = (), *,
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
                  chunk_size: int = DEFAULT_CHUNK_SIZE,
-                 node_name: str = 'orchestrator', namespace: str = '/', **kwargs) -> None:
+                 node_name: str = 'orchestrator', namespace: str = '/',
+                 exist_ok: bool = False, **kwargs) -> None:
         """
         Open the bag, create the /clock publisher and subscribe to every other topic.
 
@@ -91,6 +92,7 @@ class ClockDriverNode(BagRecorderNode):
         :param node_name: ROS node name
         :param namespace: the run's namespace (the node's, and its topics' and clock's: `topics`
             and `watched_topics` are named as under the root, docs/topics.md)
+        :param exist_ok: the bag directory may exist without a bag (the node logs in it)
         :param kwargs: passed to Node (context=, ...)
         """
         topics = dict(topics)
@@ -100,7 +102,8 @@ class ClockDriverNode(BagRecorderNode):
             raise ValueError(f'watched topic {unknown[0]} is not recorded')
         super().__init__(bag_path, topics, flush_period_s=flush_period_s, chunk_size=chunk_size,
                          self_written=[CLOCK_TOPIC], node_name=node_name,
-                         start_parameter_services=False, namespace=namespace, **kwargs)
+                         start_parameter_services=False, namespace=namespace,
+                         exist_ok=exist_ok, **kwargs)
         # Recorded (qualified) name -> the name under the root, which the rest of the node uses.
         self._contract = {qualify(topic, namespace): topic for topic in topics}
         self._condition = threading.Condition()
