@@ -168,7 +168,7 @@ def extract_run(contents: BagContents, scene: Scene | None = None) -> BagRun:
                   latencies, _deadline_misses(contents), notes)
 
 
-def open_bag(path: str | Path, topics=None) -> BagContents:
+def open_bag(path: str | Path, topics=None, light: bool = False) -> BagContents:
     """
     Read the bag a command was given (bagio.read_bag, recovering a truncated one).
 
@@ -176,17 +176,23 @@ def open_bag(path: str | Path, topics=None) -> BagContents:
     was recorded under is `namespace` of the result.
 
     :param topics: decode only these topics' messages, by the contract's names (None: all)
+    :param light: poses, statuses and joint states as ros/cdr.py's light objects (the same
+        field names, read 5-10x faster than rosbags' classes; for a report, not for replay)
     :raises BadInput: no such bag, or one that cannot be read
     """
+    readers = None
+    if light:
+        from .ros.cdr import READERS as readers
     bag = Path(path)
     if not bag.exists():
         raise BadInput(f'{bag}: no such bag')
     try:
-        contents = read_bag(bag, topics)
+        contents = read_bag(bag, topics, readers)
         namespace = bag_namespace(contents.types)
         if topics is not None and namespace != '/':
             # Recorded under /NS: decode the namespaced names (the clock may be either).
-            contents = read_bag(bag, [*topics, *(namespace + topic for topic in topics)])
+            contents = read_bag(bag, [*topics, *(namespace + topic for topic in topics)],
+                                readers)
     except (OSError, ValueError) as exc:
         raise BadInput(f'{bag}: cannot read the bag: {" ".join(str(exc).split())}') from None
     return without_namespace(contents)

@@ -400,7 +400,8 @@ def _mcap_file(path: Path) -> Path:
     return files[0]
 
 
-def read_bag(path: Path | str, topics: Iterable[str] | None = None) -> BagContents:
+def read_bag(path: Path | str, topics: Iterable[str] | None = None,
+             readers: Mapping[str, Callable[[bytes], Any]] | None = None) -> BagContents:
     """
     Read a bag (directory or .mcap file) and decode every message.
 
@@ -408,7 +409,10 @@ def read_bag(path: Path | str, topics: Iterable[str] | None = None) -> BagConten
     summary) is read by `recover_bag` instead; the result then has `recovered=True`.
 
     :param topics: decode only these topics' messages (None: all); `types` lists every topic
+    :param readers: interface type -> a decoder of its CDR bytes to use instead of rosbags'
+        (e.g. ros/cdr.READERS: light objects with the same field names, 5-10x faster)
     """
+    readers = dict(readers or {})
     path = Path(path)
     wanted = None if topics is None else set(topics)
     if not path.exists():
@@ -422,7 +426,8 @@ def read_bag(path: Path | str, topics: Iterable[str] | None = None) -> BagConten
                            if wanted is None or conn.topic in wanted]
             messages = [
                 BagMessage(conn.topic, conn.msgtype, timestamp,
-                           decode_cdr(reader.typestore, raw, conn.msgtype)[0])
+                           readers[conn.msgtype](raw) if conn.msgtype in readers
+                           else decode_cdr(reader.typestore, raw, conn.msgtype)[0])
                 for conn, timestamp, raw in (reader.messages(connections=connections)
                                              if connections else ())
             ]

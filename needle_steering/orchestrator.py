@@ -1219,7 +1219,7 @@ def _print_report(bag: Path, scene_file: Path) -> None:
     try:
         # Only what the report reads: decoding the whole bag took most of the time from
         # procedure_done to the exit (BENCHMARKS.md, issue 11).
-        contents = open_bag(bag, REPORT_TOPICS)
+        contents = open_bag(bag, REPORT_TOPICS, light=True)
         report = report_from_bag(extract_run(contents, load_scene(scene_file)))
     except (BadInput, OSError, ValueError) as exc:
         print(f'no report: {exc}')

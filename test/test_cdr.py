@@ -184,3 +184,17 @@ def test_plan_path_and_tree_as_bytes_are_rclpys():
     assert [b.tolist() for b in back] == [s.tolist() for s in segments]
     with pytest.raises(ValueError, match='at least 2 points'):
         conv.plan_tree_to_cdr([np.zeros((1, 3))], ns)
+
+
+def test_a_report_read_light_is_the_report():
+    from pathlib import Path
+
+    from needle_steering.bag_run import extract_run, open_bag, REPORT_TOPICS, report_from_bag
+    from needle_steering.core.scene import load_scene
+
+    bag = Path(__file__).resolve().parents[1] / 'bags' / 'short-3d-2'
+    scene = load_scene(bag.parents[1] / 'config' / 'scenes' / 'short-3d-2.yaml')
+    light = open_bag(bag, REPORT_TOPICS, light=True)
+    assert type(light.topic('/sim/tip_pose')[0].message).__name__ == 'SimpleNamespace'
+    assert report_from_bag(extract_run(light, scene)) == report_from_bag(
+        extract_run(open_bag(bag, REPORT_TOPICS), scene))
