@@ -764,6 +764,7 @@ class ClosedLoopRun:
         from rclpy.experimental import EventsExecutor
 
         from .ros.clock_driver import ClockDriverNode
+        from .ros.targeting_monitor import TargetingMonitor
         from .ros.matches import MatchWatcher
         from .ros.qos import TOPIC_TYPES
 
@@ -792,7 +793,8 @@ class ClosedLoopRun:
                 self.start_processes(env)
                 watched = gates + ([COMMAND_RECEIVED] if self.receipts() else [])
                 driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, watched, context=context,
-                                         namespace=config.namespace, exist_ok=True)
+                                         namespace=config.namespace, exist_ok=True,
+                                         self_written=TargetingMonitor.TOPICS)
                 self.respawn = Respawner(config.specs, config.max_restarts, self._start_node,
                                          gated=config.gated,
                                          rejoin_timeout_s=config.startup_timeout_s,

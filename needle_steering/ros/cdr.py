@@ -106,6 +106,14 @@ def path(stamp_ns: int, frame_id: str, poses7: Sequence[Sequence[float]]) -> byt
     return writer.message()
 
 
+def vector3_stamped(stamp_ns: int, frame_id: str, xyz: Sequence[float]) -> bytes:
+    """Return a geometry_msgs/Vector3Stamped."""
+    writer = _Writer()
+    writer.header(stamp_ns, frame_id)
+    writer.put(struct.pack('<3d', *xyz), 8)
+    return writer.message()
+
+
 def time_reference(stamp_ns: int, frame_id: str, time_ref_ns: int, source: str) -> bytes:
     """Return a sensor_msgs/TimeReference."""
     writer = _Writer()

@@ -79,7 +79,7 @@ class ClockDriverNode(BagRecorderNode):
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
                  chunk_size: int = DEFAULT_CHUNK_SIZE,
                  node_name: str = 'orchestrator', namespace: str = '/',
-                 exist_ok: bool = False, **kwargs) -> None:
+                 exist_ok: bool = False, self_written: Iterable[str] = (), **kwargs) -> None:
         """
         Open the bag, create the /clock publisher and subscribe to every other topic.
 
@@ -93,6 +93,8 @@ class ClockDriverNode(BagRecorderNode):
         :param namespace: the run's namespace (the node's, and its topics' and clock's: `topics`
             and `watched_topics` are named as under the root, docs/topics.md)
         :param exist_ok: the bag directory may exist without a bag (the node logs in it)
+        :param self_written: topics this node publishes and records itself (`publish_own`), as
+            /clock, rather than receiving them back through DDS
         :param kwargs: passed to Node (context=, ...)
         """
         topics = dict(topics)
@@ -101,7 +103,7 @@ class ClockDriverNode(BagRecorderNode):
         if unknown:  # before the bag is opened: nothing half-written
             raise ValueError(f'watched topic {unknown[0]} is not recorded')
         super().__init__(bag_path, topics, flush_period_s=flush_period_s, chunk_size=chunk_size,
-                         self_written=[CLOCK_TOPIC], node_name=node_name,
+                         self_written=[CLOCK_TOPIC, *self_written], node_name=node_name,
                          start_parameter_services=False, namespace=namespace,
                          exist_ok=exist_ok, **kwargs)
         # Recorded (qualified) name -> the name under the root, which the rest of the node uses.
@@ -111,6 +113,7 @@ class ClockDriverNode(BagRecorderNode):
         self._clock_started = False
         self._record_clock = CLOCK_TOPIC in topics
         self._clock_name = clock_topic(namespace)
+        self._namespace = namespace
         self._clock_pub = self.create_publisher(
             message_type(CLOCK_TYPE), self._clock_name, CLOCK_QOS,
             event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
@@ -178,6 +181,19 @@ class ClockDriverNode(BagRecorderNode):
             self._writer.write(self._clock_name, self._now_ns, data)
         for listener in self._listeners:
             listener(CLOCK_TOPIC, self._now_ns, data)
+
+    def publish_own(self, publisher, topic: str, data: bytes) -> None:
+        """
+        Publish CDR bytes on one of this node's self-written topics and record them.
+
+        Logged at the simulated time published last, as a received message would be; the
+        listeners get them too (the live view). Called from the executor thread.
+        """
+        publisher.publish(data)
+        if not self._writer.closed:
+            self._writer.write(qualify(topic, self._namespace), self._now_ns, data)
+        for listener in self._listeners:
+            listener(topic, self._now_ns, data)
 
     def repeat_clock(self) -> None:
         """

@@ -17,7 +17,9 @@ marker per PATH_SAMPLES tip poses (ns 'needle_path', ids 0, 1, ...; each joined 
 before), so a viewer that keeps markers by id draws the whole path from small messages.
 
 Both are world side (they read `/sim/...`); no controller subscribes to them. They are
-recorded with the other topics, so a bag shows the same.
+recorded with the other topics, so a bag shows the same: the orchestrator's node writes them
+into its bag itself (ClockDriverNode.publish_own) as it publishes them, as CDR bytes
+(ros/cdr.py), instead of receiving its own 4 500 messages back through DDS.
 """
 
 from __future__ import annotations
@@ -25,9 +27,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 import json
 
+from types import SimpleNamespace
+
 import numpy as np
 
-from . import graph
+from . import cdr, graph
 
 TOPIC = graph.TARGETING_ERROR
 TYPE = 'geometry_msgs/msg/Vector3Stamped'
@@ -36,13 +40,21 @@ PATH_TYPE = 'visualization_msgs/msg/MarkerArray'
 PATH_SAMPLES = 25  # tip poses per path marker (1 s at 25 Hz)
 PATH_WIDTH = 0.0005  # [m]
 _NS_PER_S = 10**9
+_LINE_STRIP, _ADD = 4, 0  # visualization_msgs/Marker type and action
 
 
 class TargetingMonitor:
     """Publish the true tip's distance to the nearest target not reached (a driver listener)."""
 
+    TOPICS = (TOPIC, PATH_TOPIC)  # what it publishes (the driver records them itself)
+
     def __init__(self, node, target_names: Sequence[str]) -> None:
-        """Create the publisher on `node` (the orchestrator's); call `on_message` per message."""
+        """
+        Create the publishers on `node` (the orchestrator's); call `on_message` per message.
+
+        A node with `publish_own` (ClockDriverNode, with TOPIC and PATH_TOPIC self-written)
+        records what it publishes itself; another node just publishes.
+        """
         from geometry_msgs.msg import Vector3Stamped
         from rclpy.serialization import deserialize_message
         from std_msgs.msg import String
@@ -50,16 +62,14 @@ class TargetingMonitor:
 
         from .graph import relative
         from .qos import TOPIC_QOS
-        from builtin_interfaces.msg import Time
-
-        from . import cdr
         # The truth at every tracker period: read by ros/cdr.py (rclpy's conversion costs
         # this process, the recorder's, ~100 us a message); the events by rclpy.
         self._types = {'/sim/tip_pose': cdr.read_pose_stamped,
                        '/sim/targets': cdr.read_pose_array,
                        '/needle/events': lambda data: deserialize_message(data, String)}
-        self._time = Time
-        self._msg = Vector3Stamped
+        own = getattr(node, 'publish_own', None)
+        self._send = ((lambda pub, topic, data: own(pub, topic, data)) if own is not None
+                      else (lambda pub, topic, data: pub.publish(data)))
         self._names = list(target_names)
         self._reached: dict[int, int] = {}  # target index -> stamp reached [ns]
         self._targets: np.ndarray | None = None
@@ -97,39 +107,33 @@ class TargetingMonitor:
             self._reached.setdefault(index, round(float(event['stamp']) * _NS_PER_S))
 
     def _extend_path(self, tip) -> None:
-        from geometry_msgs.msg import Point
-        from visualization_msgs.msg import Marker, MarkerArray
         p = tip.pose.position
-        self._path.append(Point(x=p.x, y=p.y, z=p.z))
+        self._path.append((p.x, p.y, p.z))
         if len(self._path) <= PATH_SAMPLES:
             return
-        marker = Marker(ns='needle_path', id=self._path_id, type=Marker.LINE_STRIP,
-                        action=Marker.ADD, points=self._path)
-        marker.header.stamp = self._stamp(tip)
-        marker.header.frame_id = 'world'
-        marker.pose.orientation.w = 1.0
-        marker.scale.x = PATH_WIDTH
-        marker.color.r, marker.color.g, marker.color.b, marker.color.a = 1.0, 0.55, 0.0, 1.0
-        self._path_pub.publish(MarkerArray(markers=[marker]))
+        marker = SimpleNamespace(
+            stamp_ns=_stamp_ns(tip), frame_id='world', ns='needle_path', id=self._path_id,
+            type=_LINE_STRIP, action=_ADD, pose7=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0),
+            scale=(PATH_WIDTH, 0.0, 0.0), color=(1.0, 0.55, 0.0, 1.0), points=self._path,
+            text='')
+        self._send(self._path_pub, PATH_TOPIC, cdr.marker_array([marker]))
         self._path_id += 1
         self._path = [self._path[-1]]
 
-    def _stamp(self, tip):
-        return self._time(sec=tip.header.stamp.sec, nanosec=tip.header.stamp.nanosec)
-
     def _publish(self, tip) -> None:
-        stamp_ns = tip.header.stamp.sec * _NS_PER_S + tip.header.stamp.nanosec
+        stamp_ns = _stamp_ns(tip)
         position = np.array([tip.pose.position.x, tip.pose.position.y, tip.pose.position.z])
         distances = np.linalg.norm(self._targets - position, axis=1)
         before = {k for k, t in self._reached.items() if t < stamp_ns}
         open_ = [k for k in range(len(distances)) if k not in before]
-        out = self._msg()
-        out.header.stamp = self._stamp(tip)
-        out.header.frame_id = 'world'
         if open_:
             nearest = min(open_, key=lambda k: distances[k])
-            out.vector.x, out.vector.y = float(distances[nearest]), float(nearest)
+            x, y = float(distances[nearest]), float(nearest)
         else:
-            out.vector.x, out.vector.y = float('nan'), -1.0
-        out.vector.z = float(len(before))
-        self._pub.publish(out)
+            x, y = float('nan'), -1.0
+        self._send(self._pub, TOPIC, cdr.vector3_stamped(stamp_ns, 'world',
+                                                         (x, y, float(len(before)))))
+
+
+def _stamp_ns(tip) -> int:
+    return tip.header.stamp.sec * _NS_PER_S + tip.header.stamp.nanosec
