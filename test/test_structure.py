@@ -23,8 +23,12 @@ def _imported_commands(module: str) -> set[str]:
 
 
 def test_only_cli_imports_other_commands():
+    from needle_steering import cli
+
     imports = {module: _imported_commands(module) for module in COMMANDS}
-    assert imports['cli'] == COMMANDS - {'cli'}  # the top: it registers every subcommand
+    # The top: it registers every subcommand, importing only the chosen one's module.
+    registered = {module for _, _, module in cli._COMMANDS}
+    assert registered | imports['cli'] >= COMMANDS - {'cli'}
     for module in COMMANDS - {'cli'}:
         assert imports[module] == set(), (module, imports[module])
 

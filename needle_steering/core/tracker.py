@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from .quaternions import rotation_from_rotvec
 from .scene import Obstacle
 
 # Tracked orientations when the scene gives position noise only: an ultrasound tracker infers
@@ -160,7 +160,7 @@ class UltrasoundTracker:
         if self._config.orientation_noise > 0.0:
             rotvec = self._rng.normal(0.0, self._config.orientation_noise, 3)
             # Perturb in the tip frame, then project back onto SO(3) against round-off.
-            perturbation = rotation_from_rotvec(rotvec)  # scipy's, without importing it
+            perturbation = Rotation.from_rotvec(rotvec).as_matrix()
             pose[:3, :3] = _nearest_rotation(pose[:3, :3] @ perturbation)
         if self._config.dof == 5:
             pose[:3, :3] = axis_rotation(pose[:3, 2])

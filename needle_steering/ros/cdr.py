@@ -64,7 +64,7 @@ class _Writer:
         self.put(_string(text), 4)
 
     def doubles(self, values: Sequence[float]) -> None:
-        """A sequence<double>: its count, then the values aligned to 8."""
+        """Put a sequence<double>: its count, then the values aligned to 8."""
         self.put(_U32.pack(len(values)), 4)
         if len(values):
             self.put(struct.pack(f'<{len(values)}d', *values), 8)

@@ -21,6 +21,7 @@ from geometry_msgs.msg import Point, Pose, PoseArray, PoseStamped, Vector3Stampe
 from nav_msgs.msg import Path
 import numpy as np
 from rosgraph_msgs.msg import Clock
+from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState, TimeReference
 from std_msgs.msg import ColorRGBA, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -31,8 +32,6 @@ from ..core.datatypes import IntervalCommand
 from ..core.duty_cycle import DutyCycleModel
 from ..core.encoders import SPIN_MIN_TURN
 from ..core.kinematics import interval_profile, make_pose, Phase
-from ..core.quaternions import (quaternions_from_rotations,  # noqa: F401 (re-exported)
-                                rotations_from_quaternions)
 from ..core.scene import Obstacle
 from . import cdr
 from .interfaces import message_type, type_name  # noqa: F401 (re-exported)
@@ -124,6 +123,37 @@ def clock_msg(t_seconds: float) -> Clock:
 
 
 # --- Poses --------------------------------------------------------------------------------------
+
+def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
+    """
+    Return unit quaternions (x, y, z, w), canonical (w >= 0), for rotation matrices.
+
+    scipy's Rotation (Shepperd's method; a matrix that is not quite orthonormal is
+    orthogonalized first).
+
+    :param rotations: shape (..., 3, 3)
+    :returns: shape (..., 4)
+    """
+    rotations = np.asarray(rotations, dtype=float)
+    quats = Rotation.from_matrix(rotations.reshape(-1, 3, 3)).as_quat(canonical=True)
+    return quats.reshape(rotations.shape[:-2] + (4,))
+
+
+def rotations_from_quaternions(quaternions: np.ndarray) -> np.ndarray:
+    """
+    Return rotation matrices for quaternions (x, y, z, w), normalized first.
+
+    :param quaternions: shape (..., 4); a zero quaternion raises ValueError
+    :returns: shape (..., 3, 3)
+    """
+    quaternions = np.asarray(quaternions, dtype=float)
+    flat = quaternions.reshape(-1, 4)
+    norms = np.linalg.norm(flat, axis=1)
+    if not np.all(np.isfinite(norms)) or np.any(norms < 1e-12):
+        raise ValueError('quaternion with zero or non-finite norm')
+    matrices = Rotation.from_quat(flat / norms[:, None]).as_matrix()
+    return matrices.reshape(quaternions.shape[:-1] + (3, 3))
+
 
 def _pose_msgs(poses: np.ndarray) -> list[Pose]:
     poses = np.asarray(poses, dtype=float).reshape(-1, 4, 4)

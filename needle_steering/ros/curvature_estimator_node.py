@@ -54,6 +54,10 @@ from __future__ import annotations
 import math
 import sys
 
+# The estimator's Kalman filter, imported with the module (about 1 s: filterpy.kalman imports
+# scipy.stats), not when the node builds its estimator: the node is in the graph by then, and
+# a replay that starts once it is would send its first samples before the subscriptions exist.
+import filterpy.kalman  # noqa: F401, I100
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, SetParametersResult
