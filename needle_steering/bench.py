@@ -55,7 +55,8 @@ SECTIONS_2D = ('table4_1', 'table4_2', 'table4_3', 'best_of_n', 'table4_4', 'unr
 SECTIONS_3D = ('mt_rrt_3d', 'replanning_3d')
 SECTIONS_PLANS = ('plan_quality', 'plan_budget', 'entry_choice')  # bench_plans (issue 12)
 SECTIONS = SECTIONS_2D + SECTIONS_3D + SECTIONS_PLANS
-SECTIONS_ROS = ('soak',)  # ROS runs of the node suite (soak.py): `--suite soak`, not in 'all'
+# ROS runs of the node suite, not in 'all': `--suite soak` (soak.py), `--suite speed` (speed.py)
+SECTIONS_ROS = ('soak', 'speed')
 KNOWN_SECTIONS = SECTIONS + SECTIONS_ROS
 
 # The thesis' numbers (cost [cm], time [s] in 4.1, [ms] elsewhere).
@@ -528,6 +529,19 @@ def _md_soak(s: dict) -> list[str]:
 SECTION_FUNCTIONS['soak'] = _soak
 
 
+def _speed(runner: _Runner, config: BenchConfig) -> dict:
+    from .speed import section
+    return section(runner, config)
+
+
+def _md_speed(s: dict) -> list[str]:
+    from .speed import markdown
+    return markdown(s)
+
+
+SECTION_FUNCTIONS['speed'] = _speed
+
+
 def machine_info() -> dict:
     """Return the platform, CPU model, core count and library versions."""
     import matplotlib
@@ -821,6 +835,7 @@ MARKDOWN = {
     'plan_quality': bench_plans.md_plan_quality, 'plan_budget': bench_plans.md_plan_budget,
     'entry_choice': bench_plans.md_entry_choice,
     'soak': _md_soak,
+    'speed': _md_speed,
 }
 
 
@@ -938,9 +953,10 @@ def write_outputs(results: dict, out_dir: str | os.PathLike) -> list[Path]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of `needle-steering bench` to `parser`."""
-    parser.add_argument('--suite', choices=('2d', '3d', 'all', 'soak'), default='all',
+    parser.add_argument('--suite', choices=('2d', '3d', 'all', 'soak', 'speed'), default='all',
                         help='which sections to run (default: all, the planning sections; '
-                        'soak: --soak-runs consecutive ROS runs of --soak-scene)')
+                        'soak: --soak-runs consecutive ROS runs of --soak-scene; speed: '
+                        'whole `run` against whole `simulate` of --soak-scene, 3 rounds)')
     parser.add_argument('--only', action='append', choices=KNOWN_SECTIONS, metavar='SECTION',
                         help='run just this section (repeatable; overrides --suite): '
                         + ', '.join(KNOWN_SECTIONS))
@@ -977,7 +993,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         sections = tuple(s for s in KNOWN_SECTIONS if s in args.only)
     else:
         sections = {'2d': SECTIONS_2D, '3d': SECTIONS_3D, 'all': SECTIONS,
-                    'soak': SECTIONS_ROS}[args.suite]
+                    'soak': ('soak',), 'speed': ('speed',)}[args.suite]
     return BenchConfig(sections=sections, seed=args.seed, quick=args.quick, runs=args.runs,
                        jobs=args.jobs, table41_iterations=args.table41_iterations,
                        iterations=args.iterations, kappa18_runs=args.kappa18_runs,
