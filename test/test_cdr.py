@@ -4,17 +4,14 @@ ros/cdr.py against rclpy's serializer: the same message, the same length, read b
 Only the padding may differ: rclpy leaves its alignment bytes as they were in memory.
 """
 
+from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 import numpy as np
 import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState, TimeReference
 
-pytest.importorskip('rclpy')
-
-from geometry_msgs.msg import Pose, PoseArray, PoseStamped  # noqa: E402
-from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
-from sensor_msgs.msg import JointState, TimeReference  # noqa: E402
-
-from needle_steering.ros import cdr  # noqa: E402
-from needle_steering.ros.conversions import nanoseconds_to_stamp  # noqa: E402
+from needle_steering.ros import cdr
+from needle_steering.ros.conversions import nanoseconds_to_stamp
 
 
 def same_message(data, msg):
@@ -186,7 +183,7 @@ def test_plan_path_and_tree_as_bytes_are_rclpys():
         conv.plan_tree_to_cdr([np.zeros((1, 3))], ns)
 
 
-def test_a_report_read_light_is_the_report():
+def test_light_decoding_of_the_sample_bag_gives_the_same_run():
     from pathlib import Path
 
     from needle_steering.bag_run import extract_run, open_bag, REPORT_TOPICS, report_from_bag
