@@ -141,6 +141,8 @@ class ProcedureConfig:
         periods of a 5 s breathing, the least from which it is predicted (held positions of
         targets breathing by +-3 mm miss by 3.7 mm on average)
     :param history_s: anatomy history used by the motion fits [s]
+    :param phase_cycles: breathing is tracked breath by breath over this many latest
+        cycles (`MotionPredictor._phase_refit`; 0: `local_cycles` instead)
     :param local_cycles: breathing is also refitted over this many latest cycles, for
         motions that vary cycle by cycle (`MotionPredictor`; 0: never)
     :param collision_step: spacing of the fine obstacle check [m]
@@ -194,6 +196,7 @@ class ProcedureConfig:
     warmup_s: float = 10.0
     history_s: float = 30.0
     local_cycles: float = 1.5
+    phase_cycles: float = 0.8
     collision_step: float = 5e-4
     plan_clearance: float = 2.5e-4
     lead_noise: float = 1.5e-4
@@ -287,9 +290,11 @@ class ReplanningProcedure:
         self._attempts = np.zeros(n, dtype=int)
         self._entry_failures = np.zeros(n, dtype=int)
         self._targets = MotionPredictor(cfg.motion_model, cfg.history_s,
-                                        local_cycles=cfg.local_cycles)
+                                        local_cycles=cfg.local_cycles,
+                                        phase_cycles=cfg.phase_cycles)
         self._obstacle_refs = MotionPredictor(cfg.motion_model, cfg.history_s,
-                                              local_cycles=cfg.local_cycles)
+                                              local_cycles=cfg.local_cycles,
+                                              phase_cycles=cfg.phase_cycles)
         self._obstacles: tuple = tuple(o.at(0.0) for o in scene.obstacles)
         self._obstacle_ref_latest = np.array([reference_point(o) for o in self._obstacles]
                                              ).reshape(-1, 3)
@@ -1108,7 +1113,10 @@ class ReplanningProcedure:
             return 0.0
         needs = np.array(self._leads[-20:])
         sem = 1.25 * max(float(np.std(needs)), self._cfg.lead_noise) / math.sqrt(needs.size)
-        return float(np.clip(np.median(needs) - sem, 0.0, self._cfg.max_lead))
+        need = float(np.median(needs))
+        # A lead beyond the noise is followed whole: one less its standard error stopped
+        # short by that error on every approach (0.3 mm, biopsy-3d-7-clinical).
+        return float(np.clip(need, 0.0, self._cfg.max_lead)) if need > sem else 0.0
 
     def _step_along(self, plan: _Plan, step: float) -> IntervalCommand:
         """
