@@ -976,9 +976,10 @@ class ReplanningProcedure:
             # Nothing reaches the target: go on bending toward it only while that still ends
             # within half the accepted error, else give this approach up (it would cut tissue
             # for a miss).
+            # The plan is the whole arc: its length is what is left to insert (a plan one
+            # step long made the next interval the final approach, 10 to 40 mm short).
             kappa_hi = self._curv.high()
-            _, miss = self._closest_arc(self._x_nest, target, kappa_hi, 1.2 * rest)
-            arcs, _ = self._closest_arc(self._x_nest, target, kappa_hi, self._step)
+            arcs, miss = self._closest_arc(self._x_nest, target, kappa_hi, 1.2 * rest)
             if miss > 0.5 * self._cfg.reach_fraction * self._scene.target_radius or \
                     arcs is None or arcs[0][0] <= 0.0:
                 return None
