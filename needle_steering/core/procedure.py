@@ -135,7 +135,8 @@ class ProcedureConfig:
     :param reach_fraction: a target is declared reached when the estimated tip ends within
         this fraction of the scene's target radius of the estimated target (the estimates
         err by about 0.1 mm: this keeps the true error within the radius); else it is
-        missed and tried again
+        missed and tried again (0.75 and 3 entry failures: biopsy-3d-7-clinical seeds 0-9
+        reached 67/70 at 0.44 mm mean, 0.84 mm max; 0.6 and 2: 56/70 at 0.39 / 0.76 mm)
     :param motion_model: 'auto' (sinusoid + line when it pays), 'linear' or 'constant'
     :param warmup_s: the anatomy is watched this long before the first insertion [s]: two
         periods of a 5 s breathing, the least from which it is predicted (held positions of
@@ -190,8 +191,8 @@ class ProcedureConfig:
     jump: float = 0.003
     max_rotation_jump: float = math.radians(20.0)
     max_attempts: int = 3
-    max_entry_failures: int = 2
-    reach_fraction: float = 0.6
+    max_entry_failures: int = 3
+    reach_fraction: float = 0.75
     motion_model: str = 'auto'
     warmup_s: float = 10.0
     history_s: float = 30.0
