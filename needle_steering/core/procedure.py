@@ -135,8 +135,9 @@ class ProcedureConfig:
     :param reach_fraction: a target is declared reached when the estimated tip ends within
         this fraction of the scene's target radius of the estimated target (the estimates
         err by about 0.1 mm: this keeps the true error within the radius); else it is
-        missed and tried again (0.75 and 3 entry failures: biopsy-3d-7-clinical seeds 0-9
-        reached 67/70 at 0.44 mm mean, 0.84 mm max; 0.6 and 2: 56/70 at 0.39 / 0.76 mm)
+        missed and tried again (0.75 and 3 entry failures: biopsy-3d-7-clinical seeds 0-19
+        reached 137/140 at 0.44 mm mean, 0.96 mm max; 0.6 and 2, seeds 0-9: 56/70 at 0.39 /
+        0.76 mm)
     :param motion_model: 'auto' (sinusoid + line when it pays), 'linear' or 'constant'
     :param warmup_s: the anatomy is watched this long before the first insertion [s]: two
         periods of a 5 s breathing, the least from which it is predicted (held positions of

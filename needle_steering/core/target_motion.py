@@ -241,21 +241,20 @@ class MotionPredictor:
         breath (`_local_refit`) trades a steep start for a deeper, slower breath and
         extrapolates millimetres off. So the shape is the history's: the axis, and the
         amplitude sqrt(2) times the rms along it; over the latest `phase_cycles` periods
-        only the phase, a rate factor r and a depth factor g are fitted, on a grid, with a
-        Gaussian prior of relative std `breath_variability` on r and g about 1 (breaths vary
-        by some 10 to 20 %). Offline, biopsy-3d-7-clinical (0.3 mm noise, 80 ms latency,
-        10 % breath-to-breath jitter), 2.08 s ahead: mean (p95) error 0.93 (2.53) mm with
-        `_local_refit`, 0.58 (1.56) mm with this; periodic motion, unchanged (0.037 mm).
+        only the phase, a rate factor r and a depth factor g are fitted (r and the phase on a
+        grid, g in closed form), with a Gaussian prior of relative std `breath_variability`
+        on r and g about 1 (breaths vary by some 10 to 20 %). Offline, biopsy-3d-7-clinical
+        (0.3 mm noise, 80 ms latency, 10 % breath-to-breath jitter), 2.08 s ahead: mean (p95)
+        error 0.93 (2.53) mm with `_local_refit`, 0.58 (1.57) mm with this; periodic motion,
+        unchanged (0.037 mm). About 1 ms per point and fit.
         It replaces the long fit for a point whose residual over that window it lowers by a
         fifth or more.
         """
         omega, coef = omega.copy(), coef.copy()
         drift = np.minimum(tau, span)
         rates = np.linspace(0.75, 1.3, 23)
-        gains = np.linspace(0.6, 1.5, 19)
         phases = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
-        prior = (((rates[:, None, None] - 1.0) ** 2 + (gains[None, :, None] - 1.0) ** 2)
-                 / self._variability ** 2)
+        weight = 1.0 / self._variability ** 2
         for j in np.flatnonzero(use):
             centre = coef[j, 0][None] + coef[j, 1][None] * drift[:, None]          # (B, 3)
             y = pts[j] - centre
@@ -271,13 +270,18 @@ class MotionPredictor:
             if recent.sum() < 4:
                 continue
             t, s, ws = tau[recent], along[recent], w[recent]
-            theta = (omega[j] * rates[:, None, None, None] * t
-                     + phases[None, None, :, None])                                 # (R, 1, P, b)
-            model = amplitude * gains[None, :, None, None] * np.sin(theta)           # (R, G, P, b)
-            cost = np.sum(ws * (s - model) ** 2, axis=-1) / noise + prior
-            r, g, p = np.unravel_index(int(np.argmin(cost)), cost.shape)
+            wave = amplitude * np.sin(omega[j] * rates[:, None, None] * t
+                                      + phases[None, :, None])                       # (R, P, b)
+            # The best depth for each rate and phase, and its cost (prior included).
+            a = np.sum(ws * wave * wave, axis=-1) / noise
+            b = np.sum(ws * s * wave, axis=-1) / noise
+            gain = np.clip((b + weight) / (a + weight), 0.5, 2.0)
+            cost = (gain * gain * a - 2.0 * gain * b + weight * (gain - 1.0) ** 2
+                    + weight * (rates[:, None] - 1.0) ** 2)
+            r, p = np.unravel_index(int(np.argmin(cost)), cost.shape)
+            g = float(gain[r, p])
             new = (centre[recent]
-                   + (amplitude * gains[g] * np.sin(omega[j] * rates[r] * t + phases[p]))[:, None]
+                   + (amplitude * g * np.sin(omega[j] * rates[r] * t + phases[p]))[:, None]
                    * axis)
             basis = np.stack([np.ones_like(t), drift[recent], np.sin(omega[j] * t),
                               np.cos(omega[j] * t)], axis=1)
@@ -285,8 +289,8 @@ class MotionPredictor:
             rss_new = np.sum(ws[:, None] * (pts[j, recent] - new) ** 2)
             if rss_new < 0.8 * rss_long:
                 omega[j] = omega[j] * rates[r]
-                coef[j, 2] = amplitude * gains[g] * math.cos(phases[p]) * axis
-                coef[j, 3] = amplitude * gains[g] * math.sin(phases[p]) * axis
+                coef[j, 2] = amplitude * g * math.cos(phases[p]) * axis
+                coef[j, 3] = amplitude * g * math.sin(phases[p]) * axis
         return omega, coef
 
     def _local_refit(self, tau: np.ndarray, pts: np.ndarray, w: np.ndarray, omega: np.ndarray,
