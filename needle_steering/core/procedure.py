@@ -135,12 +135,16 @@ class ProcedureConfig:
     :param reach_fraction: a target is declared reached when the estimated tip ends within
         this fraction of the scene's target radius of the estimated target (the estimates
         err by about 0.1 mm: this keeps the true error within the radius); else it is
-        missed and tried again
+        missed and tried again (0.75 and 3 entry failures: biopsy-3d-7-clinical seeds 0-19
+        reached 137/140 at 0.44 mm mean, 0.96 mm max; 0.6 and 2, seeds 0-9: 56/70 at 0.39 /
+        0.76 mm)
     :param motion_model: 'auto' (sinusoid + line when it pays), 'linear' or 'constant'
     :param warmup_s: the anatomy is watched this long before the first insertion [s]: two
         periods of a 5 s breathing, the least from which it is predicted (held positions of
         targets breathing by +-3 mm miss by 3.7 mm on average)
     :param history_s: anatomy history used by the motion fits [s]
+    :param phase_cycles: breathing is tracked breath by breath over this many latest
+        cycles (`MotionPredictor._phase_refit`; 0: `local_cycles` instead)
     :param local_cycles: breathing is also refitted over this many latest cycles, for
         motions that vary cycle by cycle (`MotionPredictor`; 0: never)
     :param collision_step: spacing of the fine obstacle check [m]
@@ -188,12 +192,13 @@ class ProcedureConfig:
     jump: float = 0.003
     max_rotation_jump: float = math.radians(20.0)
     max_attempts: int = 3
-    max_entry_failures: int = 2
-    reach_fraction: float = 0.6
+    max_entry_failures: int = 3
+    reach_fraction: float = 0.75
     motion_model: str = 'auto'
     warmup_s: float = 10.0
     history_s: float = 30.0
     local_cycles: float = 1.5
+    phase_cycles: float = 0.8
     collision_step: float = 5e-4
     plan_clearance: float = 2.5e-4
     lead_noise: float = 1.5e-4
@@ -287,9 +292,11 @@ class ReplanningProcedure:
         self._attempts = np.zeros(n, dtype=int)
         self._entry_failures = np.zeros(n, dtype=int)
         self._targets = MotionPredictor(cfg.motion_model, cfg.history_s,
-                                        local_cycles=cfg.local_cycles)
+                                        local_cycles=cfg.local_cycles,
+                                        phase_cycles=cfg.phase_cycles)
         self._obstacle_refs = MotionPredictor(cfg.motion_model, cfg.history_s,
-                                              local_cycles=cfg.local_cycles)
+                                              local_cycles=cfg.local_cycles,
+                                              phase_cycles=cfg.phase_cycles)
         self._obstacles: tuple = tuple(o.at(0.0) for o in scene.obstacles)
         self._obstacle_ref_latest = np.array([reference_point(o) for o in self._obstacles]
                                              ).reshape(-1, 3)
@@ -971,9 +978,10 @@ class ReplanningProcedure:
             # Nothing reaches the target: go on bending toward it only while that still ends
             # within half the accepted error, else give this approach up (it would cut tissue
             # for a miss).
+            # The plan is the whole arc: its length is what is left to insert (a plan one
+            # step long made the next interval the final approach, 10 to 40 mm short).
             kappa_hi = self._curv.high()
-            _, miss = self._closest_arc(self._x_nest, target, kappa_hi, 1.2 * rest)
-            arcs, _ = self._closest_arc(self._x_nest, target, kappa_hi, self._step)
+            arcs, miss = self._closest_arc(self._x_nest, target, kappa_hi, 1.2 * rest)
             if miss > 0.5 * self._cfg.reach_fraction * self._scene.target_radius or \
                     arcs is None or arcs[0][0] <= 0.0:
                 return None
@@ -1108,7 +1116,10 @@ class ReplanningProcedure:
             return 0.0
         needs = np.array(self._leads[-20:])
         sem = 1.25 * max(float(np.std(needs)), self._cfg.lead_noise) / math.sqrt(needs.size)
-        return float(np.clip(np.median(needs) - sem, 0.0, self._cfg.max_lead))
+        need = float(np.median(needs))
+        # A lead beyond the noise is followed whole: one less its standard error stopped
+        # short by that error on every approach (0.3 mm, biopsy-3d-7-clinical).
+        return float(np.clip(need, 0.0, self._cfg.max_lead)) if need > sem else 0.0
 
     def _step_along(self, plan: _Plan, step: float) -> IntervalCommand:
         """
