@@ -1,14 +1,11 @@
 """The jazzy-style main() shared by the four nodes, and their parameter helpers."""
 
-import signal
-import threading
 import time
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
-from rclpy.signals import SignalHandlerOptions
 
 try:
     from rclpy.experimental import EventsExecutor
@@ -170,24 +167,22 @@ def declare_delta(node, description: str) -> float:
         description, floating_point_range=float_range(0.01, 60.0))).value
 
 
-def spin(node, stop: threading.Event | None = None) -> None:
+def spin(node) -> None:
     """
-    Spin `node` until its context shuts down (or `stop` is set), on rclpy's events executor.
+    Spin `node` until its context shuts down, on rclpy's events executor.
 
     It costs a node 30-40 % less CPU per message than rclpy.spin()'s wait-set executor (the
     whole closed loop of biopsy-3d-7-moving: 7.1x -> 10.1x real time, BENCHMARKS.md). Its bare
     spin() never returns on a signal, so it spins with a timeout (ros-from-pypi.md). Without
     it (an older rclpy) the default executor spins.
     """
-    stop = stop or threading.Event()
     if EventsExecutor is None:
-        while node.context.ok() and not stop.is_set():
-            rclpy.spin_once(node, timeout_sec=SPIN_TIMEOUT_S)
+        rclpy.spin(node)
         return
     executor = EventsExecutor(context=node.context)
     executor.add_node(node)
     try:
-        while node.context.ok() and not stop.is_set():
+        while node.context.ok():
             try:
                 executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
             except RuntimeError:
@@ -215,21 +210,13 @@ def run_node(node_class, name: str, args=None) -> int:
     """
     Init, spin `node_class(**{})` until shutdown, then destroy it and shut down.
 
-    SIGINT and SIGTERM stop the spin between two callbacks, then the node is destroyed and
-    the context shut down. (rclpy's own handler shuts the context down at once, inside the
-    callback that is running: its next publish failed, a FATAL line in every node's log at
-    the end of a run.)
-
     :returns: 0, or 2 after one error line (no traceback) on a bad parameter or scene
     """
-    stop = threading.Event()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda _signum, _frame: stop.set())
+    rclpy.init(args=args)
     node = None
     try:
         node = node_class()
-        spin(node, stop)
+        spin(node)
     except (SceneError, ParameterException) as exc:
         rclpy.logging.get_logger(name).error(f'cannot start: {exc}')
         return 2
