@@ -84,7 +84,7 @@ def speed(scene: str = DEFAULT_SCENE, seed: int = 0, rounds: int = DEFAULT_ROUND
 
 
 def section(runner, config) -> dict:
-    """Run the speed comparison as a bench section (the soak's scene and seed)."""
+    """Compare run and simulate for `bench --suite speed` (the soak's scene and seed)."""
     return speed(config.soak_scene, config.seed, progress=sys.stderr)
 
 
