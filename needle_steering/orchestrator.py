@@ -807,6 +807,7 @@ class ClosedLoopRun:
                 spinner.start()
                 outcome = self._drive(driver, gates)
             except NodeDied as exc:
+                self._drain(driver, exc.process.name)
                 outcome = RunOutcome('node_died', str(exc), dead_node=exc.process.name,
                                      exit_code=exc.code, sim_time_s=self._sim_time_s)
             except RestartFailed as exc:
@@ -834,6 +835,24 @@ class ClosedLoopRun:
         if outcome.wall_time_s == 0.0:
             outcome.wall_time_s = time.monotonic() - wall0
         return outcome
+
+    def _drain(self, driver, dead: str) -> None:
+        """
+        Let the living nodes' messages of the last clock step reach the bag (END_GRACE_S).
+
+        A step is an interval at full speed: when a death is seen right after it, the other
+        nodes are still sending that interval's ticks, which the bag should keep.
+        """
+        if driver is None:
+            return
+        t = round(self._sim_time_s * NS_PER_S)
+        due = {spec.gate.topic: t // period * period
+               for spec in self.config.specs if spec.gate is not None and spec.name != dead
+               for period in [self.plan.gate_periods_ns.get(spec.gate.topic)] if period
+               and not spec.gate.ahead}
+        # driver.wait, not self._wait: that one looks at the processes, and one is dead.
+        driver.wait(lambda: all(driver.progress_ns(topic) >= stamp
+                                for topic, stamp in due.items()), END_GRACE_S)
 
     def _attach_monitors(self, driver) -> None:
         """Add the truth monitor and, with --foxglove, the live view (before spinning)."""
