@@ -133,20 +133,15 @@ class CurvatureEstimatorNode(Node):
                 description='a silent tracker or device: close an interval this long after '
                             'its end [s] with what was received; takes effect at once',
                 floating_point_range=float_range(0.0, 10.0))).value
-        resume_kappa = self.declare_parameter(
-            'resume_kappa', 0.0, ParameterDescriptor(
-                description='a restarted estimator: the estimate to start from [1/m]; 0: '
-                            'the prior (a fresh start)', read_only=True,
-                floating_point_range=float_range(0.0, 1e4))).value
-        resume_std = self.declare_parameter(
-            'resume_kappa_std', 0.0, ParameterDescriptor(
-                description='with resume_kappa: its standard deviation [1/m]', read_only=True,
-                floating_point_range=float_range(0.0, 1e4))).value
-        resume_stamp = self.declare_parameter(
-            'resume_stamp', 0.0, ParameterDescriptor(
-                description='with resume_kappa: the boundary of that estimate [s]; the first '
-                            'interval closed starts there', read_only=True,
-                floating_point_range=float_range(0.0, 1e9))).value
+        resume_kappa = self.declare_parameter('resume_kappa', 0.0, read_only(
+            'a restarted estimator: the estimate to start from [1/m]; 0: the prior (a fresh '
+            'start)', floating_point_range=float_range(0.0, 1e4))).value
+        resume_std = self.declare_parameter('resume_kappa_std', 0.0, read_only(
+            'with resume_kappa: its standard deviation [1/m]',
+            floating_point_range=float_range(0.0, 1e4))).value
+        resume_stamp = self.declare_parameter('resume_stamp', 0.0, read_only(
+            'with resume_kappa: the boundary of that estimate [s]; the first interval closed '
+            'starts there', floating_point_range=float_range(0.0, 1e9))).value
         noise = position_noise or scene.tracking.position_noise or None
         self._estimator = CurvatureEstimator(
             scene.kappa0, prior_std=prior_rel_std * scene.kappa0,

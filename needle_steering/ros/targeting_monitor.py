@@ -67,9 +67,8 @@ class TargetingMonitor:
         self._types = {'/sim/tip_pose': cdr.read_pose_stamped,
                        '/sim/targets': cdr.read_pose_array,
                        '/needle/events': lambda data: deserialize_message(data, String)}
-        own = getattr(node, 'publish_own', None)
-        self._send = ((lambda pub, topic, data: own(pub, topic, data)) if own is not None
-                      else (lambda pub, topic, data: pub.publish(data)))
+        self._send = getattr(node, 'publish_own', None) or (
+            lambda pub, _topic, data: pub.publish(data))
         self._names = list(target_names)
         self._reached: dict[int, int] = {}  # target index -> stamp reached [ns]
         self._targets: np.ndarray | None = None
