@@ -100,6 +100,21 @@ def test_quaternions_are_vectorized_and_tolerate_noise():
     np.testing.assert_allclose(conv.rotations_from_quaternions(quats), rotations, atol=1e-8)
 
 
+def test_orthonormal_rotations_skip_the_orthogonalization_and_agree():
+    """The shortcut for valid matrices gives scipy's full conversion's quaternions."""
+    rotations = Rotation.random(200, random_state=4).as_matrix()
+    full = Rotation.from_matrix(rotations).as_quat(canonical=True)
+    np.testing.assert_allclose(conv.quaternions_from_rotations(rotations), full, atol=1e-15)
+    # A reflection is no rotation: scipy's checked conversion refuses it, not a garbage
+    # quaternion from the shortcut.
+    with pytest.raises(ValueError, match='determinant'):
+        conv.quaternions_from_rotations(np.diag([1.0, 1.0, -1.0]))
+    # Nearly orthonormal (a product of many rotations): orthogonalized, as before.
+    drifted = rotations[:3] + 1e-9
+    np.testing.assert_allclose(conv.quaternions_from_rotations(drifted),
+                               Rotation.from_matrix(drifted).as_quat(canonical=True), atol=1e-15)
+
+
 def test_pose_from_bag_object():
     pose = random_poses(np.random.default_rng(3), 1)[0]
     bag_msg = as_bag_object(conv.pose_to_msg(pose, Time(sec=1)))
