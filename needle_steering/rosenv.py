@@ -14,6 +14,7 @@ import argparse
 from collections.abc import Mapping
 import contextlib
 import os
+from pathlib import Path
 import re
 import sys
 
@@ -22,6 +23,8 @@ from .cmdline import int_arg, RunFailure
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 DOMAIN_ID_MAX = 232            # largest domain id Fast DDS accepts
 CLOCK_TOPIC = '/clock'
+# Fast DDS 2.x reads its default participant profile from here (config/fastdds.xml).
+PROFILES_VARIABLE = 'FASTRTPS_DEFAULT_PROFILES_FILE'
 
 # A ROS 2 namespace token: a letter or underscore, then letters, digits, underscores.
 _TOKEN = re.compile(r'[A-Za-z_][A-Za-z0-9_]*')
@@ -60,11 +63,25 @@ def network_environment(discovery_range: str = 'LOCALHOST',
     """
     Return the discovery variables of the graph (None: unset).
 
+    The Fast DDS profile is the caller's own if they set one, else config/fastdds.xml.
+
     An inherited ROS_STATIC_PEERS is dropped unless given here: static peers are contacted
     whatever the discovery range, so they would take a LOCALHOST graph off the machine.
     """
     return {'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery_range,
-            'ROS_STATIC_PEERS': static_peers or None}
+            'ROS_STATIC_PEERS': static_peers or None,
+            PROFILES_VARIABLE: os.environ.get(PROFILES_VARIABLE) or str(discovery_profile())}
+
+
+def discovery_profile() -> Path:
+    """Return config/fastdds.xml (the graph's discovery timing) of the source tree or share."""
+    source = Path(__file__).resolve().parents[1] / 'config' / 'fastdds.xml'
+    if source.exists():
+        return source
+    with contextlib.suppress(Exception):  # no ament index: the source path names the problem
+        from ament_index_python.packages import get_package_share_directory
+        return Path(get_package_share_directory('needle_steering')) / 'config' / source.name
+    return source
 
 
 def child_environment(domain_id: int, discovery_range: str = 'LOCALHOST',

@@ -34,6 +34,8 @@ import time
 
 import pytest
 
+from .rosenv import discovery_profile, PROFILES_VARIABLE
+
 DOMAIN_VARIABLE = 'NEEDLE_STEERING_TEST_DOMAIN_ID'  # a fixed domain for the whole pytest run
 STARTUP_TIMEOUT_S = 60.0   # wall [s]: a node process on a loaded 2-core machine
 REPLAY_TIMEOUT_S = 600.0   # wall [s] for one replay subprocess
@@ -77,6 +79,7 @@ class RosGraph:
         env['ROS_DOMAIN_ID'] = str(self.domain_id)
         env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         env.pop('ROS_STATIC_PEERS', None)
+        env.setdefault(PROFILES_VARIABLE, str(discovery_profile()))  # the runs' discovery
         env.setdefault('AMENT_PREFIX_PATH', sys.prefix)  # the PyPI wheels do not set it
         env['PYTHONUNBUFFERED'] = '1'
         return env
@@ -238,6 +241,8 @@ def ros_graph(monkeypatch):
     monkeypatch.setenv('ROS_DOMAIN_ID', str(graph.domain_id))
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.delenv('ROS_STATIC_PEERS', raising=False)
+    if not os.environ.get(PROFILES_VARIABLE):
+        monkeypatch.setenv(PROFILES_VARIABLE, str(discovery_profile()))
     try:
         yield graph
     finally:

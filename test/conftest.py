@@ -15,6 +15,8 @@ import time
 
 import pytest
 
+from needle_steering.rosenv import discovery_profile, PROFILES_VARIABLE
+
 _DOMAIN_MARKER = 'NEEDLE_STEERING_TEST_DOMAIN_ID'
 CORE_ONLY = 'NEEDLE_STEERING_CORE_ONLY'
 _ROS_IMPORT = re.compile(r'^(from|import) (rclpy|needle_steering\.ros|\w+_msgs)\b', re.M)
@@ -60,6 +62,8 @@ def _isolate_ros_graph() -> None:
     parent's domain (the marker variable) instead of picking a new one.
     """
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if not os.environ.get(PROFILES_VARIABLE):  # the runs' discovery timing (rosenv.py)
+        os.environ[PROFILES_VARIABLE] = str(discovery_profile())
     domain = os.environ.get(_DOMAIN_MARKER) or str(100 + os.getpid() % 100)
     os.environ[_DOMAIN_MARKER] = domain
     os.environ['ROS_DOMAIN_ID'] = domain
