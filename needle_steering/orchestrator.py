@@ -54,7 +54,6 @@ import os
 from pathlib import Path
 import shutil
 import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -68,6 +67,8 @@ from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F4
                         NODE_SPECS, NodeSpec, TRACKER_STATUS, TRUTH_NODES)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
                      clock_topic, environment, init_ros, network_environment, qualify)
+from .processes import (cpu_seconds, describe_exit, NodeProcess, start_server,  # noqa: F401
+                        stop_processes, STOP_GRACE_S)
 from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
 
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
@@ -75,7 +76,6 @@ STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes 
 TRANSITION_TIMEOUT_S = 30.0    # wall [s] for a managed node to answer a lifecycle transition
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
-STOP_GRACE_S = 10.0            # wall [s] between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
 PROGRESS_PERIOD_S = 0.2        # wall [s] between progress line updates
 NS_PER_S = 10**9
 
@@ -271,107 +271,6 @@ def _param_text(value: object) -> str:
     return str(value)
 
 
-def describe_exit(code: int) -> str:
-    """Return 'exit code 3' or 'killed by SIGKILL' for a Popen return code."""
-    if code < 0:
-        with contextlib.suppress(ValueError):
-            return f'killed by {signal.Signals(-code).name}'
-        return f'killed by signal {-code}'
-    return f'exit code {code}'
-
-
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _parent_death_signal() -> Callable[[], None] | None:
-    """
-    Return a preexec function that makes the child get SIGINT when the orchestrator dies.
-
-    A node in its own session outlives a killed orchestrator (kill -9: no cleanup runs); on
-    Linux the kernel can signal it instead. The libc call is looked up here, in the parent,
-    so the child only makes one C call between fork and exec. None where there is no prctl.
-    """
-    if not sys.platform.startswith('linux'):
-        return None
-    try:
-        import ctypes
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    return lambda: prctl(_PR_SET_PDEATHSIG, int(signal.SIGINT))  # as stop_processes begins
-
-
-class NodeProcess:
-    """
-    A node process in its own process group, its output captured to a log file.
-
-    It gets SIGINT when the orchestrator's process dies, however (Linux).
-    """
-
-    def __init__(self, spec: NodeSpec, argv: Sequence[str], env: Mapping[str, str],
-                 log_path: Path) -> None:
-        """Start the process."""
-        self.spec = spec
-        self.argv = list(argv)
-        self.log_path = log_path
-        with log_path.open('wb') as log:
-            self._popen = subprocess.Popen(
-                self.argv, env=dict(env), stdin=subprocess.DEVNULL, stdout=log,
-                stderr=subprocess.STDOUT, start_new_session=True,
-                preexec_fn=_parent_death_signal())
-
-    @property
-    def name(self) -> str:
-        """The node name."""
-        return self.spec.name
-
-    @property
-    def pid(self) -> int:
-        """The process id (also its process group id)."""
-        return self._popen.pid
-
-    def poll(self) -> int | None:
-        """Return the exit code, or None while it runs."""
-        return self._popen.poll()
-
-    def signal(self, sig: int) -> None:
-        """Send a signal to the process group (nothing if it is gone)."""
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(self._popen.pid, sig)
-
-    def wait(self, timeout_s: float) -> int | None:
-        """Wait for the exit; return the exit code, or None after `timeout_s` [s]."""
-        try:
-            return self._popen.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            return None
-
-    def log_tail(self, lines: int = 5) -> str:
-        """Return the last lines of the node's output."""
-        with contextlib.suppress(OSError):
-            text = self.log_path.read_text(encoding='utf8', errors='replace')
-            return '\n'.join(text.strip().splitlines()[-lines:])
-        return ''
-
-
-def stop_processes(processes: Sequence[NodeProcess], grace_s: float = STOP_GRACE_S) -> dict:
-    """
-    Stop node processes: SIGINT (a clean rclpy shutdown), then SIGTERM, then SIGKILL.
-
-    :returns: node name -> exit code
-    """
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-        running = [p for p in processes if p.poll() is None]
-        if not running:
-            break
-        for process in running:
-            process.signal(sig)
-        deadline = time.monotonic() + grace_s
-        for process in running:
-            process.wait(max(0.0, deadline - time.monotonic()))
-    return {p.name: p.poll() for p in processes}
-
-
 # --- The run ------------------------------------------------------------------------------------
 
 @dataclass
@@ -424,6 +323,7 @@ class RunConfig:
     max_restarts: int = DEFAULT_MAX_RESTARTS  # per respawnable node (respawn.py); 0: none
     foxglove_port: int | None = None  # serve the run live to Foxglove (live.py); None: no
     foxglove_host: str = '127.0.0.1'
+    spawn: bool = False             # each node a fresh interpreter, not a preloaded fork
 
 
 class NodeDied(Exception):
@@ -704,7 +604,8 @@ class ClosedLoopRun:
         if self.config.world and spec.name in TRUTH_NODES:
             own['world'] = self.config.world   # the controllers never get the world
         argv = node_command(spec, own, self.config.params_file, self.config.namespace)
-        return NodeProcess(spec, argv, self._env, self.config.log_dir / log_name)
+        return NodeProcess(spec, argv, self._env, self.config.log_dir / log_name,
+                           spawn=self.config.spawn)
 
     def _write_processes(self) -> None:
         _write_json(self.config.log_dir / 'processes.json',
@@ -785,12 +686,14 @@ class ClosedLoopRun:
             stop_spinning = threading.Event()
             spinner = threading.Thread(target=_spin, args=(executor, stop_spinning), daemon=True)
             try:
-                # The node processes first: their imports are the start-up's long pole, and
-                # nothing they publish before the clock starts is lost to a recorder that
-                # comes 0.4 s later (the events, matches and transitions are latched, and
-                # timers on simulated time wait for the clock).
+                # The recorder while the preloaded server imports the nodes' modules
+                # (processes.py); with --spawn the processes would rather come first (their
+                # imports are then the long pole): nothing they publish before the clock
+                # starts is lost to a later recorder (events, matches and transitions are
+                # latched, timers on simulated time wait for the clock).
                 config.log_dir.mkdir(parents=True, exist_ok=True)
-                self.start_processes(env)
+                if config.spawn:
+                    self.start_processes(env)
                 watched = gates + ([COMMAND_RECEIVED] if self.receipts() else [])
                 driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, watched, context=context,
                                          namespace=config.namespace, exist_ok=True,
@@ -803,6 +706,8 @@ class ClosedLoopRun:
                 self.respawn.attach(driver, self.matches)
                 self._attach_monitors(driver)
                 self._phase('recorder_created')
+                if not config.spawn:
+                    self.start_processes(env)
                 executor.add_node(driver)
                 spinner.start()
                 outcome = self._drive(driver, gates)
@@ -816,12 +721,14 @@ class ClosedLoopRun:
                 outcome = RunOutcome('interrupted', 'interrupted', sim_time_s=self._sim_time_s)
             finally:
                 self._phase('run_ended')
+                self._write_cpu()
                 outcome.exit_codes = stop_processes(self.processes)
                 self._phase('nodes_stopped')
                 if self.respawn is not None:
                     outcome.restarts = list(self.respawn.history)
                 stop_spinning.set()  # the spinner's loop ends within one spin timeout
-                spinner.join(timeout=STOP_GRACE_S)
+                if spinner.is_alive():  # not if the processes failed to start
+                    spinner.join(timeout=STOP_GRACE_S)
                 executor.shutdown()
                 if driver is not None:
                     outcome.events = driver.events
@@ -835,6 +742,13 @@ class ClosedLoopRun:
         if outcome.wall_time_s == 0.0:
             outcome.wall_time_s = time.monotonic() - wall0
         return outcome
+
+    def _write_cpu(self) -> None:
+        """Write logs/cpu.json: CPU seconds of each node process and of this one, so far."""
+        times = os.times()
+        cpu = {p.name: cpu_seconds(p.pid) for p in self.processes}
+        cpu['orchestrator'] = round(times.user + times.system, 2)
+        _write_json(self.config.log_dir / 'cpu.json', cpu)
 
     def _drain(self, driver, dead: str) -> None:
         """
@@ -1093,6 +1007,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--node', type=_node_arg, action='append', default=[],
                         metavar='NAME=MODULE', help='run node NAME from another python module '
                         'or script (e.g. a modified node under test); repeatable')
+    parser.add_argument('--spawn', action='store_true',
+                        help='start each node in a fresh interpreter, as a launch file does '
+                        '(default: fork each from one process that has imported the nodes\' '
+                        'modules, a faster start-up; processes.py)')
     add_network_arguments(parser)
 
 
@@ -1110,6 +1028,8 @@ def _check_bag_dir(path: str | None, what: str = '--record') -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering run`: the closed loop as ROS 2 nodes; print the report."""
+    if not args.spawn:
+        start_server()  # it imports the nodes' modules while this process checks the input
     from .core.scene import load_scene
     scene_file = resolve_scene(args.scene)
     load_scene(scene_file, args.world)  # SceneError: exit 2 before anything is written
@@ -1137,7 +1057,7 @@ def run(args: argparse.Namespace) -> int:
         namespace=args.namespace, specs=tuple(specs), gated=not args.free_run,
         startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
         world=args.world, max_restarts=args.respawn, foxglove_port=args.foxglove,
-        foxglove_host=args.foxglove_host)
+        foxglove_host=args.foxglove_host, spawn=args.spawn)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     where = '' if args.namespace == '/' else f' under {args.namespace}'
     print(f'scene {closed_loop.scene.name}: {len(specs)} nodes{where} on ROS_DOMAIN_ID={domain} '

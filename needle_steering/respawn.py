@@ -177,7 +177,7 @@ class Respawner:
 
     def died(self, process, code: int, stamp_s: float) -> None:
         """Record (event, diagnostics) a death that ends the run."""
-        from .orchestrator import describe_exit
+        from .processes import describe_exit
         record = Restart(process.name, stamp_s, describe_exit(code), None,
                          died_wall=time.monotonic())
         self.history.append(record)
@@ -195,7 +195,7 @@ class Respawner:
         :raises RestartFailed: it did not rejoin within the timeout (lockstep)
 
         """
-        from .orchestrator import describe_exit
+        from .processes import describe_exit
         name = process.name
         record = Restart(name, stamp_s, describe_exit(code), self.restarts(name) + 1,
                          died_wall=time.monotonic())

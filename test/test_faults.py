@@ -437,7 +437,7 @@ class _RecordedProcess:
 
     started: list = []
 
-    def __init__(self, spec, argv, env, log_path) -> None:
+    def __init__(self, spec, argv, env, log_path, spawn=False) -> None:
         self.spec, self.argv, self.env, self.log_path = spec, list(argv), dict(env), log_path
         self.pid = 0
         # The orchestrator's own process, whose node is up by now (rmw read it at init).
@@ -487,6 +487,7 @@ def test_every_node_process_gets_private_discovery(options, expected_range, expe
         else:
             assert domain == expected_domain
         assert process.env.get('ROS_STATIC_PEERS') == expected_peers  # never inherited
+        assert Path(process.env['FASTRTPS_DEFAULT_PROFILES_FILE']).is_file()  # discovery
         assert process.parent_env == {'ROS_AUTOMATIC_DISCOVERY_RANGE': expected_range,
                                       'ROS_STATIC_PEERS': expected_peers}
     assert len({p.env['ROS_DOMAIN_ID'] for p in started}) == 1
