@@ -81,7 +81,8 @@ class BagWriter:
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
                  offered_qos: Mapping[str, list[dict]] | None = None,
                  trim: bool = True,
-                 clock: Callable[[], float] = time.monotonic, exist_ok: bool = False) -> None:
+                 clock: Callable[[], float] = time.monotonic, exist_ok: bool = False,
+                 keep: Iterable[str] = ()) -> None:
         """
         Create the bag directory and start its MCAP file.
 
@@ -96,6 +97,7 @@ class BagWriter:
             bytes after the payload, so rosbags' strict reader accepts data from rclpy's
             serialize_message (see `decode_cdr`); raw-subscription bytes need neither
         :param clock: monotonic time source [s] for the flush period
+        :param keep: topics whose messages are also kept in memory as written (`kept`)
         """
         self.path = Path(path)
         self.topics = dict(topics)
@@ -112,6 +114,8 @@ class BagWriter:
         self._hashes = {msgtype: self._typestore.hash_rihs01(msgtype)
                         for msgtype in self._definitions}
         self._counts = dict.fromkeys(self.topics, 0)
+        self._keep = frozenset(keep)
+        self._kept: list[tuple[str, int, bytes]] = []
         self._start_ns: int | None = None
         self._end_ns = 0
         if exist_ok and ((self.path / 'metadata.yaml').exists() or self.mcap_path.exists()):
@@ -190,12 +194,31 @@ class BagWriter:
             if self._trim:
                 _, length = decode_cdr(self._typestore, data, self.topics[topic])
                 data = data[:length]
-            self._writer.add_message(channel_id=channel, log_time=t_ns, data=bytes(data),
+            data = bytes(data)
+            self._writer.add_message(channel_id=channel, log_time=t_ns, data=data,
                                      publish_time=t_ns, sequence=self._counts[topic])
+            if topic in self._keep:
+                self._kept.append((topic, t_ns, data))
             self._counts[topic] += 1
             self._start_ns = t_ns if self._start_ns is None else min(self._start_ns, t_ns)
             self._end_ns = max(self._end_ns, t_ns)
             self._flush_if_due_locked()
+
+    def kept(self, readers: Mapping[str, Callable[[bytes], Any]] | None = None) -> BagContents:
+        """
+        Return the kept topics' messages as written, decoded as `read_bag` decodes the file.
+
+        What reading the kept topics back from the closed bag gives, without reading it: the
+        same bytes and log times, the same decoders, the same order.
+        """
+        with self._lock:
+            records = list(self._kept)
+        types = dict(self.topics)
+        messages = [BagMessage(topic, types[topic], t_ns,
+                               _decode(self._typestore, readers or {}, types[topic], data))
+                    for topic, t_ns, data in records]
+        messages.sort(key=lambda m: m.log_time_ns)
+        return BagContents(path=self.path, messages=messages, types=types)
 
     def flush(self) -> None:
         """Close the open chunk (if it has messages) and hand everything to the OS."""
@@ -426,8 +449,7 @@ def read_bag(path: Path | str, topics: Iterable[str] | None = None,
                            if wanted is None or conn.topic in wanted]
             messages = [
                 BagMessage(conn.topic, conn.msgtype, timestamp,
-                           readers[conn.msgtype](raw) if conn.msgtype in readers
-                           else decode_cdr(reader.typestore, raw, conn.msgtype)[0])
+                           _decode(reader.typestore, readers, conn.msgtype, raw))
                 for conn, timestamp, raw in (reader.messages(connections=connections)
                                              if connections else ())
             ]
@@ -435,6 +457,13 @@ def read_bag(path: Path | str, topics: Iterable[str] | None = None,
         return recover_bag(path, topics)
     messages.sort(key=lambda m: m.log_time_ns)
     return BagContents(path=path, messages=messages, types=types)
+
+
+def _decode(store: Typestore, readers: Mapping[str, Callable[[bytes], Any]], msgtype: str,
+            data: bytes) -> Any:
+    """Decode one message: by its type's reader if there is one, else by rosbags."""
+    reader = readers.get(msgtype)
+    return reader(data) if reader is not None else decode_cdr(store, data, msgtype)[0]
 
 
 @dataclass

@@ -117,6 +117,25 @@ def test_read_bag_decodes_every_message(written, msg_fields):
     assert [e['target'] for e in events] == ['T0', 'T10', 'T20', 'T30']
 
 
+def test_kept_topics_are_what_reading_them_back_gives(tmp_path, msg_fields):
+    """The report of a run reads its topics from memory (BagWriter.kept), not the file."""
+    from needle_steering.ros.cdr import READERS
+    kept = ('/needle/tip_pose', '/needle/targets', '/needle/events', '/diagnostics')
+    messages = sample_messages()
+    with bagio.BagWriter(tmp_path / 'run', TOPICS, keep=kept) as writer:
+        for topic, t_ns, msg in messages:
+            writer.write(topic, t_ns, serialize_message(msg))
+    for readers in (None, READERS):
+        memory = writer.kept(readers)
+        read = bagio.read_bag(tmp_path / 'run', kept, readers)
+        assert [(m.topic, m.log_time_ns) for m in memory.messages] == [
+            (m.topic, m.log_time_ns) for m in read.messages]
+        assert len(memory.messages) == sum(topic in kept for topic, _, _ in messages)
+        for a, b in zip(memory.messages, read.messages):
+            assert msg_fields(a.message) == msg_fields(b.message)
+        assert memory.types == TOPICS and memory.path == tmp_path / 'run'
+
+
 def test_rosbags_anyreader_reads_it(written, msg_fields):
     path, messages = written
     with AnyReader([path]) as reader:

@@ -84,6 +84,15 @@ def bag_report(ros_run):
     return json.loads(out.read_text())
 
 
+def test_the_runs_report_is_the_bags(ros_run):
+    """`run` reports from what it recorded, without reading the bag: `report BAG` agrees."""
+    result, bag = ros_run
+    again = subprocess.run([sys.executable, '-m', 'needle_steering.cli', 'report', str(bag)],
+                           check=True, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert 'targets reached' in result.stdout
+    assert result.stdout == again.stdout
+
+
 def test_every_contract_topic_with_its_type(recorded):
     types, messages = recorded
     for topic, msgtype in CONTRACT.items():

@@ -36,7 +36,7 @@ class BagRecorderNode(Node):
                  flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
                  chunk_size: int = DEFAULT_CHUNK_SIZE, self_written: Iterable[str] = (),
                  node_name: str = 'bag_recorder', namespace: str | None = None,
-                 exist_ok: bool = False, **kwargs) -> None:
+                 exist_ok: bool = False, keep: Iterable[str] = (), **kwargs) -> None:
         """
         Open the bag and subscribe.
 
@@ -51,6 +51,7 @@ class BagRecorderNode(Node):
         :param self_written: topics of the bag the node writes itself (`_writer.write`), not
             subscribed to
         :param exist_ok: the bag directory may exist without a bag (bagio.BagWriter)
+        :param keep: topics (named as `topics`) also kept in memory as written (`kept`)
         :param namespace: the run's namespace: `topics` are named as under the root
             (docs/topics.md) and recorded under it (rosenv.qualify: /NS/needle/..., /NS/clock);
             None: topics are resolved as the node resolves names
@@ -78,7 +79,8 @@ class BagRecorderNode(Node):
         self._writer = BagWriter(
             bag_path, resolved, chunk_size=chunk_size, flush_period_s=flush_period_s,
             offered_qos={name: [qos_to_rosbag2(profile)] for name, profile in profiles.items()},
-            trim=False, exist_ok=exist_ok)  # wire bytes are exact CDR payloads
+            trim=False, exist_ok=exist_ok,  # wire bytes are exact CDR payloads
+            keep={resolve(topic) for topic in keep})
         # No QoS event handlers: fewer entities for the executor on every message.
         skip = {resolve(topic) for topic in self_written}
         self._recording = {
@@ -101,6 +103,10 @@ class BagRecorderNode(Node):
     def message_counts(self) -> dict[str, int]:
         """Messages recorded per (resolved) topic so far."""
         return self._writer.message_counts
+
+    def kept(self, readers=None):
+        """The kept topics' messages as recorded (bagio.BagWriter.kept), resolved names."""
+        return self._writer.kept(readers)
 
     def matched_publishers(self) -> dict[str, int]:
         """Return the number of publishers matched with each recording subscription."""
