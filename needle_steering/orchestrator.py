@@ -48,6 +48,7 @@ from collections.abc import Callable, Mapping, Sequence
 import contextlib
 import dataclasses
 from dataclasses import dataclass, field
+from functools import partial
 import json
 import math
 import os
@@ -67,8 +68,8 @@ from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F4
                         NODE_SPECS, NodeSpec, TRACKER_STATUS, TRUTH_NODES)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
                      clock_topic, environment, init_ros, network_environment, qualify)
-from .processes import (cpu_seconds, describe_exit, NodeProcess, start_server,  # noqa: F401
-                        stop_processes, STOP_GRACE_S)
+from .processes import (batch_scheduling, cpu_seconds, describe_exit,  # noqa: F401
+                        NodeProcess, start_server, stop_processes, STOP_GRACE_S)
 from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
 
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
@@ -76,6 +77,7 @@ STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes 
 TRANSITION_TIMEOUT_S = 30.0    # wall [s] for a managed node to answer a lifecycle transition
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
+SCHEDULING = ('auto', 'batch', 'normal')
 PROGRESS_PERIOD_S = 0.2        # wall [s] between progress line updates
 NS_PER_S = 10**9
 
@@ -288,6 +290,9 @@ class RunOutcome:
     deadline_misses: dict[str, int] = field(default_factory=dict)
     gate_stalls: dict[str, int] = field(default_factory=dict)
     message_counts: dict[str, int] = field(default_factory=dict)
+    # The report's topics as recorded (bagio.BagWriter.kept), for a report without reading
+    # the bag back; None: read it.
+    recorded: Callable[[], object] | None = None
     exit_codes: dict[str, int | None] = field(default_factory=dict)
     restarts: list = field(default_factory=list)  # respawn.Restart, in order
     startup_s: float | None = None  # wall [s] from the start to the first clock step
@@ -324,6 +329,7 @@ class RunConfig:
     foxglove_port: int | None = None  # serve the run live to Foxglove (live.py); None: no
     foxglove_host: str = '127.0.0.1'
     spawn: bool = False             # each node a fresh interpreter, not a preloaded fork
+    scheduling: str = 'auto'        # the nodes' policy: batch, normal, auto (ClosedLoopRun.batch)
 
 
 class NodeDied(Exception):
@@ -486,6 +492,12 @@ class ClosedLoopRun:
         return [spec.name for spec in self.config.specs
                 if spec.name in SPECS and spec.module == SPECS[spec.name].module]
 
+    def batch(self) -> bool:
+        """Whether the nodes run under SCHED_BATCH (processes.batch_scheduling)."""
+        if self.config.scheduling == 'auto':  # lockstep at full speed: throughput only
+            return self.config.gated and self.config.speed is None
+        return self.config.scheduling == 'batch'
+
     def receipts(self) -> bool:
         """Whether the device acknowledges each command (the project's own device does)."""
         return 'insertion_device' in self.reporting()
@@ -605,7 +617,7 @@ class ClosedLoopRun:
             own['world'] = self.config.world   # the controllers never get the world
         argv = node_command(spec, own, self.config.params_file, self.config.namespace)
         return NodeProcess(spec, argv, self._env, self.config.log_dir / log_name,
-                           spawn=self.config.spawn)
+                           spawn=self.config.spawn, batch=self.batch())
 
     def _write_processes(self) -> None:
         _write_json(self.config.log_dir / 'processes.json',
@@ -660,10 +672,18 @@ class ClosedLoopRun:
 
     def execute(self) -> RunOutcome:
         """Start, connect, drive the clock to the end, stop; the bag is closed on return."""
+        if not self.batch():
+            return self._execute()
+        with batch_scheduling():  # the recorder's threads as well as the nodes'
+            return self._execute()
+
+    def _execute(self) -> RunOutcome:
         import rclpy
         from rclpy.context import Context
         from rclpy.experimental import EventsExecutor
 
+        from .bag_run import REPORT_TOPICS
+        from .ros.cdr import READERS
         from .ros.clock_driver import ClockDriverNode
         from .ros.targeting_monitor import TargetingMonitor
         from .ros.matches import MatchWatcher
@@ -697,7 +717,8 @@ class ClosedLoopRun:
                 watched = gates + ([COMMAND_RECEIVED] if self.receipts() else [])
                 driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, watched, context=context,
                                          namespace=config.namespace, exist_ok=True,
-                                         self_written=TargetingMonitor.TOPICS)
+                                         self_written=TargetingMonitor.TOPICS,
+                                         keep=REPORT_TOPICS)
                 self.respawn = Respawner(config.specs, config.max_restarts, self._start_node,
                                          gated=config.gated,
                                          rejoin_timeout_s=config.startup_timeout_s,
@@ -722,7 +743,8 @@ class ClosedLoopRun:
             finally:
                 self._phase('run_ended')
                 self._write_cpu()
-                outcome.exit_codes = stop_processes(self.processes)
+                outcome.exit_codes = stop_processes(
+                    self.processes, exited=lambda name: self._phase(f'{name}_stopped'))
                 self._phase('nodes_stopped')
                 if self.respawn is not None:
                     outcome.restarts = list(self.respawn.history)
@@ -735,6 +757,7 @@ class ClosedLoopRun:
                     outcome.deadline_misses = driver.deadline_misses
                     outcome.message_counts = driver.message_counts
                     driver.destroy_node()  # closes the bag: metadata.yaml, readable
+                    outcome.recorded = partial(driver.kept, READERS)
                     self._phase('bag_closed')
                 rclpy.try_shutdown(context=context)
                 if self.live is not None:
@@ -1011,6 +1034,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='start each node in a fresh interpreter, as a launch file does '
                         '(default: fork each from one process that has imported the nodes\' '
                         'modules, a faster start-up; processes.py)')
+    parser.add_argument('--scheduling', choices=SCHEDULING, default='auto',
+                        help='Linux scheduling policy of the node processes: batch (SCHED_BATCH: '
+                        'a woken node does not preempt a running one, the faster lockstep), '
+                        'normal, or auto (default: batch in lockstep at full speed, normal '
+                        'with --speed or --free-run)')
     add_network_arguments(parser)
 
 
@@ -1057,7 +1085,7 @@ def run(args: argparse.Namespace) -> int:
         namespace=args.namespace, specs=tuple(specs), gated=not args.free_run,
         startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
         world=args.world, max_restarts=args.respawn, foxglove_port=args.foxglove,
-        foxglove_host=args.foxglove_host, spawn=args.spawn)
+        foxglove_host=args.foxglove_host, spawn=args.spawn, scheduling=args.scheduling)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     where = '' if args.namespace == '/' else f' under {args.namespace}'
     print(f'scene {closed_loop.scene.name}: {len(specs)} nodes{where} on ROS_DOMAIN_ID={domain} '
@@ -1146,21 +1174,29 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
             if tail:
                 print(f'last output of {process.name} ({process.log_path}):\n{tail}', file=err)
     if config.bag_path.joinpath('metadata.yaml').exists():
-        _print_report(config.bag_path, config.scene_file)
+        _print_report(config.bag_path, config.scene_file, outcome.recorded)
     if outcome.status == 'done':
         return 0
     return 1
 
 
-def _print_report(bag: Path, scene_file: Path) -> None:
-    """Print the report of the recorded bag (report_cli), or why there is none."""
+def _print_report(bag: Path, scene_file: Path, recorded=None) -> None:
+    """
+    Print the report of the recorded bag (report_cli), or why there is none.
+
+    :param recorded: returns the report's topics as the recorder wrote them (bagio.BagWriter
+        .kept): the messages `report BAG` reads, without reading the bag back (1.7 s of the
+        2.2 s the report took, BENCHMARKS.md, issue 11); None: read the bag
+    """
     from .core.report import format_report
     from .core.scene import load_scene
+    from .bagio import without_namespace
     from .bag_run import extract_run, open_bag, REPORT_TOPICS, report_from_bag
     try:
         # Only what the report reads: decoding the whole bag took most of the time from
         # procedure_done to the exit (BENCHMARKS.md, issue 11).
-        contents = open_bag(bag, REPORT_TOPICS, light=True)
+        contents = (without_namespace(recorded()) if recorded is not None
+                    else open_bag(bag, REPORT_TOPICS, light=True))
         report = report_from_bag(extract_run(contents, load_scene(scene_file)))
     except (BadInput, OSError, ValueError) as exc:
         print(f'no report: {exc}')

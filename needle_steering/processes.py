@@ -84,12 +84,45 @@ def _context():
     return context
 
 
-def _run_node(module: str, args: list[str], env: dict[str, str], log_path: str) -> None:
+@contextlib.contextmanager
+def batch_scheduling():
+    """
+    Put the calling thread (and the threads and processes it starts) under SCHED_BATCH.
+
+    Linux's policy for throughput work: a thread that wakes up does not preempt the running
+    one. In a lockstep run each tracker sample wakes three subscribers, which on two cores
+    preempted the tracker in the middle of its burst; wall-clock latency does not matter
+    there, the simulated clock waits (BENCHMARKS.md, issue 11). The thread's policy is
+    restored at the end of the block (threads started in it keep theirs); nothing happens
+    where there is no such policy.
+    """
+    try:
+        previous = os.sched_getscheduler(0), os.sched_getparam(0)
+    except (AttributeError, OSError):
+        previous = None
+    _set_batch()
+    try:
+        yield
+    finally:
+        if previous is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, *previous)
+
+
+def _set_batch() -> None:
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+
+
+def _run_node(module: str, args: list[str], env: dict[str, str], log_path: str,
+              batch: bool = False) -> None:
     """Become a node process: own session, output to the log, the node's env, its module."""
     os.setsid()
     death_signal = _parent_death_signal()
     if death_signal is not None:
         death_signal()  # the parent is the server, which exits with the orchestrator
+    if batch:
+        _set_batch()  # before rclpy.init: every thread of the node has it
     log = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     null = os.open(os.devnull, os.O_RDONLY)
     for fd, target in ((null, 0), (log, 1), (log, 2)):
@@ -111,9 +144,9 @@ class _Forked:
     """A forked node process with the part of Popen's interface NodeProcess uses."""
 
     def __init__(self, module: str, args: list[str], env: Mapping[str, str],
-                 log_path: Path) -> None:
+                 log_path: Path, batch: bool) -> None:
         self._process = _context().Process(
-            target=_run_node, args=(module, list(args), dict(env), str(log_path)),
+            target=_run_node, args=(module, list(args), dict(env), str(log_path), batch),
             name=module, daemon=True)
         self._process.start()
 
@@ -139,24 +172,32 @@ class NodeProcess:
     """
 
     def __init__(self, spec: NodeSpec, argv: Sequence[str], env: Mapping[str, str],
-                 log_path: Path, spawn: bool = False) -> None:
+                 log_path: Path, spawn: bool = False, batch: bool = False) -> None:
         """
         Start the process.
 
         :param argv: `python -m module args...` or `python script args...`; a module is forked
             from the preloaded server unless `spawn`, a script always gets its interpreter
+        :param batch: run it under SCHED_BATCH (`batch_scheduling`)
         """
         self.spec = spec
         self.argv = list(argv)
         self.log_path = log_path
         if not spawn and len(argv) > 2 and argv[1] == '-m':
-            self._popen = _Forked(argv[2], argv[3:], env, log_path)
+            self._popen = _Forked(argv[2], argv[3:], env, log_path, batch)
             return
+        death_signal = _parent_death_signal()
+
+        def preexec() -> None:
+            if death_signal is not None:
+                death_signal()
+            if batch:
+                _set_batch()
+
         with log_path.open('wb') as log:
             self._popen = subprocess.Popen(
                 self.argv, env=dict(env), stdin=subprocess.DEVNULL, stdout=log,
-                stderr=subprocess.STDOUT, start_new_session=True,
-                preexec_fn=_parent_death_signal())
+                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=preexec)
 
     @property
     def name(self) -> str:
@@ -206,12 +247,15 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def stop_processes(processes: Sequence[NodeProcess], grace_s: float = STOP_GRACE_S) -> dict:
+def stop_processes(processes: Sequence[NodeProcess], grace_s: float = STOP_GRACE_S,
+                   exited: Callable[[str], None] | None = None) -> dict:
     """
     Stop node processes: SIGINT (a clean rclpy shutdown), then SIGTERM, then SIGKILL.
 
+    :param exited: called with each node's name as its exit is seen (within 10 ms)
     :returns: node name -> exit code
     """
+    seen = {p.name for p in processes if p.poll() is not None}
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
         running = [p for p in processes if p.poll() is None]
         if not running:
@@ -219,6 +263,12 @@ def stop_processes(processes: Sequence[NodeProcess], grace_s: float = STOP_GRACE
         for process in running:
             process.signal(sig)
         deadline = time.monotonic() + grace_s
-        for process in running:
-            process.wait(max(0.0, deadline - time.monotonic()))
+        while running and time.monotonic() < deadline:
+            time.sleep(0.01)
+            for process in running:
+                if process.name not in seen and process.poll() is not None:
+                    seen.add(process.name)
+                    if exited is not None:
+                        exited(process.name)
+            running = [p for p in running if p.poll() is None]
     return {p.name: p.poll() for p in processes}

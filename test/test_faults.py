@@ -437,7 +437,7 @@ class _RecordedProcess:
 
     started: list = []
 
-    def __init__(self, spec, argv, env, log_path, spawn=False) -> None:
+    def __init__(self, spec, argv, env, log_path, spawn=False, batch=False) -> None:
         self.spec, self.argv, self.env, self.log_path = spec, list(argv), dict(env), log_path
         self.pid = 0
         # The orchestrator's own process, whose node is up by now (rmw read it at init).
