@@ -313,3 +313,12 @@ def test_message_types_by_name():
     assert conv.type_name(PoseStamped) == 'geometry_msgs/msg/PoseStamped'
     with pytest.raises(ValueError):
         conv.message_type('PoseStamped')
+
+
+def test_poses_to_cdr_is_pose_to_cdr_of_each():
+    """The device converts an interval's truth at once: the bytes of one at a time."""
+    poses = random_poses(np.random.default_rng(8), 25)
+    poses[3, :3, :3] += 1e-9  # not quite orthonormal: orthogonalized, alone as in the batch
+    stamps = [k * 40_000_000 for k in range(25)]
+    assert conv.poses_to_cdr(poses, stamps) == [conv.pose_to_cdr(p, s)
+                                                for p, s in zip(poses, stamps)]

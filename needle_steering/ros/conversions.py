@@ -139,9 +139,18 @@ def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
     rotations = np.asarray(rotations, dtype=float)
     flat = rotations.reshape(-1, 3, 3)
     gram = flat @ np.swapaxes(flat, -1, -2)
-    valid = bool(np.abs(gram - np.eye(3)).max(initial=0.0) < ORTHONORMAL_TOL
-                 and np.linalg.det(flat).min(initial=1.0) > 0.0)
-    quats = Rotation.from_matrix(flat, assume_valid=valid).as_quat(canonical=True)
+    # Per matrix, so that a pose converts alike alone or with others (poses_to_cdr).
+    valid = ((np.abs(gram - np.eye(3)).max(axis=(1, 2), initial=0.0) < ORTHONORMAL_TOL)
+             & (np.linalg.det(flat) > 0.0))
+    if valid.all():
+        quats = Rotation.from_matrix(flat, assume_valid=True).as_quat(canonical=True)
+    elif not valid.any():
+        quats = Rotation.from_matrix(flat).as_quat(canonical=True)
+    else:
+        quats = np.empty((len(flat), 4))
+        quats[valid] = Rotation.from_matrix(flat[valid], assume_valid=True).as_quat(
+            canonical=True)
+        quats[~valid] = Rotation.from_matrix(flat[~valid]).as_quat(canonical=True)
     return quats.reshape(rotations.shape[:-2] + (4,))
 
 
@@ -206,6 +215,13 @@ def _pose7(poses: np.ndarray) -> list[list[float]]:
 def pose_to_cdr(pose: np.ndarray, stamp_ns: int, frame_id: str = WORLD_FRAME) -> bytes:
     """Return pose_to_msg's PoseStamped as CDR bytes (ros/cdr.py: the hot path)."""
     return cdr.pose_stamped(stamp_ns, frame_id, _pose7(pose)[0])
+
+
+def poses_to_cdr(poses: np.ndarray, stamps_ns: Sequence[int],
+                 frame_id: str = WORLD_FRAME) -> list[bytes]:
+    """Return pose_to_cdr of each pose (n, 4, 4) at its stamp, converted in one call."""
+    return [cdr.pose_stamped(stamp_ns, frame_id, row)
+            for stamp_ns, row in zip(stamps_ns, _pose7(poses), strict=True)]
 
 
 def pose_from_msg(msg: Any) -> np.ndarray:

@@ -76,7 +76,7 @@ from . import graph
 from .clock_ticks import create_ticks
 from .conversions import (command_from_msg, diagnostics_to_msg, event_to_msg,
                           interval_command_from_msg, joint_state_to_cdr, pose_from_msg,
-                          pose_to_cdr, positions_to_cdr, stamp_to_nanoseconds)
+                          poses_to_cdr, positions_to_cdr, stamp_to_nanoseconds)
 from .node_main import (declare_delta, declare_reliable_sensors, declare_seed, declare_world,
                         Endpoints, float_range, load_scene_file, read_only, run_node)
 from ..core.anatomy import Anatomy, TrueClearance
@@ -363,7 +363,11 @@ class InsertionDeviceNode(LifecycleNode):
                 self._publish_encoder(tick_ns)
 
     def _truth(self, ticks: list[int]) -> list[tuple]:
-        """Return the true (tip pose, targets, (clearance, obstacle index)) at each tick."""
+        """
+        Return the true (tip pose, targets, (clearance, obstacle index)) at each tick.
+
+        The tip poses as their messages' CDR bytes, converted at once (ros/cdr.py).
+        """
         t = np.array(ticks, dtype=float) / _NS_PER_S
         poses, targets = self._sim.pose_at(t), self._sim.targets_at(t)
         distances = self._clearance.distances(t, poses[:, :3, 3])
@@ -372,11 +376,11 @@ class InsertionDeviceNode(LifecycleNode):
             clearances = [(float(distances[k, j]), int(j)) for k, j in enumerate(nearest)]
         else:
             clearances = [None] * len(ticks)
-        return list(zip(poses, targets, clearances))
+        return list(zip(poses_to_cdr(poses, ticks), targets, clearances))
 
-    def _publish_truth(self, tick_ns: int, pose: np.ndarray, targets: np.ndarray,
+    def _publish_truth(self, tick_ns: int, pose: bytes, targets: np.ndarray,
                        nearest: tuple[float, int] | None) -> None:
-        self._last_truth = pose_to_cdr(pose, tick_ns)  # bytes: the hot path (ros/cdr.py)
+        self._last_truth = pose  # bytes: the hot path (ros/cdr.py)
         self._tip_pub.publish(self._last_truth)
         self._targets_pub.publish(positions_to_cdr(targets, tick_ns))
         if nearest is None:
