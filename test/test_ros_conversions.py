@@ -322,3 +322,14 @@ def test_poses_to_cdr_is_pose_to_cdr_of_each():
     stamps = [k * 40_000_000 for k in range(25)]
     assert conv.poses_to_cdr(poses, stamps) == [conv.pose_to_cdr(p, s)
                                                 for p, s in zip(poses, stamps)]
+
+
+def test_one_matrix_is_checked_as_a_batch_is():
+    """The single-pose shortcut of the orthonormality check decides as the batch does."""
+    rng = np.random.default_rng(9)
+    rotations = Rotation.random(300, random_state=9).as_matrix()
+    rotations[::7] += rng.normal(0.0, 1e-11, (len(rotations[::7]), 3, 3))  # not quite
+    rotations[::11] *= -1.0                                                 # reflections
+    batch = conv._orthonormal(rotations)
+    assert 0 < batch.sum() < len(rotations)
+    assert [bool(conv._orthonormal(r[None])[0]) for r in rotations] == batch.tolist()

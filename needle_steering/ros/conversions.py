@@ -138,10 +138,7 @@ def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
     """
     rotations = np.asarray(rotations, dtype=float)
     flat = rotations.reshape(-1, 3, 3)
-    gram = flat @ np.swapaxes(flat, -1, -2)
-    # Per matrix, so that a pose converts alike alone or with others (poses_to_cdr).
-    valid = ((np.abs(gram - np.eye(3)).max(axis=(1, 2), initial=0.0) < ORTHONORMAL_TOL)
-             & (np.linalg.det(flat) > 0.0))
+    valid = _orthonormal(flat)
     if valid.all():
         quats = Rotation.from_matrix(flat, assume_valid=True).as_quat(canonical=True)
     elif not valid.any():
@@ -154,6 +151,26 @@ def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
     return quats.reshape(rotations.shape[:-2] + (4,))
 
 
+def _orthonormal(flat: np.ndarray) -> np.ndarray:
+    """
+    Return per matrix (n, 3, 3) whether it is a rotation to ORTHONORMAL_TOL.
+
+    Per matrix, so that a pose converts alike alone or with others (poses_to_cdr). One matrix
+    (a message's pose, 25 Hz in three nodes) is checked in floats: a dozen numpy calls on a
+    3x3 array cost twice scipy's conversion itself.
+    """
+    if len(flat) == 1:
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = flat[0].tolist()
+        gram = (a0 * a0 + a1 * a1 + a2 * a2 - 1.0, b0 * b0 + b1 * b1 + b2 * b2 - 1.0,
+                c0 * c0 + c1 * c1 + c2 * c2 - 1.0, a0 * b0 + a1 * b1 + a2 * b2,
+                a0 * c0 + a1 * c1 + a2 * c2, b0 * c0 + b1 * c1 + b2 * c2)
+        det = (a1 * b2 - a2 * b1) * c0 + (a2 * b0 - a0 * b2) * c1 + (a0 * b1 - a1 * b0) * c2
+        return np.array([max(map(abs, gram)) < ORTHONORMAL_TOL and det > 0.0])
+    gram = flat @ np.swapaxes(flat, -1, -2)
+    return ((np.abs(gram - np.eye(3)).max(axis=(1, 2), initial=0.0) < ORTHONORMAL_TOL)
+            & (np.linalg.det(flat) > 0.0))
+
+
 def rotations_from_quaternions(quaternions: np.ndarray) -> np.ndarray:
     """
     Return rotation matrices for quaternions (x, y, z, w), normalized first.
@@ -164,7 +181,8 @@ def rotations_from_quaternions(quaternions: np.ndarray) -> np.ndarray:
     quaternions = np.asarray(quaternions, dtype=float)
     flat = quaternions.reshape(-1, 4)
     norms = np.linalg.norm(flat, axis=1)
-    if not np.all(np.isfinite(norms)) or np.any(norms < 1e-12):
+    # One comparison each way (NaN fails both): the per-message hot path, as _orthonormal.
+    if len(norms) and not (norms.min() >= 1e-12 and norms.max() < math.inf):
         raise ValueError('quaternion with zero or non-finite norm')
     matrices = Rotation.from_quat(flat / norms[:, None]).as_matrix()
     return matrices.reshape(quaternions.shape[:-1] + (3, 3))
