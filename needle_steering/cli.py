@@ -68,7 +68,7 @@ _COMMANDS = (
     ('bench', 'the benchmark suite (thesis tables and figures)', 'bench'),
     ('simulate', 'closed-loop runs in one process (Monte Carlo)', 'simulate'),
     ('report', 'state what happened in a recorded bag (docs/topics.md)', 'report_cli'),
-    ('run', 'the closed loop as ROS 2 node processes, recorded to a bag', 'orchestrator'),
+    ('run', 'the closed loop as ROS 2 node processes, recorded to a bag', 'run_cli'),
     ('replay', 'publish a recorded bag again, on its own clock', 'replay'),
     ('study', 'many closed-loop runs on a (local or remote) Dask cluster', 'study'),
     ('compare', 'compare two bags topic by topic (integration tests)', 'compare'),

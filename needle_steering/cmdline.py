@@ -1,7 +1,7 @@
 """
 What every `needle-steering` subcommand shares: exit codes, errors, argument types, scenes.
 
-The command modules (cli, bench, simulate, report_cli, orchestrator, replay) import this module
+The command modules (cli, bench, simulate, report_cli, run_cli, replay) import this module
 and never each other's internals, so no two of them import each other (docs/cli.md).
 """
 

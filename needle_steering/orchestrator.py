@@ -1,5 +1,8 @@
 """
-`needle-steering run`: the closed loop (thesis Fig. 5.1) as four ROS 2 node processes.
+The closed loop (thesis Fig. 5.1) as four ROS 2 node processes: `needle-steering run`.
+
+The command line is run_cli.py; the clock's step plan run_plan.py; starting, watching and
+stopping the node processes processes.py.
 
 No launch files: this module starts the insertion device, the ultrasound tracker, the
 curvature estimator and the replanner as separate processes of the venv's python, each in its
@@ -43,7 +46,6 @@ and its exit code.
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Callable, Mapping, Sequence
 import contextlib
 import dataclasses
@@ -53,17 +55,13 @@ import json
 import math
 import os
 from pathlib import Path
-import shutil
-import signal
 import sys
-import tempfile
 import threading
 import time
 from typing import IO
 
-import yaml
 
-from .cmdline import BadInput, check_output, int_arg, positive_float, resolve_scene, speed_arg
+from .cmdline import BadInput
 from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F401 (Gate)
                         NODE_SPECS, NodeSpec, TRACKER_STATUS, TRUTH_NODES)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
@@ -71,6 +69,7 @@ from .rosenv import (add_network_arguments, child_environment, choose_domain_id,
 from .processes import (batch_scheduling, cpu_seconds, describe_exit,  # noqa: F401
                         NodeProcess, start_server, stop_processes, STOP_GRACE_S)
 from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
+from .run_plan import default_params_file, load_params_file, seconds_to_ns, timer_plan
 
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
@@ -100,147 +99,6 @@ def node_specs(overrides: Mapping[str, str] | None = None) -> list[NodeSpec]:
         module = overrides.get(spec.name, spec.module)
         specs.append(dataclasses.replace(spec, module=module))
     return specs
-
-
-# --- Parameters and time steps --------------------------------------------------------------
-
-def default_params_file() -> Path:
-    """Return config/needle_steering.yaml of the source tree, else of the installed share."""
-    source = Path(__file__).resolve().parents[1] / 'config' / 'needle_steering.yaml'
-    if source.exists():
-        return source
-    with contextlib.suppress(Exception):  # no ament index: the source path names the problem
-        from ament_index_python.packages import get_package_share_directory
-        return Path(get_package_share_directory('needle_steering')) / 'config' / source.name
-    return source
-
-
-def load_params_file(path: Path | str) -> dict:
-    """
-    Return a ROS 2 parameters file as a mapping (node pattern -> {'ros__parameters': ...}).
-
-    :raises BadInput: a missing or unreadable file, or one that is not such a mapping
-    """
-    path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text(encoding='utf8'))
-    except OSError as exc:
-        raise BadInput(f'--params {path}: {exc.strerror or exc}') from None
-    except yaml.YAMLError as exc:
-        raise BadInput(f'--params {path}: not YAML ({type(exc).__name__})') from None
-    if not isinstance(doc, dict) or not all(
-            isinstance(block, dict) and isinstance(block.get('ros__parameters', {}), dict)
-            for block in doc.values()):
-        raise BadInput(f'--params {path}: expected node blocks with ros__parameters')
-    return doc
-
-
-def node_parameters(params: Mapping, node_name: str) -> dict:
-    """
-    Return the parameters a parameters file gives one node (wildcard blocks first).
-
-    Matches `/**`, `/**/NAME`, `NAME` and `/NAME`, the forms a node without namespace takes.
-    """
-    merged: dict = {}
-    for pattern in ('/**', f'/**/{node_name}', node_name, f'/{node_name}'):
-        merged.update((params.get(pattern) or {}).get('ros__parameters', {}) or {})
-    return merged
-
-
-def seconds_to_ns(seconds: float) -> int:
-    """Return [s] as whole [ns] (periods such as 0.04 s are exact in ns)."""
-    return round(float(seconds) * NS_PER_S)
-
-
-def clock_step_ns(periods_s: Sequence[float]) -> int:
-    """
-    Return the largest clock step [ns] that divides every timer period.
-
-    A step above a period, or one not dividing it, silently lowers that timer's rate
-    (ros-from-pypi.md), so the step is the greatest common divisor of the periods in ns.
-    """
-    step = 0
-    for period in periods_s:
-        ns = seconds_to_ns(period)
-        if ns <= 0:
-            raise ValueError(f'timer period {period!r} s is not positive')
-        step = math.gcd(step, ns)
-    if step == 0:
-        raise ValueError('no timer periods')
-    return step
-
-
-@dataclass(frozen=True)
-class TimerPlan:
-    """The clock step, the replanning interval and each gate's period and stamp offset [ns]."""
-
-    step_ns: int
-    gate_periods_ns: dict[str, int]
-    delta_s: float
-    gate_ahead_ns: dict[str, int] = field(default_factory=dict)
-    first_step_ns: int = 0
-
-    def next_ns(self, t_ns: int, fine: bool = False) -> int:
-        """
-        Return the clock's time after `t_ns` [ns]: one first_step_ns from 0, then steps.
-
-        :param fine: step first_step_ns instead (the finest gate period: a node's fallback
-            timer fires at its time, not at the next interval)
-        """
-        if (fine or t_ns == 0) and 0 < self.first_step_ns < self.step_ns:
-            return (t_ns // self.first_step_ns + 1) * self.first_step_ns
-        return (t_ns // self.step_ns + 1) * self.step_ns
-
-    def gate_ticks(self, specs: Sequence[NodeSpec]) -> dict[str, int]:
-        """Return each gate's tick before its first one [ns] (-period without a tick at 0)."""
-        first = {s.gate.topic: s.gate.at_zero for s in specs if s.gate is not None}
-        return {topic: -1 if first.get(topic, True) else 0
-                for topic in self.gate_periods_ns}
-
-
-def timer_plan(scene, params: Mapping, delta_s: float | None,
-               specs: Sequence[NodeSpec], coarse: bool = True) -> TimerPlan:
-    """
-    Return the clock step and the gate periods of a run.
-
-    The step divides the replanning interval and the period of every gate that does not catch
-    up; a gate that catches up is checked at every step (for its newest tick by then). With
-    the shipped nodes every gate but the replanner's and the estimator's catches up, so the
-    step is the replanning interval: 25 times fewer steps than one per tracker period, each
-    step's samples going out together (exact all the same: every node orders by stamps).
-    `coarse=False` (a paced run, watched live) steps at every gate's period instead.
-
-    :param scene: the run's scene (its tracking rate)
-    :param params: the parameters file (load_params_file)
-    :param delta_s: the replanning interval [s]; None: the replanner's `delta` in `params`
-        (default 1 s)
-    """
-    if delta_s is None:
-        delta_s = float(node_parameters(params, 'replanner').get('delta', 1.0))
-    periods, strict = {}, [float(delta_s)]
-    for spec in specs:
-        gate = spec.gate
-        if gate is None:
-            continue
-        if gate.period == 'tracking':
-            period = 1.0 / float(scene.tracking.rate_hz)
-        elif gate.period == 'delta':
-            period = float(delta_s)
-        else:
-            period = float(node_parameters(params, spec.name).get(gate.period, gate.default_s))
-            if period <= 0.0:  # 0: the node's default, the tracking period
-                period = 1.0 / float(scene.tracking.rate_hz)
-        periods[gate.topic] = period
-        if not gate.catches_up:
-            strict.append(period)
-    fine = clock_step_ns(strict + list(periods.values()))
-    step = clock_step_ns(strict) if coarse else fine
-    ahead = {s.gate.topic: seconds_to_ns(delta_s) for s in specs
-             if s.gate is not None and s.gate.ahead}
-    # Time 0 is no jump of a node's clock: the nodes handle their ticks at 0 at the first
-    # step, which must come before the first interval begins (its command is due by then).
-    return TimerPlan(step, {topic: seconds_to_ns(p) for topic, p in periods.items()},
-                     float(delta_s), ahead, fine)
 
 
 # --- Environment and processes ----------------------------------------------------------------
@@ -972,233 +830,3 @@ def _write_json(path: Path, data: object) -> None:
     tmp = path.with_suffix(path.suffix + '.tmp')
     tmp.write_text(json.dumps(data, indent=1) + '\n', encoding='utf8')
     tmp.replace(path)
-
-
-# --- Command line -------------------------------------------------------------------------------
-
-def _node_arg(text: str) -> tuple[str, str]:
-    name, sep, target = text.partition('=')
-    if not sep or not name or not target:
-        raise argparse.ArgumentTypeError(f'expected NAME=MODULE_OR_SCRIPT, got {text!r}')
-    return name, target
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the options of `needle-steering run` to `parser`."""
-    parser.add_argument('scene', help='scene YAML file (docs/scene.md) or packaged name')
-    parser.add_argument('--strategy', choices=['multi', 'sequential'], default='multi',
-                        help='multi-target tree (MT-RRT) or one insertion per target')
-    parser.add_argument('--seed', type=int_arg(0), default=0,
-                        help='random seed of every node (same seed, same run)')
-    parser.add_argument('--record', metavar='BAG_DIR',
-                        help='keep the rosbag2 MCAP bag (and node logs) in BAG_DIR, which must '
-                        'not exist or be empty (default: a temporary bag for the report)')
-    parser.add_argument('--speed', type=speed_arg, default=None, metavar='X',
-                        help='at most X simulated seconds per wall second (1: real time; '
-                        'default "max": as fast as every node keeps up, exact)')
-    parser.add_argument('--delta', type=positive_float, metavar='S',
-                        help='replanning interval Delta [s] (default: the parameters file)')
-    parser.add_argument('--timeout', type=positive_float, default=DEFAULT_TIMEOUT_S,
-                        metavar='S', help='stop after S simulated seconds without '
-                        f'procedure_done (default: {DEFAULT_TIMEOUT_S:g})')
-    parser.add_argument('--params', metavar='FILE',
-                        help='ROS 2 parameters file of the nodes (default: '
-                        'config/needle_steering.yaml)')
-    parser.add_argument('--free-run', action='store_true',
-                        help='advance the clock at --speed without waiting for the nodes '
-                        '(then a slow replanner misses deadlines; the run says so)')
-    parser.add_argument('--startup-timeout', type=positive_float, default=STARTUP_TIMEOUT_S,
-                        metavar='S', help='wall seconds for the node graph to connect '
-                        f'(default: {STARTUP_TIMEOUT_S:g})')
-    parser.add_argument('--stall-timeout', type=positive_float, default=GATE_TIMEOUT_S,
-                        metavar='S', help='wall seconds a silent node may hold the clock before '
-                        f'it goes on without it (default: {GATE_TIMEOUT_S:g})')
-    parser.add_argument('--world', metavar='PRESET',
-                        help='world preset overriding the scene\'s: ideal, clinical or hard '
-                        '(docs/world.md; given to the device and tracker nodes only)')
-    parser.add_argument('--respawn', type=int_arg(0, 100), default=DEFAULT_MAX_RESTARTS,
-                        metavar='N', help='restart a dead ultrasound_tracker or '
-                        'curvature_estimator process at most N times each, the clock holding '
-                        'meanwhile (default: %(default)s; 0: any death stops the run)')
-    parser.add_argument('--foxglove', type=int_arg(0, 65535), nargs='?', const=8765,
-                        metavar='PORT', help='serve the run live to the Foxglove app over a '
-                        'WebSocket on PORT (default 8765; 0: any free port), the topics and '
-                        'types of the bag (needs foxglove-sdk: the live extra)')
-    parser.add_argument('--foxglove-host', default='127.0.0.1', metavar='ADDR',
-                        help='address the live view listens on (default: 127.0.0.1, this '
-                        'machine only; 0.0.0.0: every interface)')
-    parser.add_argument('--node', type=_node_arg, action='append', default=[],
-                        metavar='NAME=MODULE', help='run node NAME from another python module '
-                        'or script (e.g. a modified node under test); repeatable')
-    parser.add_argument('--spawn', action='store_true',
-                        help='start each node in a fresh interpreter, as a launch file does '
-                        '(default: fork each from one process that has imported the nodes\' '
-                        'modules, a faster start-up; processes.py)')
-    parser.add_argument('--scheduling', choices=SCHEDULING, default='auto',
-                        help='Linux scheduling policy of the node processes: batch (SCHED_BATCH: '
-                        'a woken node does not preempt a running one, the faster lockstep), '
-                        'normal, or auto (default: batch in lockstep at full speed, normal '
-                        'with --speed or --free-run)')
-    add_network_arguments(parser)
-
-
-def _check_bag_dir(path: str | None, what: str = '--record') -> None:
-    """Refuse a bag directory that exists and is not empty, or cannot be created."""
-    if path is None:
-        return
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise BadInput(f'{what} {path}: exists and is not a directory')
-    if p.is_dir() and any(p.iterdir()):
-        raise BadInput(f'{what} {path}: exists and is not empty')
-    check_output(str(p / 'metadata.yaml'), what)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run `needle-steering run`: the closed loop as ROS 2 nodes; print the report."""
-    if not args.spawn:
-        start_server()  # it imports the nodes' modules while this process checks the input
-    from .core.scene import load_scene
-    scene_file = resolve_scene(args.scene)
-    load_scene(scene_file, args.world)  # SceneError: exit 2 before anything is written
-    _check_bag_dir(args.record)
-    if args.free_run and args.speed is None:
-        raise BadInput('--free-run needs a --speed')
-    specs = node_specs(dict(args.node))
-    if args.foxglove is not None:
-        from .live import check_available
-        check_available()  # exit 2 before anything starts
-    params_file = Path(args.params) if args.params else default_params_file()
-    load_params_file(params_file)
-    domain = args.domain_id if args.domain_id is not None else choose_domain_id()
-
-    keep = args.record is not None
-    work = Path(tempfile.mkdtemp(prefix='needle-steering-run-')) if not keep else None
-    bag = Path(args.record) if keep else work / 'bag'
-    if keep and bag.is_dir():
-        bag.rmdir()  # empty (checked): the recorder creates it
-    config = RunConfig(
-        scene_file=Path(scene_file), bag_path=bag, log_dir=bag / 'logs',
-        strategy=args.strategy, seed=args.seed, speed=args.speed, delta_s=args.delta,
-        timeout_s=args.timeout, params_file=params_file, domain_id=domain,
-        discovery_range=args.discovery_range, static_peers=args.static_peers,
-        namespace=args.namespace, specs=tuple(specs), gated=not args.free_run,
-        startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
-        world=args.world, max_restarts=args.respawn, foxglove_port=args.foxglove,
-        foxglove_host=args.foxglove_host, spawn=args.spawn, scheduling=args.scheduling)
-    closed_loop = ClosedLoopRun(config, progress=sys.stderr)
-    where = '' if args.namespace == '/' else f' under {args.namespace}'
-    print(f'scene {closed_loop.scene.name}: {len(specs)} nodes{where} on ROS_DOMAIN_ID={domain} '
-          f'({args.discovery_range}'
-          f'{f"; static peers {args.static_peers}" if args.static_peers else ""}), '
-          f'clock step {closed_loop.plan.step_ns / 1e6:g} ms, '
-          f'speed {"max" if args.speed is None else f"{args.speed:g}x"}'
-          f'{"" if config.gated else " (free run)"}', file=sys.stderr, flush=True)
-    with _sigterm_interrupts():
-        outcome = closed_loop.execute()
-    code = _print_outcome(outcome, closed_loop, config)
-    if work is not None:
-        if code == 0:
-            shutil.rmtree(work, ignore_errors=True)
-        else:
-            print(f'needle-steering run: bag and node logs kept in {work}', file=sys.stderr)
-    return code
-
-
-@contextlib.contextmanager
-def _sigterm_interrupts():
-    """Turn SIGTERM into KeyboardInterrupt, so a terminated run still stops its nodes."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunConfig) -> int:
-    err = sys.stderr
-    tracker = outcome.message_counts.get('/needle/tip_pose', 0)
-    # Samples at 0, 1 / rate, ... up to the last clock step.
-    expected = math.floor(outcome.sim_time_s * closed_loop.scene.tracking.rate_hz + 1e-9) + 1
-    # With dropouts and latency (docs/world.md) fewer samples go out than ticks: the
-    # tracker's status, one per tick, says whether it kept up.
-    ticks = outcome.message_counts.get(TRACKER_STATUS)
-    truth = closed_loop.scene.world.tracker
-    lossy = truth.dropout_rate > 0.0 or truth.latency_s > 0.0
-    kept_up = tracker if ticks is None or not lossy else ticks
-    if outcome.startup_s is not None:
-        print(f'first clock step after {outcome.startup_s:.2f} s wall (processes, discovery, '
-              'every endpoint matched)', file=err)
-    print(f'{outcome.message}: {outcome.sim_time_s:.2f} s simulated in '
-          f'{outcome.wall_time_s:.2f} s wall ({outcome.speed:.1f}x); tracker messages '
-          f'{tracker} of {expected}'
-          f'{f" ({ticks} ticks; the world drops and delays samples)" if lossy else ""}',
-          file=err)
-    if outcome.status in ('done', 'timeout') and kept_up < expected:
-        tracker = kept_up
-        print(f'warning: {expected - tracker} of {expected} tracker samples were not recorded '
-              '(the nodes did not keep up)', file=err)
-    for record in outcome.restarts:
-        if record.restart is None:
-            continue
-        down = record.down_wall_s
-        print(f'warning: node {record.node} died at {record.stamp_s:.2f} s simulated '
-              f'({record.exit}); restarted ({record.restart} of {config.max_restarts})'
-              + (f', back after {down:.2f} s wall' if down is not None else ', never rejoined'),
-              file=err)
-    for topic, count in outcome.gate_stalls.items():
-        print(f'warning: {topic} fell silent {count} time(s) for {config.stall_timeout_s:g} s; '
-              'the clock went on without it', file=err)
-    for name, code in outcome.exit_codes.items():
-        if code == 0 or name == outcome.dead_node:
-            continue
-        # A clean stop on SIGINT exits 0; a node that needed SIGTERM or SIGKILL is reported.
-        how = 'still running' if code is None else describe_exit(code)
-        print(f'warning: node {name} did not stop cleanly ({how})', file=err)
-    misses = sum(outcome.deadline_misses.values())
-    if misses:
-        print(f'warning: the replanner missed {misses} replanning deadline(s) at this speed '
-              '(/diagnostics); the run is not exact, try a lower --speed', file=err)
-    if outcome.status in ('node_died', 'not_connected', 'interrupted', 'timeout'):
-        print(f'needle-steering run: {outcome.message}', file=err)
-        if outcome.dead_node:
-            process = next(p for p in closed_loop.processes if p.name == outcome.dead_node)
-            tail = process.log_tail()
-            if tail:
-                print(f'last output of {process.name} ({process.log_path}):\n{tail}', file=err)
-    if config.bag_path.joinpath('metadata.yaml').exists():
-        _print_report(config.bag_path, config.scene_file, outcome.recorded)
-    if outcome.status == 'done':
-        return 0
-    return 1
-
-
-def _print_report(bag: Path, scene_file: Path, recorded=None) -> None:
-    """
-    Print the report of the recorded bag (report_cli), or why there is none.
-
-    :param recorded: returns the report's topics as the recorder wrote them (bagio.BagWriter
-        .kept): the messages `report BAG` reads, without reading the bag back (1.7 s of the
-        2.2 s the report took, BENCHMARKS.md, issue 11); None: read the bag
-    """
-    from .core.report import format_report
-    from .core.scene import load_scene
-    from .bagio import without_namespace
-    from .bag_run import extract_run, open_bag, REPORT_TOPICS, report_from_bag
-    try:
-        # Only what the report reads: decoding the whole bag took most of the time from
-        # procedure_done to the exit (BENCHMARKS.md, issue 11).
-        contents = (without_namespace(recorded()) if recorded is not None
-                    else open_bag(bag, REPORT_TOPICS, light=True))
-        report = report_from_bag(extract_run(contents, load_scene(scene_file)))
-    except (BadInput, OSError, ValueError) as exc:
-        print(f'no report: {exc}')
-        return
-    print(format_report(report))  # with the deadlines missed, from the bag's /diagnostics

@@ -16,6 +16,7 @@ import pytest
 import yaml
 
 from needle_steering import orchestrator as orch
+from needle_steering import run_plan
 from needle_steering.cli import main
 from needle_steering.core.scene import load_scene
 
@@ -29,20 +30,20 @@ RUN_TIMEOUT_S = 120  # wall, for one stand-in run (startup of 5 processes on 2 c
 # --- Pure parts ------------------------------------------------------------------------------
 
 def test_clock_step_divides_every_period():
-    assert orch.clock_step_ns([0.04, 0.02, 1.0]) == 20_000_000
-    assert orch.clock_step_ns([0.04, 1.0]) == 40_000_000
-    assert orch.clock_step_ns([0.03, 0.05]) == 10_000_000
+    assert run_plan.clock_step_ns([0.04, 0.02, 1.0]) == 20_000_000
+    assert run_plan.clock_step_ns([0.04, 1.0]) == 40_000_000
+    assert run_plan.clock_step_ns([0.03, 0.05]) == 10_000_000
     with pytest.raises(ValueError):
-        orch.clock_step_ns([0.04, 0.0])
+        run_plan.clock_step_ns([0.04, 0.0])
     with pytest.raises(ValueError):
-        orch.clock_step_ns([])
+        run_plan.clock_step_ns([])
 
 
 def test_timer_plan_from_scene_and_parameters():
     scene = load_scene(SCENE)  # 25 Hz tracker
     params = {'/**': {'ros__parameters': {'delta': 2.0}},
               '/**/insertion_device': {'ros__parameters': {'publish_period': 0.01}}}
-    plan = orch.timer_plan(scene, params, None, orch.NODE_SPECS)
+    plan = run_plan.timer_plan(scene, params, None, orch.NODE_SPECS)
     assert plan.delta_s == 2.0
     # The device and the tracker catch up the ticks they stepped over: the step is the
     # replanning interval, after a first step of the finest gate period (time 0 is no jump).
@@ -60,13 +61,13 @@ def test_timer_plan_from_scene_and_parameters():
     assert plan.next_ns(4 * 10**9, fine=True) == 4 * 10**9 + 10_000_000
     assert plan.next_ns(4 * 10**9 + 10_000_000) == 6 * 10**9
     # A paced run steps at the finest gate period throughout.
-    paced = orch.timer_plan(scene, params, None, orch.NODE_SPECS, coarse=False)
+    paced = run_plan.timer_plan(scene, params, None, orch.NODE_SPECS, coarse=False)
     assert paced.step_ns == 10_000_000 and paced.next_ns(0) == paced.next_ns(-1) + 10_000_000
     # The command line's --delta wins, and the step divides it.
-    plan = orch.timer_plan(scene, {}, 0.5, orch.NODE_SPECS)
+    plan = run_plan.timer_plan(scene, {}, 0.5, orch.NODE_SPECS)
     assert (plan.delta_s, plan.step_ns, plan.first_step_ns) == (0.5, 500_000_000, 20_000_000)
     assert plan.gate_periods_ns['/sim/tip_pose'] == 40_000_000  # default: the tracking period
-    assert orch.timer_plan(scene, {}, 0.5, orch.NODE_SPECS, coarse=False).step_ns == 20_000_000
+    assert run_plan.timer_plan(scene, {}, 0.5, orch.NODE_SPECS, coarse=False).step_ns == 20_000_000
 
 
 def test_node_parameters_wildcards_then_node_blocks():
@@ -74,8 +75,8 @@ def test_node_parameters_wildcards_then_node_blocks():
               '/**/replanner': {'ros__parameters': {'b': 2}},
               'replanner': {'ros__parameters': {'c': 3}},
               '/**/tracker': {'ros__parameters': {'a': 9}}}
-    assert orch.node_parameters(params, 'replanner') == {'a': 1, 'b': 2, 'c': 3}
-    assert orch.node_parameters(params, 'insertion_device') == {'a': 1, 'b': 1}
+    assert run_plan.node_parameters(params, 'replanner') == {'a': 1, 'b': 2, 'c': 3}
+    assert run_plan.node_parameters(params, 'insertion_device') == {'a': 1, 'b': 1}
 
 
 def test_domain_id_is_private_and_never_the_callers():

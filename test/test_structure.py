@@ -4,7 +4,7 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / 'needle_steering'
-COMMANDS = {'cli', 'orchestrator', 'replay', 'report_cli', 'simulate', 'bench'}
+COMMANDS = {'cli', 'run_cli', 'replay', 'report_cli', 'simulate', 'bench'}
 
 
 def _imported_commands(module: str) -> set[str]:
