@@ -8,6 +8,7 @@ and never each other's internals, so no two of them import each other (docs/cli.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 from pathlib import Path
@@ -88,6 +89,17 @@ def scene_path(name: str) -> Path:
         if path.is_file():
             return path
     raise FileNotFoundError(f'scene {stem!r} not found in {" or ".join(map(str, places))}')
+
+
+def config_file(name: str) -> Path:
+    """Return config/NAME of the source tree next to the package, else of the installed share."""
+    source = Path(__file__).resolve().parents[1] / 'config' / name
+    if source.exists():
+        return source
+    with contextlib.suppress(Exception):  # no ament index: the source path names the problem
+        from ament_index_python.packages import get_package_share_directory
+        return Path(get_package_share_directory('needle_steering')) / 'config' / name
+    return source
 
 
 def resolve_scene(text: str) -> str:

@@ -18,7 +18,7 @@ from pathlib import Path
 import re
 import sys
 
-from .cmdline import int_arg, RunFailure
+from .cmdline import config_file, int_arg, RunFailure
 
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 DOMAIN_ID_MAX = 232            # largest domain id Fast DDS accepts
@@ -75,13 +75,7 @@ def network_environment(discovery_range: str = 'LOCALHOST',
 
 def discovery_profile() -> Path:
     """Return config/fastdds.xml (the graph's discovery timing) of the source tree or share."""
-    source = Path(__file__).resolve().parents[1] / 'config' / 'fastdds.xml'
-    if source.exists():
-        return source
-    with contextlib.suppress(Exception):  # no ament index: the source path names the problem
-        from ament_index_python.packages import get_package_share_directory
-        return Path(get_package_share_directory('needle_steering')) / 'config' / source.name
-    return source
+    return config_file('fastdds.xml')
 
 
 def child_environment(domain_id: int, discovery_range: str = 'LOCALHOST',

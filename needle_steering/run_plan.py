@@ -13,14 +13,13 @@ run (`--speed`) steps at every gate's period. The orchestrator drives the clock 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-import contextlib
 from dataclasses import dataclass, field
 import math
 from pathlib import Path
 
 import yaml
 
-from .cmdline import BadInput
+from .cmdline import BadInput, config_file
 from .ros.graph import NodeSpec
 
 NS_PER_S = 10**9
@@ -28,13 +27,7 @@ NS_PER_S = 10**9
 
 def default_params_file() -> Path:
     """Return config/needle_steering.yaml of the source tree, else of the installed share."""
-    source = Path(__file__).resolve().parents[1] / 'config' / 'needle_steering.yaml'
-    if source.exists():
-        return source
-    with contextlib.suppress(Exception):  # no ament index: the source path names the problem
-        from ament_index_python.packages import get_package_share_directory
-        return Path(get_package_share_directory('needle_steering')) / 'config' / source.name
-    return source
+    return config_file('needle_steering.yaml')
 
 
 def load_params_file(path: Path | str) -> dict:
