@@ -20,9 +20,11 @@ import multiprocessing
 import os
 from pathlib import Path
 import runpy
+import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 from .ros.graph import NodeSpec
@@ -114,13 +116,34 @@ def _set_batch() -> None:
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
 
 
+def _watch(pid: int) -> None:
+    """
+    Get SIGINT (the clean shutdown of stop_processes) when process `pid` exits.
+
+    A forked node's parent is the server, and the server lives while any node does (each
+    holds its "alive" pipe), so the parent-death signal alone would keep the nodes of a
+    killed orchestrator running (test_truncated_bags). A thread waits on the orchestrator's
+    pidfd instead (Linux 5.3); nothing where there is none.
+    """
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        raise SystemExit(1) from None  # the orchestrator is gone already
+    except (AttributeError, OSError):
+        return
+
+    def wait() -> None:
+        select.select([fd], [], [])
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=wait, name='orchestrator_watch', daemon=True).start()
+
+
 def _run_node(module: str, args: list[str], env: dict[str, str], log_path: str,
-              batch: bool = False) -> None:
+              batch: bool, orchestrator: int) -> None:
     """Become a node process: own session, output to the log, the node's env, its module."""
     os.setsid()
-    death_signal = _parent_death_signal()
-    if death_signal is not None:
-        death_signal()  # the parent is the server, which exits with the orchestrator
+    _watch(orchestrator)
     if batch:
         _set_batch()  # before rclpy.init: every thread of the node has it
     log = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
@@ -146,7 +169,8 @@ class _Forked:
     def __init__(self, module: str, args: list[str], env: Mapping[str, str],
                  log_path: Path, batch: bool) -> None:
         self._process = _context().Process(
-            target=_run_node, args=(module, list(args), dict(env), str(log_path), batch),
+            target=_run_node,
+            args=(module, list(args), dict(env), str(log_path), batch, os.getpid()),
             name=module, daemon=True)
         self._process.start()
 

@@ -105,7 +105,7 @@ class BagRecorderNode(Node):
         return self._writer.message_counts
 
     def kept(self, readers=None):
-        """The kept topics' messages as recorded (bagio.BagWriter.kept), resolved names."""
+        """Return the kept topics' messages as recorded (bagio.BagWriter.kept), resolved names."""
         return self._writer.kept(readers)
 
     def matched_publishers(self) -> dict[str, int]:
