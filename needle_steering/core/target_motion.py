@@ -270,11 +270,17 @@ class MotionPredictor:
             if recent.sum() < 4:
                 continue
             t, s, ws = tau[recent], along[recent], w[recent]
-            wave = amplitude * np.sin(omega[j] * rates[:, None, None] * t
-                                      + phases[None, :, None])                       # (R, P, b)
+            # The wave A sin(w r t + p) = A (sin(w r t) cos p + cos(w r t) sin p): its weighted
+            # sums over the samples for every rate and phase from five sums per rate.
+            angle = omega[j] * rates[:, None] * t                                    # (R, b)
+            sin, cos = np.sin(angle), np.cos(angle)
+            ss, sc, cc = (np.sum(ws * u * v, axis=-1)[:, None]
+                          for u, v in ((sin, sin), (sin, cos), (cos, cos)))          # (R, 1)
+            ys, yc = (np.sum(ws * s * u, axis=-1)[:, None] for u in (sin, cos))
+            cp, sp = np.cos(phases), np.sin(phases)                                  # (P,)
             # The best depth for each rate and phase, and its cost (prior included).
-            a = np.sum(ws * wave * wave, axis=-1) / noise
-            b = np.sum(ws * s * wave, axis=-1) / noise
+            a = amplitude ** 2 * (cp * cp * ss + 2.0 * cp * sp * sc + sp * sp * cc) / noise
+            b = amplitude * (cp * ys + sp * yc) / noise                              # (R, P)
             gain = np.clip((b + weight) / (a + weight), 0.5, 2.0)
             cost = (gain * gain * a - 2.0 * gain * b + weight * (gain - 1.0) ** 2
                     + weight * (rates[:, None] - 1.0) ** 2)
