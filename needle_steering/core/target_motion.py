@@ -18,6 +18,7 @@ or a sinusoid fitted to part of a cycle did worse (up to 7 mm).
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -130,7 +131,7 @@ class MotionPredictor:
 
     def _predict(self, t: float) -> np.ndarray:
         self._ensure_fit()
-        return self._evaluate(t) + self._bias
+        return self._evaluate(np.array([t]))[0] + self._bias
 
     def around(self, t: float, half_window: float) -> np.ndarray | None:
         """
@@ -141,12 +142,14 @@ class MotionPredictor:
         a target pushed ahead of the needle). None while fewer than four samples are there.
         """
         t = float(t)
-        near = [i for i, stamp in enumerate(self._t) if abs(stamp - t) <= half_window]
+        stamps = np.array(self._t)
+        near = np.flatnonzero(np.abs(stamps - t) <= half_window)
         if len(near) < 4:
             return None
         self._ensure_fit()
-        residual = np.mean([self._p[i] - self._evaluate(self._t[i]) for i in near], axis=0)
-        return self._evaluate(t) + residual
+        residual = np.mean(np.array([self._p[i] for i in near]) - self._evaluate(stamps[near]),
+                           axis=0)
+        return self._evaluate(np.array([t]))[0] + residual
 
     def _recent_bias(self) -> np.ndarray:
         """
@@ -158,30 +161,34 @@ class MotionPredictor:
         their mean is added to the predictions.
         """
         n = self._p[-1].shape[0]
-        recent = [i for i in range(len(self._t)) if self._t[i] >= self._t[-1] - self._recent]
-        if self._recent <= 0.0 or len(recent) < 4:
+        first = bisect.bisect_left(self._t, self._t[-1] - self._recent)   # stamps ascend
+        if self._recent <= 0.0 or len(self._t) - first < 4:
             return np.zeros((n, 3))
-        residual = np.array([self._p[i] - self._evaluate(self._t[i]) for i in recent])  # (m, n, 3)
-        mean = residual.mean(axis=0)
-        se = residual.std(axis=0, ddof=1) / math.sqrt(len(recent))
+        residual = np.array(self._p[first:]) - self._evaluate(np.array(self._t[first:]))
+        mean = residual.mean(axis=0)                                          # residual (m, n, 3)
+        se = residual.std(axis=0, ddof=1) / math.sqrt(len(residual))
         significant = np.linalg.norm(mean, axis=1) > self._bias_sigma * np.linalg.norm(se, axis=1)
         return np.where(significant[:, None], mean, 0.0)
 
-    def _evaluate(self, t: float) -> np.ndarray:
+    def _evaluate(self, times: np.ndarray) -> np.ndarray:
+        """Return the fit at each of the times (m,) [s], (m, n, 3) [m]."""
         t_ref, latest, line, sinusoid, use, span = self._fit
+        shape = (times.size,) + latest.shape
         if line is None or span < self._line_after and not np.any(use):
-            return latest.copy()
-        tau = t - t_ref
+            return np.broadcast_to(latest, shape).copy()
+        tau = times - t_ref
         # Trends are not extrapolated further ahead than the data reach back.
-        drift = min(tau, span)
-        out = line[0] + line[1] * drift if span >= self._line_after else latest.copy()
+        drift = np.minimum(tau, span)
+        out = (line[0] + line[1] * drift[:, None, None] if span >= self._line_after
+               else np.broadcast_to(latest, shape))
         if sinusoid is not None and np.any(use):
             omega, coef = sinusoid
-            basis = np.stack([np.ones_like(omega), np.full_like(omega, drift),
-                              np.sin(omega * tau), np.cos(omega * tau)], axis=1)
-            fitted = np.einsum('nk,nkd->nd', basis, coef)
+            phase = omega * tau[:, None]                                      # (m, n)
+            basis = np.stack([np.ones_like(phase), np.broadcast_to(drift[:, None], phase.shape),
+                              np.sin(phase), np.cos(phase)], axis=-1)        # (m, n, 4)
+            fitted = np.einsum('mnk,nkd->mnd', basis, coef)
             out = np.where(use[:, None], fitted, out)
-        return out
+        return np.array(out)
 
     def _bins(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         t = np.array(self._t)
