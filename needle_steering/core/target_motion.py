@@ -18,7 +18,6 @@ or a sinusoid fitted to part of a cycle did worse (up to 7 mm).
 
 from __future__ import annotations
 
-import bisect
 import math
 
 import numpy as np
@@ -73,8 +72,7 @@ class MotionPredictor:
         self._phase_cycles = float(phase_cycles)
         self._variability = float(breath_variability)
         self._bias: np.ndarray | None = None
-        self._t: list[float] = []
-        self._p: list[np.ndarray] = []
+        self._samples = _Samples()
         self._fit: tuple | None = None
         self._fitted_at = -math.inf
         self._cache: dict[float, np.ndarray] = {}
@@ -83,32 +81,40 @@ class MotionPredictor:
         self._searched_span = 0.0
 
     @property
+    def _t(self) -> np.ndarray:
+        """The stamps kept, (m,) ascending [s] (a view)."""
+        return self._samples.t
+
+    @property
+    def _p(self) -> np.ndarray:
+        """The measurements kept, (m, n, 3) [m] (a view)."""
+        return self._samples.p
+
+    @property
     def count(self) -> int:
         """Number of measurements kept."""
-        return len(self._t)
+        return self._samples.count
 
     @property
     def latest_stamp(self) -> float:
         """Stamp of the newest measurement [s] (-inf when none)."""
-        return self._t[-1] if self._t else -math.inf
+        return self._samples.latest if self.count else -math.inf
 
     @property
     def span(self) -> float:
         """Time covered by the measurements kept [s]."""
-        return self._t[-1] - self._t[0] if self._t else 0.0
+        return float(self._t[-1] - self._t[0]) if self.count else 0.0
 
     def add(self, stamp: float, points: np.ndarray) -> None:
         """Add one measurement of all points, (n, 3) [m]; older or non-finite ones are dropped."""
         points = np.asarray(points, dtype=float)
         if not (math.isfinite(stamp) and np.all(np.isfinite(points))):
             return
-        if self._t and (stamp <= self._t[-1] or points.shape != self._p[-1].shape):
+        samples = self._samples
+        if samples.count and (stamp <= samples.latest or points.shape != samples.shape):
             return
-        self._t.append(float(stamp))
-        self._p.append(points.reshape(-1, 3).copy())
-        while self._t[0] < stamp - self._history - self._bin:
-            self._t.pop(0)
-            self._p.pop(0)
+        samples.append(float(stamp), points.reshape(-1, 3))
+        samples.drop_before(stamp - self._history - self._bin)
         # Refit once per bin: a fit on data a fraction of a bin old predicts the same.
         if self._fit is None or stamp >= self._fitted_at + self._bin:
             self._fit = None
@@ -116,7 +122,7 @@ class MotionPredictor:
 
     def predict(self, t: float) -> np.ndarray:
         """Return the points predicted at time t [s], (n, 3) [m]."""
-        if not self._t:
+        if not self.count:
             raise ValueError('no measurements')
         t = float(t)
         if t not in self._cache:
@@ -126,7 +132,7 @@ class MotionPredictor:
     def _ensure_fit(self) -> None:
         if self._fit is None:
             self._fit = self._fit_history()
-            self._fitted_at = self._t[-1]
+            self._fitted_at = self._samples.latest
             self._bias = self._recent_bias()
 
     def _predict(self, t: float) -> np.ndarray:
@@ -142,13 +148,12 @@ class MotionPredictor:
         a target pushed ahead of the needle). None while fewer than four samples are there.
         """
         t = float(t)
-        stamps = np.array(self._t)
+        stamps = self._t
         near = np.flatnonzero(np.abs(stamps - t) <= half_window)
         if len(near) < 4:
             return None
         self._ensure_fit()
-        residual = np.mean(np.array([self._p[i] for i in near]) - self._evaluate(stamps[near]),
-                           axis=0)
+        residual = np.mean(self._p[near] - self._evaluate(stamps[near]), axis=0)
         return self._evaluate(np.array([t]))[0] + residual
 
     def _recent_bias(self) -> np.ndarray:
@@ -161,10 +166,10 @@ class MotionPredictor:
         their mean is added to the predictions.
         """
         n = self._p[-1].shape[0]
-        first = bisect.bisect_left(self._t, self._t[-1] - self._recent)   # stamps ascend
-        if self._recent <= 0.0 or len(self._t) - first < 4:
+        first = int(np.searchsorted(self._t, self._t[-1] - self._recent))  # stamps ascend
+        if self._recent <= 0.0 or self.count - first < 4:
             return np.zeros((n, 3))
-        residual = np.array(self._p[first:]) - self._evaluate(np.array(self._t[first:]))
+        residual = self._p[first:] - self._evaluate(self._t[first:])
         mean = residual.mean(axis=0)                                          # residual (m, n, 3)
         se = residual.std(axis=0, ddof=1) / math.sqrt(len(residual))
         significant = np.linalg.norm(mean, axis=1) > self._bias_sigma * np.linalg.norm(se, axis=1)
@@ -191,8 +196,7 @@ class MotionPredictor:
         return np.array(out)
 
     def _bins(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        t = np.array(self._t)
-        p = np.array(self._p)
+        t, p = self._t, self._p
         index = np.floor((t - t[0]) / self._bin).astype(np.int64)
         starts = np.flatnonzero(np.r_[True, np.diff(index) > 0])
         counts = np.diff(np.r_[starts, t.size]).astype(float)
@@ -371,6 +375,64 @@ class MotionPredictor:
             step = (hi - lo) / 16.0
             lo, hi = fine[rows, best] - step, fine[rows, best] + step
         return fine[rows, best]
+
+
+class _Samples:
+    """
+    A predictor's measurement history: stamps and points in arrays that grow at the end.
+
+    The fits read it as arrays once per bin; kept as lists, converting some 750 samples of
+    (n, 3) each time cost more than the fit's arithmetic.
+    """
+
+    def __init__(self) -> None:
+        self._t = np.empty(0)
+        self._p = np.empty((0, 0, 3))
+        self._first = 0
+        self._end = 0
+        self.latest = -math.inf     # the newest stamp [s]
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """The shape of one sample's points, (n, 3)."""
+        return self._p.shape[1:]
+
+    @property
+    def count(self) -> int:
+        """Number of samples kept."""
+        return self._end - self._first
+
+    @property
+    def t(self) -> np.ndarray:
+        """The stamps, (m,) [s] (a view)."""
+        return self._t[self._first:self._end]
+
+    @property
+    def p(self) -> np.ndarray:
+        """The points, (m, n, 3) [m] (a view)."""
+        return self._p[self._first:self._end]
+
+    def append(self, stamp: float, points: np.ndarray) -> None:
+        """Add one sample, (n, 3) points (copied)."""
+        if self.count == 0:
+            self._first = self._end = 0
+            if self._p.shape[1:] != points.shape:
+                self._t, self._p = np.empty(64), np.empty((64,) + points.shape)
+        if self._end == self._t.size:
+            # Move the kept samples to the front; double the room when they fill half of it.
+            size = self._t.size * (2 if 2 * self.count > self._t.size else 1)
+            t, p = np.empty(size), np.empty((size,) + self._p.shape[1:])
+            t[:self.count], p[:self.count] = self.t, self.p
+            self._t, self._p, self._end, self._first = t, p, self.count, 0
+        self._t[self._end] = stamp
+        self._p[self._end] = points
+        self._end += 1
+        self.latest = stamp
+
+    def drop_before(self, limit: float) -> None:
+        """Forget the samples stamped before `limit` [s]."""
+        if self._t[self._first] < limit:
+            self._first += int(np.searchsorted(self.t, limit))
 
 
 def _weighted_lsq(design: np.ndarray, y: np.ndarray, w: np.ndarray
