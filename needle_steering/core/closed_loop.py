@@ -229,9 +229,11 @@ def run_closed_loop(scene, strategy: str = 'multi', seed: int = 0, delta: float 
         poses = sim.pose_at(t_values)
         clearance.add(t_values, poses[:, :3, 3])
         all_targets = sim.targets_at(t_values)
-        for t, pose, targets in zip(t_values, poses, all_targets):
+        samples = tracker.sample_many([float(t) for t in t_values], poses,
+                                      [anatomy.obstacles_at(float(t)) for t in t_values],
+                                      all_targets)
+        for t, pose, targets, measured in zip(t_values, poses, all_targets, samples):
             t = float(t)
-            measured = tracker.sample(t, pose, anatomy.obstacles_at(t), targets)
             if not measured.dropped:
                 inbox.append(measured)
             stamps.append(t)

@@ -113,10 +113,14 @@ def axis_rotation(axis: np.ndarray) -> np.ndarray:
 
 
 def _nearest_rotation(matrix: np.ndarray) -> np.ndarray:
-    """Return the rotation closest to `matrix` in the Frobenius norm (polar decomposition)."""
+    """
+    Return the rotation closest to `matrix` in the Frobenius norm (polar decomposition).
+
+    :param matrix: (3, 3), or (k, 3, 3) for k at once
+    """
     u, _, vt = np.linalg.svd(matrix)
-    if np.linalg.det(u @ vt) < 0.0:
-        u[:, -1] = -u[:, -1]
+    flip = np.linalg.det(u @ vt) < 0.0
+    u[..., :, -1] = np.where(flip[..., None], -u[..., :, -1], u[..., :, -1])
     return u @ vt
 
 
@@ -155,16 +159,33 @@ class UltrasoundTracker:
         pose = np.array(true_pose, dtype=float)
         if pose.shape != (4, 4):
             raise ValueError(f'expected a (4, 4) pose, got shape {pose.shape}')
-        if self._config.position_noise > 0.0:
-            pose[:3, 3] += self._rng.normal(0.0, self._config.position_noise, 3)
-        if self._config.orientation_noise > 0.0:
-            rotvec = self._rng.normal(0.0, self._config.orientation_noise, 3)
+        config = self._config
+        position = (self._rng.normal(0.0, config.position_noise, (1, 3))
+                    if config.position_noise > 0.0 else None)
+        rotvec = (self._rng.normal(0.0, config.orientation_noise, (1, 3))
+                  if config.orientation_noise > 0.0 else None)
+        return self._perturbed(pose[None], position, rotvec)[0]
+
+    def _perturbed(self, poses: np.ndarray, position: np.ndarray | None,
+                   rotvec: np.ndarray | None) -> np.ndarray:
+        """
+        Return the tip poses (k, 4, 4) measured with the given noise draws.
+
+        :param position: (k, 3) position noise [m], None: none
+        :param rotvec: (k, 3) orientation noise (rotation vectors in the tip frame) [rad],
+            None: none
+        """
+        poses = poses.copy()
+        if position is not None:
+            poses[:, :3, 3] += position
+        if rotvec is not None:
             # Perturb in the tip frame, then project back onto SO(3) against round-off.
             perturbation = Rotation.from_rotvec(rotvec).as_matrix()
-            pose[:3, :3] = _nearest_rotation(pose[:3, :3] @ perturbation)
+            poses[:, :3, :3] = _nearest_rotation(poses[:, :3, :3] @ perturbation)
         if self._config.dof == 5:
-            pose[:3, :3] = axis_rotation(pose[:3, 2])
-        return pose
+            for pose in poses:
+                pose[:3, :3] = axis_rotation(pose[:3, 2])
+        return poses
 
     def sample(self, stamp: float, true_pose: np.ndarray, true_obstacles: tuple,
                true_targets: np.ndarray) -> TrackerSample:
@@ -176,12 +197,54 @@ class UltrasoundTracker:
         :param true_obstacles: the true obstacles at stamp (snapshots)
         :param true_targets: (n, 3) true target positions at stamp [m]
         """
-        tip = self.measure_tip(true_pose)
-        obstacles = self.measure_obstacles(tuple(true_obstacles))
-        targets = self.measure_points(true_targets)
-        dropped = bool(self._dropout_rng.random() < self._config.dropout_rate)
-        return TrackerSample(float(stamp), float(stamp) + self._config.latency_s, tip, targets,
-                             obstacles, dropped)
+        return self.sample_many([stamp], [true_pose], [true_obstacles], [true_targets])[0]
+
+    def sample_many(self, stamps, true_poses, true_obstacles, true_targets
+                    ) -> list[TrackerSample]:
+        """
+        Measure everything at each of the stamps: `sample` at each in turn, at once.
+
+        The draws are those of `sample` one stamp after the other (a generator's normals come
+        one after the other whatever the size of the call), so the samples are the same to
+        the bit; the rotations of all stamps are computed together.
+
+        :param stamps: (k,) acquisition times [s]
+        :param true_poses: (k, 4, 4) true tip poses
+        :param true_obstacles: k tuples: the true obstacles at each stamp (snapshots)
+        :param true_targets: (k, n, 3) true target positions [m]
+        """
+        k = len(stamps)
+        if k == 0:
+            return []
+        poses = np.array(true_poses, dtype=float)
+        if poses.shape != (k, 4, 4):
+            raise ValueError(f'expected {k} (4, 4) poses, got shape {poses.shape}')
+        targets = np.array(true_targets, dtype=float)
+        if len(targets) != k or targets.shape[-1:] != (3,):
+            raise ValueError(f'expected {k} (..., 3) positions, got shape {targets.shape}')
+        obstacles = [tuple(o) for o in true_obstacles]
+        m = len(obstacles[0])
+        config = self._config
+        # Per stamp: tip position, tip orientation, obstacles, targets (the module docstring).
+        widths = [3 if config.position_noise > 0.0 else 0,
+                  3 if config.orientation_noise > 0.0 else 0,
+                  3 * m if self._target_noise > 0.0 else 0,
+                  targets[0].size if self._target_noise > 0.0 else 0]
+        sigmas = np.repeat([config.position_noise, config.orientation_noise,
+                            self._target_noise, self._target_noise], widths)
+        draws = np.split(self._rng.standard_normal((k, sigmas.size)) * sigmas,
+                         np.cumsum(widths)[:-1], axis=1)
+        tips = self._perturbed(poses, draws[0] if widths[0] else None,
+                               draws[1] if widths[1] else None)
+        if widths[3]:
+            targets += draws[3].reshape(targets.shape)
+        moved = np.zeros((k, m, 3))
+        if widths[2]:
+            moved += draws[2].reshape(moved.shape)
+        dropped = self._dropout_rng.random(k) < config.dropout_rate
+        return [TrackerSample(float(stamp), float(stamp) + config.latency_s, tips[i],
+                              targets[i], self._moved(obstacles[i], moved[i]), bool(dropped[i]))
+                for i, stamp in enumerate(stamps)]
 
     def measure_points(self, true_positions: np.ndarray) -> np.ndarray:
         """
@@ -207,7 +270,11 @@ class UltrasoundTracker:
         """
         if not obstacles:
             return ()
-        noise = self.measure_points(np.zeros((len(obstacles), 3)))
+        return self._moved(obstacles, self.measure_points(np.zeros((len(obstacles), 3))))
+
+    @staticmethod
+    def _moved(obstacles: tuple[Obstacle, ...], noise: np.ndarray) -> tuple[Obstacle, ...]:
+        """Return the obstacles moved by their noise (m, 3) [m] (polygons in y and z)."""
         out = []
         for obstacle, delta in zip(obstacles, noise):
             if obstacle.kind == 'polygon':
