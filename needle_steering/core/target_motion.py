@@ -266,13 +266,16 @@ class MotionPredictor:
         rates = np.linspace(0.75, 1.3, 23)
         phases = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
         weight = 1.0 / self._variability ** 2
+        cp, sp = np.cos(phases), np.sin(phases)                                      # (P,)
+        # Each point's shape from the whole history; the points whose window is the same
+        # bins are searched together (the same arithmetic per element as one at a time).
+        shapes, windows = {}, {}
         for j in np.flatnonzero(use):
             centre = coef[j, 0][None] + coef[j, 1][None] * drift[:, None]          # (B, 3)
             y = pts[j] - centre
             cov = np.einsum('b,bi,bk->ik', w, y, y) / w.sum()
             values, vectors = np.linalg.eigh(cov)
             axis = vectors[:, -1]
-            along = y @ axis
             amplitude = math.sqrt(2.0 * max(float(values[-1]), 1e-18))
             # Per-sample noise variance, from the residual across the axis.
             noise = max(float(np.sum(w[:, None] * (y @ vectors[:, :2]) ** 2)) / (2 * w.size),
@@ -280,34 +283,42 @@ class MotionPredictor:
             recent = tau >= -self._phase_cycles * 2.0 * np.pi / omega[j]
             if recent.sum() < 4:
                 continue
-            t, s, ws = tau[recent], along[recent], w[recent]
+            shapes[j] = (centre, axis, y @ axis, amplitude, noise)
+            windows.setdefault(recent.tobytes(), (recent, []))[1].append(j)
+        for recent, members in windows.values():
+            t, ws = tau[recent], w[recent]
+            s = np.array([shapes[j][2][recent] for j in members])[:, None]          # (J, 1, b)
+            amplitude, noise = (np.array([shapes[j][k] for j in members])[:, None, None]
+                                for k in (3, 4))                                    # (J, 1, 1)
             # The wave A sin(w r t + p) = A (sin(w r t) cos p + cos(w r t) sin p): its weighted
             # sums over the samples for every rate and phase from five sums per rate.
-            angle = omega[j] * rates[:, None] * t                                    # (R, b)
+            angle = omega[members][:, None, None] * rates[:, None] * t              # (J, R, b)
             sin, cos = np.sin(angle), np.cos(angle)
-            ss, sc, cc = (np.sum(ws * u * v, axis=-1)[:, None]
-                          for u, v in ((sin, sin), (sin, cos), (cos, cos)))          # (R, 1)
-            ys, yc = (np.sum(ws * s * u, axis=-1)[:, None] for u in (sin, cos))
-            cp, sp = np.cos(phases), np.sin(phases)                                  # (P,)
+            ss, sc, cc = (np.sum(ws * u * v, axis=-1)[..., None]
+                          for u, v in ((sin, sin), (sin, cos), (cos, cos)))          # (J, R, 1)
+            ys, yc = (np.sum(ws * s * u, axis=-1)[..., None] for u in (sin, cos))
             # The best depth for each rate and phase, and its cost (prior included).
             a = amplitude ** 2 * (cp * cp * ss + 2.0 * cp * sp * sc + sp * sp * cc) / noise
-            b = amplitude * (cp * ys + sp * yc) / noise                              # (R, P)
+            b = amplitude * (cp * ys + sp * yc) / noise                              # (J, R, P)
             gain = np.clip((b + weight) / (a + weight), 0.5, 2.0)
             cost = (gain * gain * a - 2.0 * gain * b + weight * (gain - 1.0) ** 2
                     + weight * (rates[:, None] - 1.0) ** 2)
-            r, p = np.unravel_index(int(np.argmin(cost)), cost.shape)
-            g = float(gain[r, p])
-            new = (centre[recent]
-                   + (amplitude * g * np.sin(omega[j] * rates[r] * t + phases[p]))[:, None]
-                   * axis)
-            basis = np.stack([np.ones_like(t), drift[recent], np.sin(omega[j] * t),
-                              np.cos(omega[j] * t)], axis=1)
-            rss_long = np.sum(ws[:, None] * (pts[j, recent] - basis @ coef[j]) ** 2)
-            rss_new = np.sum(ws[:, None] * (pts[j, recent] - new) ** 2)
-            if rss_new < 0.8 * rss_long:
-                omega[j] = omega[j] * rates[r]
-                coef[j, 2] = amplitude * g * math.cos(phases[p]) * axis
-                coef[j, 3] = amplitude * g * math.sin(phases[p]) * axis
+            best = np.argmin(cost.reshape(len(members), -1), axis=1)
+            for j, index, gains in zip(members, best, gain):
+                centre, axis, _, amplitude, _ = shapes[j]
+                r, p = np.unravel_index(int(index), gains.shape)
+                g = float(gains[r, p])
+                new = (centre[recent]
+                       + (amplitude * g * np.sin(omega[j] * rates[r] * t + phases[p]))[:, None]
+                       * axis)
+                basis = np.stack([np.ones_like(t), drift[recent], np.sin(omega[j] * t),
+                                  np.cos(omega[j] * t)], axis=1)
+                rss_long = np.sum(ws[:, None] * (pts[j, recent] - basis @ coef[j]) ** 2)
+                rss_new = np.sum(ws[:, None] * (pts[j, recent] - new) ** 2)
+                if rss_new < 0.8 * rss_long:
+                    omega[j] = omega[j] * rates[r]
+                    coef[j, 2] = amplitude * g * math.cos(phases[p]) * axis
+                    coef[j, 3] = amplitude * g * math.sin(phases[p]) * axis
         return omega, coef
 
     def _local_refit(self, tau: np.ndarray, pts: np.ndarray, w: np.ndarray, omega: np.ndarray,
