@@ -72,8 +72,7 @@ class MotionPredictor:
         self._phase_cycles = float(phase_cycles)
         self._variability = float(breath_variability)
         self._bias: np.ndarray | None = None
-        self._t: list[float] = []
-        self._p: list[np.ndarray] = []
+        self._samples = _Samples()
         self._fit: tuple | None = None
         self._fitted_at = -math.inf
         self._cache: dict[float, np.ndarray] = {}
@@ -82,32 +81,40 @@ class MotionPredictor:
         self._searched_span = 0.0
 
     @property
+    def _t(self) -> np.ndarray:
+        """The stamps kept, (m,) ascending [s] (a view)."""
+        return self._samples.t
+
+    @property
+    def _p(self) -> np.ndarray:
+        """The measurements kept, (m, n, 3) [m] (a view)."""
+        return self._samples.p
+
+    @property
     def count(self) -> int:
         """Number of measurements kept."""
-        return len(self._t)
+        return self._samples.count
 
     @property
     def latest_stamp(self) -> float:
         """Stamp of the newest measurement [s] (-inf when none)."""
-        return self._t[-1] if self._t else -math.inf
+        return self._samples.latest if self.count else -math.inf
 
     @property
     def span(self) -> float:
         """Time covered by the measurements kept [s]."""
-        return self._t[-1] - self._t[0] if self._t else 0.0
+        return float(self._t[-1] - self._t[0]) if self.count else 0.0
 
     def add(self, stamp: float, points: np.ndarray) -> None:
         """Add one measurement of all points, (n, 3) [m]; older or non-finite ones are dropped."""
         points = np.asarray(points, dtype=float)
         if not (math.isfinite(stamp) and np.all(np.isfinite(points))):
             return
-        if self._t and (stamp <= self._t[-1] or points.shape != self._p[-1].shape):
+        samples = self._samples
+        if samples.count and (stamp <= samples.latest or points.shape != samples.shape):
             return
-        self._t.append(float(stamp))
-        self._p.append(points.reshape(-1, 3).copy())
-        while self._t[0] < stamp - self._history - self._bin:
-            self._t.pop(0)
-            self._p.pop(0)
+        samples.append(float(stamp), points.reshape(-1, 3))
+        samples.drop_before(stamp - self._history - self._bin)
         # Refit once per bin: a fit on data a fraction of a bin old predicts the same.
         if self._fit is None or stamp >= self._fitted_at + self._bin:
             self._fit = None
@@ -115,7 +122,7 @@ class MotionPredictor:
 
     def predict(self, t: float) -> np.ndarray:
         """Return the points predicted at time t [s], (n, 3) [m]."""
-        if not self._t:
+        if not self.count:
             raise ValueError('no measurements')
         t = float(t)
         if t not in self._cache:
@@ -125,12 +132,12 @@ class MotionPredictor:
     def _ensure_fit(self) -> None:
         if self._fit is None:
             self._fit = self._fit_history()
-            self._fitted_at = self._t[-1]
+            self._fitted_at = self._samples.latest
             self._bias = self._recent_bias()
 
     def _predict(self, t: float) -> np.ndarray:
         self._ensure_fit()
-        return self._evaluate(t) + self._bias
+        return self._evaluate(np.array([t]))[0] + self._bias
 
     def around(self, t: float, half_window: float) -> np.ndarray | None:
         """
@@ -141,12 +148,13 @@ class MotionPredictor:
         a target pushed ahead of the needle). None while fewer than four samples are there.
         """
         t = float(t)
-        near = [i for i, stamp in enumerate(self._t) if abs(stamp - t) <= half_window]
+        stamps = self._t
+        near = np.flatnonzero(np.abs(stamps - t) <= half_window)
         if len(near) < 4:
             return None
         self._ensure_fit()
-        residual = np.mean([self._p[i] - self._evaluate(self._t[i]) for i in near], axis=0)
-        return self._evaluate(t) + residual
+        residual = np.mean(self._p[near] - self._evaluate(stamps[near]), axis=0)
+        return self._evaluate(np.array([t]))[0] + residual
 
     def _recent_bias(self) -> np.ndarray:
         """
@@ -158,34 +166,37 @@ class MotionPredictor:
         their mean is added to the predictions.
         """
         n = self._p[-1].shape[0]
-        recent = [i for i in range(len(self._t)) if self._t[i] >= self._t[-1] - self._recent]
-        if self._recent <= 0.0 or len(recent) < 4:
+        first = int(np.searchsorted(self._t, self._t[-1] - self._recent))  # stamps ascend
+        if self._recent <= 0.0 or self.count - first < 4:
             return np.zeros((n, 3))
-        residual = np.array([self._p[i] - self._evaluate(self._t[i]) for i in recent])  # (m, n, 3)
-        mean = residual.mean(axis=0)
-        se = residual.std(axis=0, ddof=1) / math.sqrt(len(recent))
+        residual = self._p[first:] - self._evaluate(self._t[first:])
+        mean = residual.mean(axis=0)                                          # residual (m, n, 3)
+        se = residual.std(axis=0, ddof=1) / math.sqrt(len(residual))
         significant = np.linalg.norm(mean, axis=1) > self._bias_sigma * np.linalg.norm(se, axis=1)
         return np.where(significant[:, None], mean, 0.0)
 
-    def _evaluate(self, t: float) -> np.ndarray:
+    def _evaluate(self, times: np.ndarray) -> np.ndarray:
+        """Return the fit at each of the times (m,) [s], (m, n, 3) [m]."""
         t_ref, latest, line, sinusoid, use, span = self._fit
+        shape = (times.size,) + latest.shape
         if line is None or span < self._line_after and not np.any(use):
-            return latest.copy()
-        tau = t - t_ref
+            return np.broadcast_to(latest, shape).copy()
+        tau = times - t_ref
         # Trends are not extrapolated further ahead than the data reach back.
-        drift = min(tau, span)
-        out = line[0] + line[1] * drift if span >= self._line_after else latest.copy()
+        drift = np.minimum(tau, span)
+        out = (line[0] + line[1] * drift[:, None, None] if span >= self._line_after
+               else np.broadcast_to(latest, shape))
         if sinusoid is not None and np.any(use):
             omega, coef = sinusoid
-            basis = np.stack([np.ones_like(omega), np.full_like(omega, drift),
-                              np.sin(omega * tau), np.cos(omega * tau)], axis=1)
-            fitted = np.einsum('nk,nkd->nd', basis, coef)
+            phase = omega * tau[:, None]                                      # (m, n)
+            basis = np.stack([np.ones_like(phase), np.broadcast_to(drift[:, None], phase.shape),
+                              np.sin(phase), np.cos(phase)], axis=-1)        # (m, n, 4)
+            fitted = np.einsum('mnk,nkd->mnd', basis, coef)
             out = np.where(use[:, None], fitted, out)
-        return out
+        return np.array(out)
 
     def _bins(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        t = np.array(self._t)
-        p = np.array(self._p)
+        t, p = self._t, self._p
         index = np.floor((t - t[0]) / self._bin).astype(np.int64)
         starts = np.flatnonzero(np.r_[True, np.diff(index) > 0])
         counts = np.diff(np.r_[starts, t.size]).astype(float)
@@ -255,13 +266,16 @@ class MotionPredictor:
         rates = np.linspace(0.75, 1.3, 23)
         phases = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
         weight = 1.0 / self._variability ** 2
+        cp, sp = np.cos(phases), np.sin(phases)                                      # (P,)
+        # Each point's shape from the whole history; the points whose window is the same
+        # bins are searched together (the same arithmetic per element as one at a time).
+        shapes, windows = {}, {}
         for j in np.flatnonzero(use):
             centre = coef[j, 0][None] + coef[j, 1][None] * drift[:, None]          # (B, 3)
             y = pts[j] - centre
             cov = np.einsum('b,bi,bk->ik', w, y, y) / w.sum()
             values, vectors = np.linalg.eigh(cov)
             axis = vectors[:, -1]
-            along = y @ axis
             amplitude = math.sqrt(2.0 * max(float(values[-1]), 1e-18))
             # Per-sample noise variance, from the residual across the axis.
             noise = max(float(np.sum(w[:, None] * (y @ vectors[:, :2]) ** 2)) / (2 * w.size),
@@ -269,28 +283,42 @@ class MotionPredictor:
             recent = tau >= -self._phase_cycles * 2.0 * np.pi / omega[j]
             if recent.sum() < 4:
                 continue
-            t, s, ws = tau[recent], along[recent], w[recent]
-            wave = amplitude * np.sin(omega[j] * rates[:, None, None] * t
-                                      + phases[None, :, None])                       # (R, P, b)
+            shapes[j] = (centre, axis, y @ axis, amplitude, noise)
+            windows.setdefault(recent.tobytes(), (recent, []))[1].append(j)
+        for recent, members in windows.values():
+            t, ws = tau[recent], w[recent]
+            s = np.array([shapes[j][2][recent] for j in members])[:, None]          # (J, 1, b)
+            amplitude, noise = (np.array([shapes[j][k] for j in members])[:, None, None]
+                                for k in (3, 4))                                    # (J, 1, 1)
+            # The wave A sin(w r t + p) = A (sin(w r t) cos p + cos(w r t) sin p): its weighted
+            # sums over the samples for every rate and phase from five sums per rate.
+            angle = omega[members][:, None, None] * rates[:, None] * t              # (J, R, b)
+            sin, cos = np.sin(angle), np.cos(angle)
+            ss, sc, cc = (np.sum(ws * u * v, axis=-1)[..., None]
+                          for u, v in ((sin, sin), (sin, cos), (cos, cos)))          # (J, R, 1)
+            ys, yc = (np.sum(ws * s * u, axis=-1)[..., None] for u in (sin, cos))
             # The best depth for each rate and phase, and its cost (prior included).
-            a = np.sum(ws * wave * wave, axis=-1) / noise
-            b = np.sum(ws * s * wave, axis=-1) / noise
+            a = amplitude ** 2 * (cp * cp * ss + 2.0 * cp * sp * sc + sp * sp * cc) / noise
+            b = amplitude * (cp * ys + sp * yc) / noise                              # (J, R, P)
             gain = np.clip((b + weight) / (a + weight), 0.5, 2.0)
             cost = (gain * gain * a - 2.0 * gain * b + weight * (gain - 1.0) ** 2
                     + weight * (rates[:, None] - 1.0) ** 2)
-            r, p = np.unravel_index(int(np.argmin(cost)), cost.shape)
-            g = float(gain[r, p])
-            new = (centre[recent]
-                   + (amplitude * g * np.sin(omega[j] * rates[r] * t + phases[p]))[:, None]
-                   * axis)
-            basis = np.stack([np.ones_like(t), drift[recent], np.sin(omega[j] * t),
-                              np.cos(omega[j] * t)], axis=1)
-            rss_long = np.sum(ws[:, None] * (pts[j, recent] - basis @ coef[j]) ** 2)
-            rss_new = np.sum(ws[:, None] * (pts[j, recent] - new) ** 2)
-            if rss_new < 0.8 * rss_long:
-                omega[j] = omega[j] * rates[r]
-                coef[j, 2] = amplitude * g * math.cos(phases[p]) * axis
-                coef[j, 3] = amplitude * g * math.sin(phases[p]) * axis
+            best = np.argmin(cost.reshape(len(members), -1), axis=1)
+            for j, index, gains in zip(members, best, gain):
+                centre, axis, _, amplitude, _ = shapes[j]
+                r, p = np.unravel_index(int(index), gains.shape)
+                g = float(gains[r, p])
+                new = (centre[recent]
+                       + (amplitude * g * np.sin(omega[j] * rates[r] * t + phases[p]))[:, None]
+                       * axis)
+                basis = np.stack([np.ones_like(t), drift[recent], np.sin(omega[j] * t),
+                                  np.cos(omega[j] * t)], axis=1)
+                rss_long = np.sum(ws[:, None] * (pts[j, recent] - basis @ coef[j]) ** 2)
+                rss_new = np.sum(ws[:, None] * (pts[j, recent] - new) ** 2)
+                if rss_new < 0.8 * rss_long:
+                    omega[j] = omega[j] * rates[r]
+                    coef[j, 2] = amplitude * g * math.cos(phases[p]) * axis
+                    coef[j, 3] = amplitude * g * math.sin(phases[p]) * axis
         return omega, coef
 
     def _local_refit(self, tau: np.ndarray, pts: np.ndarray, w: np.ndarray, omega: np.ndarray,
@@ -358,6 +386,64 @@ class MotionPredictor:
             step = (hi - lo) / 16.0
             lo, hi = fine[rows, best] - step, fine[rows, best] + step
         return fine[rows, best]
+
+
+class _Samples:
+    """
+    A predictor's measurement history: stamps and points in arrays that grow at the end.
+
+    The fits read it as arrays once per bin; kept as lists, converting some 750 samples of
+    (n, 3) each time cost more than the fit's arithmetic.
+    """
+
+    def __init__(self) -> None:
+        self._t = np.empty(0)
+        self._p = np.empty((0, 0, 3))
+        self._first = 0
+        self._end = 0
+        self.latest = -math.inf     # the newest stamp [s]
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """The shape of one sample's points, (n, 3)."""
+        return self._p.shape[1:]
+
+    @property
+    def count(self) -> int:
+        """Number of samples kept."""
+        return self._end - self._first
+
+    @property
+    def t(self) -> np.ndarray:
+        """The stamps, (m,) [s] (a view)."""
+        return self._t[self._first:self._end]
+
+    @property
+    def p(self) -> np.ndarray:
+        """The points, (m, n, 3) [m] (a view)."""
+        return self._p[self._first:self._end]
+
+    def append(self, stamp: float, points: np.ndarray) -> None:
+        """Add one sample, (n, 3) points (copied)."""
+        if self.count == 0:
+            self._first = self._end = 0
+            if self._p.shape[1:] != points.shape:
+                self._t, self._p = np.empty(64), np.empty((64,) + points.shape)
+        if self._end == self._t.size:
+            # Move the kept samples to the front; double the room when they fill half of it.
+            size = self._t.size * (2 if 2 * self.count > self._t.size else 1)
+            t, p = np.empty(size), np.empty((size,) + self._p.shape[1:])
+            t[:self.count], p[:self.count] = self.t, self.p
+            self._t, self._p, self._end, self._first = t, p, self.count, 0
+        self._t[self._end] = stamp
+        self._p[self._end] = points
+        self._end += 1
+        self.latest = stamp
+
+    def drop_before(self, limit: float) -> None:
+        """Forget the samples stamped before `limit` [s]."""
+        if self._t[self._first] < limit:
+            self._first += int(np.searchsorted(self.t, limit))
 
 
 def _weighted_lsq(design: np.ndarray, y: np.ndarray, w: np.ndarray
