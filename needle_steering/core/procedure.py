@@ -107,7 +107,10 @@ class ProcedureConfig:
         estimates
     :param kappa_reserve: corrections and final approaches may use up to this fraction of
         the estimate
-    :param final_stretch: the last interval may insert up to this many v Delta
+    :param final_stretch: the last interval may insert up to this many v Delta: its single
+        arc, planned against the target predicted 2 s ahead, corrects kappa l^2 / 2 sideways
+        (kappa 18 /m: 0.35 mm at 1.25 v Delta, 0.9 mm at 2; biopsy-3d-7-clinical seeds 0-49 with
+        max_entry_failures 5: reached 323/350 -> 342/350, insertion 80.7 -> 76.6 cm)
     :param goal_radius: goal region of the replanning ST-IRRT [m]; its connect-to-goal aims
         at the target's centre
     :param rrt: forest of each interval's ST-IRRT and of a new branch
@@ -131,7 +134,8 @@ class ProcedureConfig:
         outlier [rad]
     :param max_attempts: a target missed or aborted this often is left to a trunk of its own
     :param max_entry_failures: a target is given up when this many insertions of it from
-        the entry missed or were aborted
+        the entry missed or were aborted (with a final approach hitting about half the time
+        in the clinical world, 3 gave up 27 of 350 targets, biopsy-3d-7-clinical seeds 0-49)
     :param reach_fraction: a target is declared reached when the estimated tip ends within
         this fraction of the scene's target radius of the estimated target (the estimates
         err by about 0.1 mm: this keeps the true error within the radius); else it is
@@ -172,7 +176,7 @@ class ProcedureConfig:
     reserve_bounds: tuple[float, float] = (0.03, 0.2)
     reserve_gain: float = 2.0
     kappa_reserve: float = 0.95
-    final_stretch: float = 1.25
+    final_stretch: float = 2.0
     goal_radius: float = 2e-4
     rrt: RRTConfig = RRTConfig(trees=16, max_iterations=100, quorum=0.5, goal_fraction=0.0)
     entry_rrt: RRTConfig = RRTConfig(trees=64, max_iterations=200, quorum=0.75,
@@ -192,7 +196,7 @@ class ProcedureConfig:
     jump: float = 0.003
     max_rotation_jump: float = math.radians(20.0)
     max_attempts: int = 3
-    max_entry_failures: int = 3
+    max_entry_failures: int = 5
     reach_fraction: float = 0.75
     motion_model: str = 'auto'
     warmup_s: float = 10.0
