@@ -66,8 +66,8 @@ from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F4
                         NODE_SPECS, NodeSpec, TRACKER_STATUS, TRUTH_NODES)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
                      clock_topic, environment, init_ros, network_environment, qualify)
-from .processes import (batch_scheduling, cpu_seconds, describe_exit,  # noqa: F401
-                        NodeProcess, start_server, stop_processes, STOP_GRACE_S)
+from .processes import (batch_scheduling, cpu_seconds, describe_exit, NodeProcess,
+                        stop_processes, STOP_GRACE_S)
 from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
 from .run_plan import default_params_file, load_params_file, seconds_to_ns, timer_plan
 

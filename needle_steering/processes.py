@@ -72,8 +72,8 @@ def start_server() -> None:
     """
     Start the preloaded server now, so that it imports while the caller does other work.
 
-    Idempotent; the server lives as long as this process (it exits when this one does, and
-    its children then get SIGINT).
+    Idempotent. The server exits once this process and every node forked from it are gone;
+    the nodes themselves stop when this process does (`_watch`).
     """
     from multiprocessing import forkserver
     _context()

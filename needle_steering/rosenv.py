@@ -14,7 +14,6 @@ import argparse
 from collections.abc import Mapping
 import contextlib
 import os
-from pathlib import Path
 import re
 import sys
 
@@ -70,12 +69,12 @@ def network_environment(discovery_range: str = 'LOCALHOST',
     """
     return {'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery_range,
             'ROS_STATIC_PEERS': static_peers or None,
-            PROFILES_VARIABLE: os.environ.get(PROFILES_VARIABLE) or str(discovery_profile())}
+            PROFILES_VARIABLE: discovery_profile()}
 
 
-def discovery_profile() -> Path:
-    """Return config/fastdds.xml (the graph's discovery timing) of the source tree or share."""
-    return config_file('fastdds.xml')
+def discovery_profile() -> str:
+    """Return the Fast DDS profile of a graph: the caller's own if set, else config/fastdds.xml."""
+    return os.environ.get(PROFILES_VARIABLE) or str(config_file('fastdds.xml'))
 
 
 def child_environment(domain_id: int, discovery_range: str = 'LOCALHOST',

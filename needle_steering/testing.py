@@ -79,7 +79,7 @@ class RosGraph:
         env['ROS_DOMAIN_ID'] = str(self.domain_id)
         env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         env.pop('ROS_STATIC_PEERS', None)
-        env.setdefault(PROFILES_VARIABLE, str(discovery_profile()))  # the runs' discovery
+        env[PROFILES_VARIABLE] = discovery_profile()  # the runs' discovery timing
         env.setdefault('AMENT_PREFIX_PATH', sys.prefix)  # the PyPI wheels do not set it
         env['PYTHONUNBUFFERED'] = '1'
         return env
@@ -241,8 +241,7 @@ def ros_graph(monkeypatch):
     monkeypatch.setenv('ROS_DOMAIN_ID', str(graph.domain_id))
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.delenv('ROS_STATIC_PEERS', raising=False)
-    if not os.environ.get(PROFILES_VARIABLE):
-        monkeypatch.setenv(PROFILES_VARIABLE, str(discovery_profile()))
+    monkeypatch.setenv(PROFILES_VARIABLE, discovery_profile())
     try:
         yield graph
     finally:

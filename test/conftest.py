@@ -62,8 +62,7 @@ def _isolate_ros_graph() -> None:
     parent's domain (the marker variable) instead of picking a new one.
     """
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    if not os.environ.get(PROFILES_VARIABLE):  # the runs' discovery timing (rosenv.py)
-        os.environ[PROFILES_VARIABLE] = str(discovery_profile())
+    os.environ[PROFILES_VARIABLE] = discovery_profile()  # the runs' discovery timing
     domain = os.environ.get(_DOMAIN_MARKER) or str(100 + os.getpid() % 100)
     os.environ[_DOMAIN_MARKER] = domain
     os.environ['ROS_DOMAIN_ID'] = domain

@@ -139,15 +139,14 @@ def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
     rotations = np.asarray(rotations, dtype=float)
     flat = rotations.reshape(-1, 3, 3)
     valid = _orthonormal(flat)
-    if valid.all():
+    if valid.all():  # the usual case (a message's pose): no copies by the masks below
         quats = Rotation.from_matrix(flat, assume_valid=True).as_quat(canonical=True)
-    elif not valid.any():
-        quats = Rotation.from_matrix(flat).as_quat(canonical=True)
     else:
         quats = np.empty((len(flat), 4))
-        quats[valid] = Rotation.from_matrix(flat[valid], assume_valid=True).as_quat(
-            canonical=True)
-        quats[~valid] = Rotation.from_matrix(flat[~valid]).as_quat(canonical=True)
+        for assume_valid, rows in ((True, valid), (False, ~valid)):
+            if rows.any():
+                quats[rows] = Rotation.from_matrix(
+                    flat[rows], assume_valid=assume_valid).as_quat(canonical=True)
     return quats.reshape(rotations.shape[:-2] + (4,))
 
 

@@ -378,9 +378,9 @@ class InsertionDeviceNode(LifecycleNode):
             clearances = [None] * len(ticks)
         return list(zip(poses_to_cdr(poses, ticks), targets, clearances))
 
-    def _publish_truth(self, tick_ns: int, pose: bytes, targets: np.ndarray,
+    def _publish_truth(self, tick_ns: int, pose_cdr: bytes, targets: np.ndarray,
                        nearest: tuple[float, int] | None) -> None:
-        self._last_truth = pose  # bytes: the hot path (ros/cdr.py)
+        self._last_truth = pose_cdr  # bytes: the hot path (ros/cdr.py)
         self._tip_pub.publish(self._last_truth)
         self._targets_pub.publish(positions_to_cdr(targets, tick_ns))
         if nearest is None:
