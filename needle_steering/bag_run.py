@@ -6,7 +6,9 @@ and the loss is stated), takes the truth from `/sim/tip_pose` and `/sim/targets`
 from `/needle/events`, and computes the report of core.report. Optional topics fill in the
 rest: `/sim/scene` (std_msgs/String, the scene YAML; target names and obstacles, so the
 clearance) and `/diagnostics` statuses named 'replanner' with a key 'replan_latency_s' (one
-per replanning). Without them, a scene file given by the caller names them; else targets are
+per replanning), `/needle/joint_states` (the device's encoders: the insertion length is
+their forward travel, exact where a sampled path cuts corners; without them `cut_length` of
+the true tip path). Without them, a scene file given by the caller names them; else targets are
 named by their index and clearance and latencies are null. The strategy and seed come from
 the `procedure_started` event's fields. Deaths and restarts of node processes (`node_died`,
 `node_restarted` events, respawn.py) are listed as `node_events`. Times are message header
@@ -30,6 +32,7 @@ import yaml
 
 from .bagio import bag_namespace, BagContents, BagMessage, read_bag, without_namespace
 from .cmdline import BadInput
+from .core.encoders import forward_travel
 from .core.report import compute_report, min_obstacle_clearance
 from .core.scene import parse_scene, Scene
 
@@ -39,8 +42,11 @@ EVENTS_TOPIC = '/needle/events'
 NODE_EVENTS = ('node_died', 'node_restarted')  # respawn.py
 SCENE_TOPIC = '/sim/scene'
 DIAGNOSTICS_TOPIC = '/diagnostics'
+JOINTS_TOPIC = '/needle/joint_states'
+INSERTION_JOINT = 'insertion'
 # What a report reads (extract_run); the rest of a bag need not be decoded for it.
-REPORT_TOPICS = (TIP_TOPIC, TARGETS_TOPIC, EVENTS_TOPIC, SCENE_TOPIC, DIAGNOSTICS_TOPIC)
+REPORT_TOPICS = (TIP_TOPIC, TARGETS_TOPIC, EVENTS_TOPIC, SCENE_TOPIC, DIAGNOSTICS_TOPIC,
+                 JOINTS_TOPIC)
 LATENCY_STATUS = 'replanner'
 LATENCY_KEY = 'replan_latency_s'
 DEADLINE_MISSES_KEY = 'deadline_misses'
@@ -58,6 +64,8 @@ class BagRun:
     scene: Scene | None
     latencies: np.ndarray | None  # (K,) [s]; None when no replanner diagnostics were recorded
     deadline_misses: int | None = None  # the replanner's count; None when not recorded
+    # The insertion joint's readings (core.encoders.Reading, stamp order); None without them
+    encoders: list | None = None
     notes: list[str] = field(default_factory=list)  # what the reader had to work around
 
 
@@ -115,6 +123,25 @@ def _deadline_misses(contents: BagContents) -> int | None:
     return int(max(values)) if values else None
 
 
+def _encoder_readings(contents: BagContents) -> list | None:
+    """Return the insertion joint's readings, None unless every joint state has it."""
+    readings = []
+    for message in contents.topic(JOINTS_TOPIC):
+        msg = message.message
+        try:
+            i = list(msg.name).index(INSERTION_JOINT)
+            depth, velocity = float(msg.position[i]), float(msg.velocity[i])
+        except (ValueError, IndexError):
+            return None
+        if not (math.isfinite(depth) and math.isfinite(velocity)):
+            return None
+        stamp = msg.header.stamp
+        readings.append((int(stamp.sec) * 10**9 + int(stamp.nanosec), depth, 0.0, velocity,
+                         0.0))
+    readings.sort(key=lambda r: r[0])  # stable: bag order within a stamp
+    return readings or None
+
+
 def extract_run(contents: BagContents, scene: Scene | None = None) -> BagRun:
     """
     Return the series of a bag's run.
@@ -165,7 +192,8 @@ def extract_run(contents: BagContents, scene: Scene | None = None) -> BagRun:
         notes.append(f'no {LATENCY_STATUS} {LATENCY_KEY} in {DIAGNOSTICS_TOPIC}: '
                      'replanning latency is not known')
     return BagRun(tip_stamps, tip_positions, target_stamps, target_positions, events, scene,
-                  latencies, _deadline_misses(contents), notes)
+                  latencies, _deadline_misses(contents), encoders=_encoder_readings(contents),
+                  notes=notes)
 
 
 def open_bag(path: str | Path, topics=None, light: bool = False) -> BagContents:
@@ -207,7 +235,9 @@ def report_from_bag(run: BagRun) -> dict:
     Return the report of a bag's run (docs/topics.md).
 
     Duration: from `procedure_started` (else the first tip sample) to `procedure_done`
-    (else the last tip sample). Insertion length: core.report.cut_length of the true tip path.
+    (else the last tip sample). Insertion length: the forward travel of the device's encoders
+    (core.encoders.forward_travel) up to the end, else core.report.cut_length of the true tip
+    path.
     """
     names = (run.scene.target_names() if run.scene is not None
              else [str(k) for k in range(run.target_positions.shape[1])])
@@ -221,13 +251,16 @@ def report_from_bag(run: BagRun) -> dict:
                                            run.tip_positions)
     strategy = started.get('strategy') if started else None
     seed = started.get('seed') if started else None
+    length = None
+    if run.encoders:
+        length = forward_travel(run.encoders, round(end * 1e9))
     report = compute_report(
         run.scene.name if run.scene is not None else None,
         strategy if isinstance(strategy, str) else None,
         seed if isinstance(seed, int) and not isinstance(seed, bool) else None,
         run.tip_stamps, run.tip_positions, run.target_stamps, run.target_positions, names,
         run.events, clearance, run.latencies, end - start,
-        deadline_misses=run.deadline_misses,
+        deadline_misses=run.deadline_misses, insertion_length_m=length,
         world=run.scene.world.preset if run.scene is not None else None)
     report['node_events'] = node_events(run.events)
     return report

@@ -8,7 +8,7 @@ gives both walls and their ratio, the run's start-up (to its first clock step), 
 loop and its end (the nodes stopped, the bag closed, the report), from the run's own lines and
 `BAG/logs/startup.json`; and whether the run's report (from its bag) is the in-process one
 (`agrees`: every target reached at the same time, its error within 1e-9 m, the insertion
-length within 1e-6 m, the same duration). Issue 11's bar: the whole run within 2.5x the whole
+length within 1e-9 m, the same duration). Issue 11's bar: the whole run within 2.5x the whole
 simulate, start-up within 3 s.
 """
 
@@ -25,9 +25,9 @@ from .soak import DEFAULT_SCENE, one_run
 
 DEFAULT_ROUNDS = 3
 ERROR_TOLERANCE_M = 1e-9       # issue 11: the reports' errors
-# The truth of a ROS run is apart from the in-process one by the rounding of the commands'
-# durations to whole ns (conversions.command_to_msg): tens of nm of insertion in a run.
-LENGTH_TOLERANCE_M = 1e-6
+# A bag's insertion length is its encoders' forward travel (bag_run), the simulation's exact
+# cut up to the commands' durations in whole ns (conversions.command_to_msg): pm in a run.
+LENGTH_TOLERANCE_M = 1e-9
 
 
 def agrees(ros: dict, simulated: dict) -> bool:

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from needle_steering.core.datatypes import IntervalCommand
-from needle_steering.core.encoders import encoder_readings, executed_interval
+from needle_steering.core.encoders import (encoder_readings, executed_interval,
+                                           forward_travel)
 from needle_steering.core.kinematics import interval_profile
 from needle_steering.core.needle_sim import NeedleInTissue
 from needle_steering.core.scene import parse_scene
@@ -68,3 +69,26 @@ def test_the_readings_are_the_executed_motion():
 def test_no_reading_at_the_start_is_no_interval():
     readings, _ = _run([IntervalCommand(0.0, 1.0, 'hold', seq=0)])
     assert executed_interval(readings, NS, 2 * NS) is None
+
+
+def test_forward_travel_is_the_simulations_cut():
+    """Insertions, a retraction and a re-insertion: the encoders' forward travel is the cut."""
+    commands = [IntervalCommand(0.0, 1.0, 'insert', 0.004, 0.7, 0.3, 0),
+                IntervalCommand(1.0, 1.0, 'retract', 0.003, seq=1),
+                IntervalCommand(2.0, 1.0, 'insert', 0.005, -0.2, 0.5, 2),
+                IntervalCommand(3.0, 1.0, 'hold', seq=3)]
+    readings, _ = _run(commands)
+    sim = NeedleInTissue(SCENE, np.random.default_rng(1), None, 0.02)
+    for cmd in commands:
+        sim.execute(cmd)
+    assert forward_travel(readings) == pytest.approx(sim.insertion_length, abs=1e-12)
+    assert sim.insertion_length == pytest.approx(0.009)
+
+
+def test_forward_travel_turns_between_samples_and_runs_to_the_end():
+    """A turn between two 1 s samples is counted; the last velocity runs until the end."""
+    readings = [(0, 0.0, 0.0, 0.001, 0.0), (1_500_000_000, 0.0015, 0.0, -0.001, 0.0),
+                (2_000_000_000, 0.001, 0.0, 0.002, 0.0)]
+    assert forward_travel(readings) == pytest.approx(0.0015, abs=1e-15)
+    assert forward_travel(readings, 3 * NS) == pytest.approx(0.0035, abs=1e-15)
+    assert forward_travel([]) == 0.0

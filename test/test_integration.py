@@ -158,7 +158,7 @@ def test_in_process_and_ros_runs_agree(bag_report):
             assert ros[name]['reach_time_s'] == target['reach_time_s'], name
             assert ros[name]['error_m'] == pytest.approx(target['error_m'], abs=1e-9), name
     assert bag_report['insertion_length_m'] == pytest.approx(simulated['insertion_length_m'],
-                                                             abs=1e-6)
+                                                             abs=1e-9)
     assert bag_report['duration_s'] == simulated['duration_s']
     assert bag_report['scene'] == simulated['scene'] == 'short-3d-2'
     assert (bag_report['strategy'], bag_report['seed']) == ('multi', SEED)
@@ -191,7 +191,7 @@ def test_a_clinical_ros_run_is_the_in_process_run(clinical_run):
     assert bag_report['world'] == simulated['world'] == 'clinical'
     assert bag_report['duration_s'] == simulated['duration_s']
     assert bag_report['insertion_length_m'] == pytest.approx(simulated['insertion_length_m'],
-                                                             abs=1e-6)
+                                                             abs=1e-9)
     assert bag_report['retries'] == simulated['retries']
     for ros, sim in zip(bag_report['targets'], simulated['targets']):
         assert (ros['reached'], ros['reach_time_s']) == (sim['reached'], sim['reach_time_s'])

@@ -222,5 +222,5 @@ def test_ros_run_moves_the_entry_as_in_process(scene_file, record, tmp_path):
         assert (got['reached'], got['reach_time_s'], got['entry_m']) == (
             want['reached'], want['reach_time_s'], want['entry_m'])
         assert got['error_m'] == pytest.approx(want['error_m'], abs=1e-9)
-    assert ros['insertion_length_m'] == pytest.approx(sim['insertion_length_m'], abs=1e-6)
+    assert ros['insertion_length_m'] == pytest.approx(sim['insertion_length_m'], abs=1e-9)
     assert ros['duration_s'] == sim['duration_s']

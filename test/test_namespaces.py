@@ -84,7 +84,7 @@ def test_each_run_reports_as_alone(runs, namespace):
     alone = report_from_record(run_closed_loop(load_scene(SCENE), 'multi', RIGS[namespace], 1.0))
     assert (report['scene'], report['seed']) == ('short-3d-2', RIGS[namespace])
     assert report['duration_s'] == alone['duration_s']
-    assert report['insertion_length_m'] == pytest.approx(alone['insertion_length_m'], abs=1e-6)
+    assert report['insertion_length_m'] == pytest.approx(alone['insertion_length_m'], abs=1e-9)
     for got, want in zip(report['targets'], alone['targets']):
         assert (got['name'], got['reached']) == (want['name'], want['reached'])
         if want['reached']:

@@ -15,7 +15,7 @@ def test_agreement_is_the_issues_tolerances():
     assert speed.agrees(REPORT, copy.deepcopy(REPORT))
     changed = copy.deepcopy(REPORT)
     changed['targets'][0]['error_m'] += 0.5e-9
-    changed['insertion_length_m'] += 0.5e-6  # the commands' ns rounding
+    changed['insertion_length_m'] += 0.5e-9  # the commands' ns rounding
     assert speed.agrees(changed, REPORT)
     for path, value in ((('targets', 0, 'error_m'), 1.3e-4 + 2e-9),
                         (('targets', 0, 'reach_time_s'), 18.0),

@@ -9,6 +9,7 @@ motion exactly: the interval's kind, its length, its duty cycle alpha = spin tim
 time (eq. 4.3) and its bevel rotation phi (the shaft's turn at the start; duty-cycle spins
 are whole turns). The curvature estimator fits these, as the in-process loop fits the
 device's AppliedInterval: a refused command is a hold, a shortened one the length it had.
+Their forward travel is the run's tissue cut (`forward_travel`), as a report states it.
 """
 
 from __future__ import annotations
@@ -115,3 +116,25 @@ def executed_interval(readings: Sequence[Reading], start_ns: int,
     phi = _wrap(first[2] - angle_before)
     return AppliedInterval(stamp, duration, 'insert', depth_end - first[1], phi, alpha,
                            depth_end)
+
+
+def forward_travel(readings: Sequence[Reading], end_ns: int | None = None) -> float:
+    """
+    Return the insertion joint's forward travel [m]: the tissue cut of the executed motion.
+
+    Between two readings the insertion velocity is constant, so the depth moves one way and
+    the positive steps add up to every forward increment of the inserted depth, turns between
+    tracker samples included (core.report.cut_length of a sampled path misses those). A
+    re-insertion along a channel cut before counts again, as in the simulation's truth.
+
+    :param readings: encoder readings in stamp order
+    :param end_ns: the end of the run [ns]: the last reading's velocity runs until then (None:
+        the motion ends at the last reading)
+    """
+    if not readings:
+        return 0.0
+    depths = [r[1] for r in readings]
+    last = readings[-1]
+    if end_ns is not None and end_ns > last[0]:
+        depths.append(last[1] + last[3] * (end_ns - last[0]) / _NS_PER_S)
+    return math.fsum(max(b - a, 0.0) for a, b in zip(depths, depths[1:]))
