@@ -77,6 +77,12 @@ def _position(pose) -> list[float]:
     return [pose.position.x, pose.position.y, pose.position.z]
 
 
+def _positions(pose_array) -> list:
+    """Return a PoseArray's positions: rows (x, y, z) (as ros/cdr.py reads them, else made)."""
+    positions = getattr(pose_array, 'positions', None)
+    return positions if positions is not None else [_position(p) for p in pose_array.poses]
+
+
 def _stamped(messages: list[BagMessage]) -> tuple[np.ndarray, list]:
     """Return header stamps [s] and the messages, sorted by stamp (stable)."""
     stamps = np.array([_seconds(m.message.header.stamp) for m in messages], dtype=float)
@@ -160,11 +166,12 @@ def extract_run(contents: BagContents, scene: Scene | None = None) -> BagRun:
     tip_stamps, tip_msgs = _stamped(tips)
     tip_positions = np.array([_position(m.pose) for m in tip_msgs], dtype=float).reshape(-1, 3)
     target_stamps, target_msgs = _stamped(targets)
-    counts = {len(m.poses) for m in target_msgs}
+    target_rows = [_positions(m) for m in target_msgs]
+    counts = {len(rows) for rows in target_rows}
     if len(counts) != 1:
         raise BadInput(f'{TARGETS_TOPIC}: the number of targets changes ({sorted(counts)})')
-    target_positions = np.array([[_position(p) for p in m.poses] for m in target_msgs],
-                                dtype=float).reshape(len(target_msgs), counts.pop(), 3)
+    target_positions = np.array(target_rows, dtype=float).reshape(len(target_rows),
+                                                                  counts.pop(), 3)
     events = []
     for message in contents.topic(EVENTS_TOPIC):
         try:

@@ -155,6 +155,18 @@ def test_obstacle_markers_as_bytes_are_rclpys_and_read_back():
     data = conv.obstacles_to_cdr(obstacles, ns)
     assert same_message(data, msg)
     assert same_message(conv.obstacles_to_cdr([], ns), MarkerArray())
+    # The same obstacles moved (a tracker's samples) fill one template: rclpy's bytes again.
+    rng = np.random.default_rng(3)
+    for k in range(4):
+        moved = [Obstacle(o.name, o.kind, radius=o.radius,
+                          center=None if o.center is None else o.center + rng.normal(0, 1e-3, 3),
+                          box_min=None if o.box_min is None else o.box_min + k * 1e-3,
+                          box_max=None if o.box_max is None else o.box_max + k * 2e-3,
+                          vertices=None if o.vertices is None else o.vertices + k * 1e-3)
+                 for o in obstacles]
+        stamp = ns + k * 40_000_000 + 7
+        assert same_message(conv.obstacles_to_cdr(moved, stamp),
+                            conv.obstacles_to_markers(moved, nanoseconds_to_stamp(stamp)))
     for raw in (data, serialize_message(msg)):
         back = conv.markers_to_obstacles(cdr.read_marker_array(raw))
         expected = conv.markers_to_obstacles(msg)

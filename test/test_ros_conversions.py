@@ -115,6 +115,27 @@ def test_orthonormal_rotations_skip_the_orthogonalization_and_agree():
                                Rotation.from_matrix(drifted).as_quat(canonical=True), atol=1e-15)
 
 
+def test_one_pose_converts_to_scipys_bits():
+    """The single-pose paths (floats, the 25 Hz messages) give scipy's batch results exactly."""
+    rng = np.random.default_rng(11)
+    rotations = Rotation.random(2000, random_state=11).as_matrix()
+    rotations[:4] = [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
+                     np.diag([-1.0, -1.0, 1.0])]  # the half turns: w = 0, a sign to fix
+    batch = Rotation.from_matrix(rotations, assume_valid=True).as_quat(canonical=True)
+    single = np.array([conv.quaternions_from_rotations(r) for r in rotations])
+    assert np.array_equal(single, batch)
+    quats = rng.normal(size=(2000, 4)) * rng.uniform(0.1, 10.0, (2000, 1))
+    batch = conv.rotations_from_quaternions(quats)
+    assert np.array_equal(np.array([conv.rotations_from_quaternions(q) for q in quats]), batch)
+    msgs = [conv.pose_to_msg(kinematics.make_pose(r, [0.1, -0.2, 0.3]), Time())
+            for r in rotations[:50]]
+    assert np.array_equal(np.array([conv.pose_from_msg(m) for m in msgs]),
+                          conv._poses_from_msgs([m.pose for m in msgs]))
+    for bad in ([0.0, 0.0, 0.0, 0.0], [math.nan, 0.0, 0.0, 1.0], [math.inf, 0.0, 0.0, 1.0]):
+        with pytest.raises(ValueError, match='quaternion'):
+            conv.rotations_from_quaternions(bad)
+
+
 def test_pose_from_bag_object():
     pose = random_poses(np.random.default_rng(3), 1)[0]
     bag_msg = as_bag_object(conv.pose_to_msg(pose, Time(sec=1)))

@@ -138,3 +138,40 @@ def test_skip_samples_draws_what_the_samples_would(config, n_obstacles):
         assert got.dropped == expected.dropped
         for a, b in zip(got.obstacles, expected.obstacles):
             np.testing.assert_array_equal(a.center, b.center)
+
+
+def test_one_rotation_vector_converts_to_scipys_bits():
+    """The tracker node's one sample at a time perturbs its pose as a batch does, to the bit."""
+    from needle_steering.core.tracker import _rotvec_matrices
+    rotvecs = np.random.default_rng(4).normal(0.0, 0.05, (3000, 3))
+    rotvecs[:300] *= 1e-3   # below scipy's small-angle switch (1e-3 rad)
+    rotvecs[0] = 0.0
+    batch = Rotation.from_rotvec(rotvecs).as_matrix()
+    single = np.concatenate([_rotvec_matrices(v[None]) for v in rotvecs])
+    assert np.array_equal(single, batch)
+
+
+@pytest.mark.parametrize('dof', [6, 5])
+def test_one_stamp_at_a_time_is_the_batch_to_the_bit(dof):
+    """The node samples each tick alone, the in-process loop an interval at once: the same."""
+    from needle_steering.core.scene import Obstacle
+
+    config = TrackerConfig(25.0, 3e-4, 0.02, target_noise=2e-4, dof=dof, dropout_rate=0.1)
+    obstacles = (Obstacle('O', 'sphere', center=np.array([0.0, 0.01, 0.05]), radius=0.004),)
+    targets = np.array([[0.0, 0.0, 0.08], [0.01, 0.0, 0.09]])
+    poses = [_pose() @ make_pose(rot_z(0.1 * k), np.array([0.0, 0.0, 1e-3 * k]))
+             for k in range(25)]
+    stamps = [k / 25.0 for k in range(25)]
+
+    def tracker():
+        return UltrasoundTracker(config, np.random.default_rng([3, 1]),
+                                 np.random.default_rng([3, 5]))
+
+    batch = tracker().sample_many(stamps, poses, [obstacles] * 25, [targets] * 25)
+    one = tracker()
+    for stamp, pose, expected in zip(stamps, poses, batch):
+        got = one.sample(stamp, pose, obstacles, targets)
+        assert np.array_equal(got.tip, expected.tip)
+        assert np.array_equal(got.targets, expected.targets)
+        assert np.array_equal(got.obstacles[0].center, expected.obstacles[0].center)
+        assert got.dropped == expected.dropped

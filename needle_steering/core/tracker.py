@@ -112,6 +112,30 @@ def axis_rotation(axis: np.ndarray) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx / (1.0 + c)
 
 
+def _rotvec_matrices(rotvec: np.ndarray) -> np.ndarray:
+    """
+    Return the rotation matrices (k, 3, 3) of rotation vectors (k, 3), as scipy's Rotation.
+
+    One vector (the tracker node's sample at every tick) in floats: the operations of scipy's
+    from_rotvec and as_matrix in their order, so the same bits (test_tracker), 10x faster.
+    """
+    if len(rotvec) != 1:
+        return Rotation.from_rotvec(rotvec).as_matrix()
+    x, y, z = rotvec[0].tolist()
+    angle = math.sqrt(x * x + y * y + z * z)
+    if angle <= 1e-3:  # scipy's Taylor series of sin(angle / 2) / angle
+        angle2 = angle * angle
+        scale = 0.5 - angle2 / 48.0 + angle2 * angle2 / 3840.0
+    else:
+        scale = math.sin(angle / 2.0) / angle
+    x, y, z, w = scale * x, scale * y, scale * z, math.cos(angle / 2.0)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return np.array([[[x2 - y2 - z2 + w2, 2.0 * (xy - zw), 2.0 * (xz + yw)],
+                      [2.0 * (xy + zw), -x2 + y2 - z2 + w2, 2.0 * (yz - xw)],
+                      [2.0 * (xz - yw), 2.0 * (yz + xw), -x2 - y2 + z2 + w2]]])
+
+
 def _nearest_rotation(matrix: np.ndarray) -> np.ndarray:
     """
     Return the rotation closest to `matrix` in the Frobenius norm (polar decomposition).
@@ -142,6 +166,7 @@ class UltrasoundTracker:
         self._dropout_rng = np.random.default_rng(0) if dropout_rng is None else dropout_rng
         self._target_noise = (config.position_noise if config.target_noise is None
                               else config.target_noise)
+        self._layouts: dict[tuple[int, int], tuple[list[int], np.ndarray]] = {}
 
     @property
     def config(self) -> TrackerConfig:
@@ -180,8 +205,7 @@ class UltrasoundTracker:
             poses[:, :3, 3] += position
         if rotvec is not None:
             # Perturb in the tip frame, then project back onto SO(3) against round-off.
-            perturbation = Rotation.from_rotvec(rotvec).as_matrix()
-            poses[:, :3, :3] = _nearest_rotation(poses[:, :3, :3] @ perturbation)
+            poses[:, :3, :3] = _nearest_rotation(poses[:, :3, :3] @ _rotvec_matrices(rotvec))
         if self._config.dof == 5:
             for pose in poses:
                 pose[:3, :3] = axis_rotation(pose[:3, 2])
@@ -225,15 +249,10 @@ class UltrasoundTracker:
         obstacles = [tuple(o) for o in true_obstacles]
         m = len(obstacles[0])
         config = self._config
-        # Per stamp: tip position, tip orientation, obstacles, targets (the module docstring).
-        widths = [3 if config.position_noise > 0.0 else 0,
-                  3 if config.orientation_noise > 0.0 else 0,
-                  3 * m if self._target_noise > 0.0 else 0,
-                  targets[0].size if self._target_noise > 0.0 else 0]
-        sigmas = np.repeat([config.position_noise, config.orientation_noise,
-                            self._target_noise, self._target_noise], widths)
-        draws = np.split(self._rng.standard_normal((k, sigmas.size)) * sigmas,
-                         np.cumsum(widths)[:-1], axis=1)
+        widths, sigmas = self._layout(m, targets[0].size)
+        noise = self._rng.standard_normal((k, sigmas.size)) * sigmas
+        bounds = np.cumsum([0] + widths).tolist()
+        draws = [noise[:, a:b] for a, b in zip(bounds, bounds[1:])]
         tips = self._perturbed(poses, draws[0] if widths[0] else None,
                                draws[1] if widths[1] else None)
         if widths[3]:
@@ -245,6 +264,25 @@ class UltrasoundTracker:
         return [TrackerSample(float(stamp), float(stamp) + config.latency_s, tips[i],
                               targets[i], self._moved(obstacles[i], moved[i]), bool(dropped[i]))
                 for i, stamp in enumerate(stamps)]
+
+    def _layout(self, m: int, n: int) -> tuple[list[int], np.ndarray]:
+        """
+        Return the widths of one stamp's draws and their standard deviations.
+
+        Per stamp: tip position, tip orientation, the m obstacles, the n target coordinates
+        (the module docstring); kept per (m, n), as a node samples one stamp at a time.
+        """
+        layout = self._layouts.get((m, n))
+        if layout is None:
+            config = self._config
+            widths = [3 if config.position_noise > 0.0 else 0,
+                      3 if config.orientation_noise > 0.0 else 0,
+                      3 * m if self._target_noise > 0.0 else 0,
+                      n if self._target_noise > 0.0 else 0]
+            sigmas = np.repeat([config.position_noise, config.orientation_noise,
+                                self._target_noise, self._target_noise], widths)
+            layout = self._layouts[(m, n)] = (widths, sigmas)
+        return layout
 
     def measure_points(self, true_positions: np.ndarray) -> np.ndarray:
         """

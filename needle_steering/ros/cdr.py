@@ -29,7 +29,9 @@ _NS_PER_S = 10**9
 _U32 = struct.Struct('<I')
 _STAMP = struct.Struct('<iI')
 _POSE = struct.Struct('<7d')
+_POSE_SCALE = struct.Struct('<10d')
 _LAYOUTS: dict[str, struct.Struct] = {}
+_COUNTS = {'<': struct.Struct('<I'), '>': struct.Struct('>I')}
 
 
 # --- Writing -----------------------------------------------------------------------------------
@@ -48,12 +50,14 @@ class _Writer:
         self.parts: list[bytes] = []
         self.size = 0
 
-    def put(self, data: bytes, alignment: int = 1) -> None:
+    def put(self, data: bytes, alignment: int = 1) -> int:
+        """Append `data` at the next multiple of `alignment`; return where it starts."""
         pad = -self.size % alignment
         if pad:
             self.parts.append(b'\x00' * pad)
         self.parts.append(data)
         self.size += pad + len(data)
+        return self.size - len(data)
 
     def header(self, stamp_ns: int, frame_id: str) -> None:
         sec, nanosec = divmod(int(stamp_ns), _NS_PER_S)
@@ -137,26 +141,34 @@ def joint_state(stamp_ns: int, frame_id: str, names: Sequence[str],
     return writer.message()
 
 
-def marker_array(markers: Sequence) -> bytes:
+def marker_array(markers: Sequence, fields: list | None = None) -> bytes:
     """
     Return a visualization_msgs/MarkerArray of plain markers.
 
     Each marker gives `stamp_ns`, `frame_id`, `ns`, `id`, `type`, `action`, `pose7`,
     `scale` (3), `color` (r, g, b, a), `points` ((x, y, z), ...) and `text`; the rest is
     empty (no lifetime, colors, texture, uv coordinates or mesh; not frame locked).
+
+    :param fields: if given, gets per marker the payload offsets of its stamp, its pose and
+        scale (10 doubles) and its points, for MarkerArrayTemplate
     """
     writer = _Writer()
     writer.put(_U32.pack(len(markers)), 4)
     for m in markers:
-        writer.header(m.stamp_ns, m.frame_id)
+        sec, nanosec = divmod(int(m.stamp_ns), _NS_PER_S)
+        stamp_at = writer.put(_STAMP.pack(sec, nanosec), 4)
+        writer.string(m.frame_id)
         writer.string(m.ns)
         writer.put(struct.pack('<3i', m.id, m.type, m.action), 4)
-        writer.put(struct.pack('<10d', *m.pose7, *m.scale), 8)
+        pose_at = writer.put(struct.pack('<10d', *m.pose7, *m.scale), 8)
         writer.put(struct.pack('<4f', *m.color), 4)
         writer.put(_STAMP.pack(0, 0) + b'\x00', 4)  # lifetime, frame_locked
         writer.put(_U32.pack(len(m.points)), 4)
+        points_at = None
         if len(m.points):
-            writer.put(b''.join(struct.pack('<3d', *p) for p in m.points), 8)
+            points_at = writer.put(b''.join(struct.pack('<3d', *p) for p in m.points), 8)
+        if fields is not None:
+            fields.append((stamp_at, pose_at, points_at, len(m.points)))
         writer.put(_U32.pack(0), 4)  # colors
         writer.string('')  # texture_resource
         writer.header(0, '')  # texture: CompressedImage header, format, data
@@ -171,12 +183,49 @@ def marker_array(markers: Sequence) -> bytes:
     return writer.message()
 
 
+class MarkerArrayTemplate:
+    """
+    A marker array's bytes with new stamps, poses, scales and points: marker_array's, faster.
+
+    Where only those values change (the tracker's obstacles at every sample, 25 Hz), the
+    rest of the message is the same bytes: they are written once, the values packed into a
+    copy (8x faster than marker_array for three spheres).
+    """
+
+    __slots__ = ('_data', '_fields')
+
+    def __init__(self, markers: Sequence) -> None:
+        """Lay out the markers (as marker_array takes them); their values are replaced."""
+        self._fields: list = []
+        self._data = marker_array(markers, self._fields)
+
+    def fill(self, stamp_ns: int, values: Sequence[tuple]) -> bytes:
+        """
+        Return the message with every marker stamped `stamp_ns` and the given values.
+
+        :param values: per marker, (pose7 + scale: 10 floats, points ((x, y, z), ...)), the
+            points as many as the template's
+        """
+        data = bytearray(self._data)
+        sec, nanosec = divmod(int(stamp_ns), _NS_PER_S)
+        for field, (pose10, points) in zip(self._fields, values, strict=True):
+            stamp_at, pose_at, points_at, n = field
+            _STAMP.pack_into(data, 4 + stamp_at, sec, nanosec)
+            _POSE_SCALE.pack_into(data, 4 + pose_at, *pose10)
+            if len(points) != n:
+                raise ValueError(f'{len(points)} points for a template marker of {n}')
+            if n:
+                struct.pack_into(f'<{3 * n}d', data, 4 + points_at,
+                                 *(v for point in points for v in point))
+        return bytes(data)
+
+
 # --- Reading -----------------------------------------------------------------------------------
 
 class _Reader:
     """Read fields at their CDR alignment from a little- or big-endian message."""
 
-    __slots__ = ('data', 'offset', 'order')
+    __slots__ = ('data', 'offset', 'order', 'u32')
 
     def __init__(self, data: bytes | memoryview) -> None:
         data = bytes(data)
@@ -184,6 +233,7 @@ class _Reader:
             raise ValueError('not a CDR message (bad encapsulation header)')
         self.data = data
         self.order = '<' if data[1] else '>'
+        self.u32 = _COUNTS[self.order]
         self.offset = 0  # from the payload's start (after the 4 header bytes)
 
     def take(self, fmt: str, alignment: int) -> tuple:
@@ -197,7 +247,10 @@ class _Reader:
         return values
 
     def count(self) -> int:
-        return self.take('I', 4)[0]
+        # take('I', 4) without its lookups: a marker array has 40 counts and strings.
+        offset = self.offset + (-self.offset % 4)
+        self.offset = offset + 4
+        return self.u32.unpack_from(self.data, 4 + offset)[0]
 
     def string(self) -> str:
         length = self.count()
@@ -230,14 +283,50 @@ def read_pose_stamped(data: bytes | memoryview) -> SimpleNamespace:
     return SimpleNamespace(header=header, pose=_pose(reader.take('7d', 8)))
 
 
-def read_pose_array(data: bytes | memoryview) -> SimpleNamespace:
-    """Return a PoseArray's fields (header, poses[i].position.x, ...)."""
+class PoseArrayFields:
+    """
+    A PoseArray's fields (header, poses[i].position.x, ...), and `positions` at once.
+
+    The poses are made when first asked for: a report and the nodes read the positions
+    alone, (n, 3) as a list of rows, from the values as read (positions_from_pose_array).
+    """
+
+    __slots__ = ('header', 'positions', '_values', '_poses')
+
+    def __init__(self, header: SimpleNamespace, values: tuple) -> None:
+        """Keep the header and the 7 n values (x, y, z, qx, qy, qz, qw per pose)."""
+        self.header = header
+        self._values = values
+        self._poses = None
+        self.positions = [values[i:i + 3] for i in range(0, len(values), 7)]
+
+    def __eq__(self, other) -> bool:
+        """Equal to the fields of the same message (as SimpleNamespaces compare)."""
+        if not isinstance(other, PoseArrayFields):
+            return NotImplemented
+        return (self.header, self._values) == (other.header, other._values)
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        """Show the header and the poses, as a SimpleNamespace would."""
+        return f'PoseArrayFields(header={self.header!r}, poses={self.poses!r})'
+
+    @property
+    def poses(self) -> list[SimpleNamespace]:
+        """The poses: position.x, ..., orientation.w."""
+        if self._poses is None:
+            values = self._values
+            self._poses = [_pose(values[i:i + 7]) for i in range(0, len(values), 7)]
+        return self._poses
+
+
+def read_pose_array(data: bytes | memoryview) -> PoseArrayFields:
+    """Return a PoseArray's fields (header, poses[i].position.x, ..., positions)."""
     reader = _Reader(data)
     header = reader.header()
     n = reader.count()
-    values = reader.take(f'{7 * n}d', 8) if n else ()
-    return SimpleNamespace(header=header,
-                           poses=[_pose(values[7 * i:7 * i + 7]) for i in range(n)])
+    return PoseArrayFields(header, reader.take(f'{7 * n}d', 8) if n else ())
 
 
 def read_time_reference(data: bytes | memoryview) -> SimpleNamespace:
@@ -258,6 +347,21 @@ def read_joint_state(data: bytes | memoryview) -> SimpleNamespace:
                            velocity=reader.doubles(), effort=reader.doubles())
 
 
+def read_diagnostic_array(data: bytes | memoryview) -> SimpleNamespace:
+    """Return a DiagnosticArray's fields (header, status[i].level (int), .name, .values)."""
+    reader = _Reader(data)
+    header = reader.header()
+    statuses = []
+    for _ in range(reader.count()):
+        level = reader.take('B', 1)[0]
+        name, message, hardware_id = reader.string(), reader.string(), reader.string()
+        values = [SimpleNamespace(key=reader.string(), value=reader.string())
+                  for _ in range(reader.count())]
+        statuses.append(SimpleNamespace(level=level, name=name, message=message,
+                                        hardware_id=hardware_id, values=values))
+    return SimpleNamespace(header=header, status=statuses)
+
+
 def _bytes(reader: _Reader) -> bytes:
     n = reader.count()
     start = 4 + reader.offset
@@ -274,12 +378,11 @@ def read_marker_array(data: bytes | memoryview) -> SimpleNamespace:
     for _ in range(reader.count()):
         m = SimpleNamespace(header=reader.header(), ns=reader.string())
         m.id, m.type, m.action = reader.take('3i', 4)
-        m.pose = _pose(reader.take('7d', 8))
-        x, y, z = reader.take('3d', 8)
-        m.scale = SimpleNamespace(x=x, y=y, z=z)
-        r, g, b, a = reader.take('4f', 4)
+        values = reader.take('10d', 8)  # pose and scale, adjacent
+        m.pose = _pose(values[:7])
+        m.scale = SimpleNamespace(x=values[7], y=values[8], z=values[9])
+        r, g, b, a, sec, nanosec, locked = reader.take('4fiIB', 4)  # color, lifetime, locked
         m.color = SimpleNamespace(r=r, g=g, b=b, a=a)
-        sec, nanosec, locked = reader.take('iIB', 4)
         m.lifetime, m.frame_locked = SimpleNamespace(sec=sec, nanosec=nanosec), bool(locked)
         n = reader.count()
         flat = reader.take(f'{3 * n}d', 8) if n else ()
@@ -309,4 +412,5 @@ READERS = {
     'sensor_msgs/msg/TimeReference': read_time_reference,
     'sensor_msgs/msg/JointState': read_joint_state,
     'visualization_msgs/msg/MarkerArray': read_marker_array,
+    'diagnostic_msgs/msg/DiagnosticArray': read_diagnostic_array,
 }

@@ -139,6 +139,8 @@ def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
     rotations = np.asarray(rotations, dtype=float)
     flat = rotations.reshape(-1, 3, 3)
     valid = _orthonormal(flat)
+    if len(flat) == 1 and valid[0]:  # a message's pose: scipy's arithmetic in floats
+        return np.array(_quaternion(flat[0].tolist())).reshape(rotations.shape[:-2] + (4,))
     if valid.all():  # the usual case (a message's pose): no copies by the masks below
         quats = Rotation.from_matrix(flat, assume_valid=True).as_quat(canonical=True)
     else:
@@ -150,6 +152,66 @@ def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
     return quats.reshape(rotations.shape[:-2] + (4,))
 
 
+def _quaternion(m: list[list[float]]) -> list[float]:
+    """
+    Return the canonical unit quaternion (x, y, z, w) of one rotation matrix (rows).
+
+    Shepperd's method as scipy's Rotation.from_matrix(assume_valid=True).as_quat(canonical=
+    True) computes it, the same operations in the same order (the same bits: test_ros_
+    conversions), in floats: 2 us against scipy's 25 us for one matrix.
+    """
+    trace = m[0][0] + m[1][1] + m[2][2]
+    decision = (m[0][0], m[1][1], m[2][2], trace)
+    choice = max(range(4), key=decision.__getitem__)  # the first of equal ones, as argmax
+    if choice != 3:
+        i = choice
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q = [0.0, 0.0, 0.0, m[k][j] - m[j][k]]
+        q[i] = 1.0 - trace + 2.0 * m[i][i]
+        q[j] = m[j][i] + m[i][j]
+        q[k] = m[k][i] + m[i][k]
+    else:
+        q = [m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1], 1.0 + trace]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    q = [v / norm for v in q]
+    if q[3] < 0.0 or (q[3] == 0.0 and next((v for v in q[:3] if v != 0.0), 0.0) < 0.0):
+        q = [-v for v in q]
+    return q
+
+
+def _rotation(q: Sequence[float]) -> list[list[float]]:
+    """
+    Return the rotation matrix (rows) of one quaternion (x, y, z, w), normalized first.
+
+    As rotations_from_quaternions computes it (numpy's norm, then scipy's from_quat, which
+    normalizes again, and as_matrix): the same bits, in floats (test_ros_conversions).
+
+    :raises ValueError: a zero or non-finite quaternion
+    """
+    x, y, z, w = q
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if not (norm >= 1e-12 and norm < math.inf):
+        raise ValueError('quaternion with zero or non-finite norm')
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return [[x2 - y2 - z2 + w2, 2.0 * (xy - zw), 2.0 * (xz + yw)],
+            [2.0 * (xy + zw), -x2 + y2 - z2 + w2, 2.0 * (yz - xw)],
+            [2.0 * (xz - yw), 2.0 * (yz + xw), -x2 - y2 + z2 + w2]]
+
+
+def _is_rotation(m: list[list[float]]) -> bool:
+    """Return _orthonormal's decision for one matrix (rows), in floats."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = m
+    gram = (a0 * a0 + a1 * a1 + a2 * a2 - 1.0, b0 * b0 + b1 * b1 + b2 * b2 - 1.0,
+            c0 * c0 + c1 * c1 + c2 * c2 - 1.0, a0 * b0 + a1 * b1 + a2 * b2,
+            a0 * c0 + a1 * c1 + a2 * c2, b0 * c0 + b1 * c1 + b2 * c2)
+    det = (a1 * b2 - a2 * b1) * c0 + (a2 * b0 - a0 * b2) * c1 + (a0 * b1 - a1 * b0) * c2
+    return max(map(abs, gram)) < ORTHONORMAL_TOL and det > 0.0
+
+
 def _orthonormal(flat: np.ndarray) -> np.ndarray:
     """
     Return per matrix (n, 3, 3) whether it is a rotation to ORTHONORMAL_TOL.
@@ -159,12 +221,7 @@ def _orthonormal(flat: np.ndarray) -> np.ndarray:
     3x3 array cost twice scipy's conversion itself.
     """
     if len(flat) == 1:
-        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = flat[0].tolist()
-        gram = (a0 * a0 + a1 * a1 + a2 * a2 - 1.0, b0 * b0 + b1 * b1 + b2 * b2 - 1.0,
-                c0 * c0 + c1 * c1 + c2 * c2 - 1.0, a0 * b0 + a1 * b1 + a2 * b2,
-                a0 * c0 + a1 * c1 + a2 * c2, b0 * c0 + b1 * c1 + b2 * c2)
-        det = (a1 * b2 - a2 * b1) * c0 + (a2 * b0 - a0 * b2) * c1 + (a0 * b1 - a1 * b0) * c2
-        return np.array([max(map(abs, gram)) < ORTHONORMAL_TOL and det > 0.0])
+        return np.array([_is_rotation(flat[0].tolist())])
     gram = flat @ np.swapaxes(flat, -1, -2)
     return ((np.abs(gram - np.eye(3)).max(axis=(1, 2), initial=0.0) < ORTHONORMAL_TOL)
             & (np.linalg.det(flat) > 0.0))
@@ -179,6 +236,8 @@ def rotations_from_quaternions(quaternions: np.ndarray) -> np.ndarray:
     """
     quaternions = np.asarray(quaternions, dtype=float)
     flat = quaternions.reshape(-1, 4)
+    if len(flat) == 1:  # a message's pose
+        return np.array(_rotation(flat[0].tolist())).reshape(quaternions.shape[:-1] + (3, 3))
     norms = np.linalg.norm(flat, axis=1)
     # One comparison each way (NaN fails both): the per-message hot path, as _orthonormal.
     if len(norms) and not (norms.min() >= 1e-12 and norms.max() < math.inf):
@@ -225,6 +284,11 @@ def pose_to_msg(pose: np.ndarray, stamp: Any, frame_id: str = WORLD_FRAME) -> Po
 def _pose7(poses: np.ndarray) -> list[list[float]]:
     """Return 4x4 poses as (x, y, z, qx, qy, qz, qw) rows."""
     poses = np.asarray(poses, dtype=float).reshape(-1, 4, 4)
+    if len(poses) == 1:  # a message's pose, in floats (quaternions_from_rotations' shortcut)
+        rows = poses[0].tolist()
+        rotation = [row[:3] for row in rows[:3]]
+        if _is_rotation(rotation):
+            return [[rows[0][3], rows[1][3], rows[2][3], *_quaternion(rotation)]]
     quats = quaternions_from_rotations(poses[:, :3, :3])
     return np.concatenate([poses[:, :3, 3], quats], axis=1).tolist()
 
@@ -244,7 +308,10 @@ def poses_to_cdr(poses: np.ndarray, stamps_ns: Sequence[int],
 def pose_from_msg(msg: Any) -> np.ndarray:
     """Return the 4x4 pose of a PoseStamped (or a Pose); the quaternion is normalized."""
     pose = msg.pose if hasattr(msg, 'pose') else msg
-    return _poses_from_msgs([pose])[0]
+    p, o = pose.position, pose.orientation
+    (r0, r1, r2) = _rotation((o.x, o.y, o.z, o.w))
+    # What make_pose assembles, from floats: the hot path (25 Hz in three nodes).
+    return np.array([r0 + [p.x], r1 + [p.y], r2 + [p.z], [0.0, 0.0, 0.0, 1.0]], dtype=float)
 
 
 def positions_to_pose_array(positions: np.ndarray, stamp: Any,
@@ -272,9 +339,11 @@ def positions_to_cdr(positions: np.ndarray, stamp_ns: int,
 
 
 def positions_from_pose_array(msg: Any) -> np.ndarray:
-    """Return the positions of a PoseArray, shape (n, 3) [m]."""
-    return np.array([[p.position.x, p.position.y, p.position.z] for p in msg.poses],
-                    dtype=float).reshape(-1, 3)
+    """Return the positions of a PoseArray (or cdr.PoseArrayFields), shape (n, 3) [m]."""
+    positions = getattr(msg, 'positions', None)  # read as such by ros/cdr.py
+    if positions is None:
+        positions = [[p.position.x, p.position.y, p.position.z] for p in msg.poses]
+    return np.array(positions, dtype=float).reshape(-1, 3)
 
 
 def poses_to_path(poses: np.ndarray, stamp: Any, frame_id: str = WORLD_FRAME) -> Path:
@@ -422,15 +491,30 @@ def obstacles_to_markers(obstacles: Sequence[Obstacle], stamp: Any,
 
 def obstacles_to_cdr(obstacles: Sequence[Obstacle], stamp_ns: int,
                      frame_id: str = WORLD_FRAME) -> bytes:
-    """Return obstacles_to_markers' MarkerArray as CDR bytes (ros/cdr.py: the hot path)."""
-    color = (_OBSTACLE_COLOR.r, _OBSTACLE_COLOR.g, _OBSTACLE_COLOR.b, _OBSTACLE_COLOR.a)
-    return cdr.marker_array([
-        SimpleNamespace(stamp_ns=stamp_ns, frame_id=frame_id, ns=OBSTACLES_NS, id=index,
-                        type=kind, action=Marker.ADD,
-                        pose7=position + [0.0, 0.0, 0.0, 1.0], scale=scale, color=color,
-                        points=points, text=obstacle.name)
-        for index, (obstacle, (kind, position, scale, points)) in enumerate(
-            zip(obstacles, _obstacle_shapes(obstacles)))])
+    """
+    Return obstacles_to_markers' MarkerArray as CDR bytes (ros/cdr.py: the hot path).
+
+    The same obstacles moved (a tracker's samples) fill one cdr.MarkerArrayTemplate.
+    """
+    shapes = _obstacle_shapes(obstacles)
+    key = (frame_id, tuple((o.name, kind, len(points))
+                           for o, (kind, _, _, points) in zip(obstacles, shapes)))
+    template = _OBSTACLE_TEMPLATES.get(key)
+    if template is None:
+        color = (_OBSTACLE_COLOR.r, _OBSTACLE_COLOR.g, _OBSTACLE_COLOR.b, _OBSTACLE_COLOR.a)
+        template = cdr.MarkerArrayTemplate([
+            SimpleNamespace(stamp_ns=0, frame_id=frame_id, ns=OBSTACLES_NS, id=index,
+                            type=kind, action=Marker.ADD, pose7=[0.0] * 7, scale=[0.0] * 3,
+                            color=color, points=points, text=obstacle.name)
+            for index, (obstacle, (kind, _, _, points)) in enumerate(zip(obstacles, shapes))])
+        if len(_OBSTACLE_TEMPLATES) >= 16:  # scenes change seldom; bound it all the same
+            _OBSTACLE_TEMPLATES.clear()
+        _OBSTACLE_TEMPLATES[key] = template
+    return template.fill(stamp_ns, [(position + [0.0, 0.0, 0.0, 1.0] + scale, points)
+                                    for _, position, scale, points in shapes])
+
+
+_OBSTACLE_TEMPLATES: dict[tuple, cdr.MarkerArrayTemplate] = {}
 
 
 def markers_to_obstacles(msg: Any, planar: bool = False) -> list[Obstacle]:
