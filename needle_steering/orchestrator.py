@@ -67,7 +67,7 @@ from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F4
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
                      clock_topic, environment, init_ros, network_environment, qualify)
 from .processes import (batch_scheduling, cpu_seconds, describe_exit, NodeProcess,
-                        stop_processes, STOP_GRACE_S)
+                        stop_processes, stop_server, STOP_GRACE_S)
 from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
 from .run_plan import default_params_file, load_params_file, seconds_to_ns, timer_plan
 
@@ -603,6 +603,8 @@ class ClosedLoopRun:
                 self._write_cpu()
                 outcome.exit_codes = stop_processes(
                     self.processes, exited=lambda name: self._phase(f'{name}_stopped'))
+                if not config.spawn:
+                    stop_server()  # the nodes are gone; its exit would outlast this one's
                 self._phase('nodes_stopped')
                 if self.respawn is not None:
                     outcome.restarts = list(self.respawn.history)

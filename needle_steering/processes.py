@@ -80,6 +80,26 @@ def start_server() -> None:
     forkserver.ensure_running()
 
 
+def stop_server() -> None:
+    """
+    Stop the preloaded server, once every node forked from it has exited (idempotent).
+
+    Left to itself it exits after this process does, tearing down its imports (0.3-0.45 s,
+    during which it still holds the command's stdout and stderr: a pipe from `run` stays
+    open that long). SIGTERM ends it at once: it has no Python handler for it, and it holds
+    nothing to clean up but its socket, which multiprocessing's own stop removes. A later
+    node starts a new server.
+    """
+    from multiprocessing import forkserver
+    server = getattr(forkserver, '_forkserver', None)
+    pid = getattr(server, '_forkserver_pid', None)
+    if pid is None or not hasattr(server, '_stop'):
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(pid, signal.SIGTERM)
+    server._stop()  # closes its pipe, reaps it, removes its socket
+
+
 def _context():
     context = multiprocessing.get_context('forkserver')
     context.set_forkserver_preload(list(PRELOAD))
