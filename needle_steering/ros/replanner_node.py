@@ -393,6 +393,8 @@ class ReplannerNode(Node):
 
     def _ready(self) -> bool:
         t = self._next_ns
+        if not self._measured(t):  # the usual answer within a clock step: checked first
+            return False
         # kappa_max and the duty-cycle relation of boundary t; before any relation came (a
         # bag or an estimator without it, or its first message lost to a late match) the
         # thesis' linear one, which is also what the estimator starts from.
@@ -403,7 +405,7 @@ class ReplannerNode(Node):
         moving = self._in_flight is not None and self._in_flight.kind != 'hold'
         joints_ok = (not moving or t in self._joints
                      or self._joints_sub.get_publisher_count() == 0)
-        return self._measured(t) and kappa_ok and joints_ok
+        return kappa_ok and joints_ok
 
     def _advance(self) -> None:
         if self._next_ns is None:

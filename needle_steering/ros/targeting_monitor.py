@@ -88,8 +88,7 @@ class TargetingMonitor:
         if topic == '/needle/events':
             self._on_event(msg.data)
         elif topic == '/sim/targets':
-            self._targets = np.array([[p.position.x, p.position.y, p.position.z]
-                                      for p in msg.poses], dtype=float).reshape(-1, 3)
+            self._targets = np.array(msg.positions, dtype=float).reshape(-1, 3)
         else:
             self._extend_path(msg)
             if self._targets is not None and len(self._targets):
