@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -77,6 +78,12 @@ def one_run(scene: str, seed: int, bag: Path, timeout_s: float = RUN_TIMEOUT_S,
         contents = read_bag(bag, REPORT_TOPICS)
         run['report'] = report_from_bag(extract_run(contents, load_scene(resolve_scene(scene))))
         run['device'] = device_counts(contents)
+    if (run['exit'] != 0 or run['stalls']) and bag.exists():
+        # Rare events (a stall in some 60 runs, BENCHMARKS.md): keep what shows their cause.
+        kept = Path(tempfile.mkdtemp(prefix='needle-steering-kept-')) / bag.name
+        shutil.copytree(bag, kept)
+        (kept / 'run.stderr').write_text(result.stderr)
+        run['kept'] = str(kept)
     return run
 
 
@@ -122,7 +129,8 @@ def soak(scene: str = DEFAULT_SCENE, runs: int = DEFAULT_RUNS, seed: int = 0,
                 print(f'soak: run {k + 1}/{runs}: exit {run["exit"]}, {run["wall_s"]:.1f} s '
                       f'wall, tracker {run["tracker_messages"]} of {run["tracker_expected"]}, '
                       f'stalls {run["stalls"]}, same report {run["same_report"]}, '
-                      f'device {run.get("device")}',
+                      f'device {run.get("device")}'
+                      + (f'; bag and stderr kept in {run["kept"]}' if 'kept' in run else ''),
                       file=progress, flush=True)
     walls = [r['wall_s'] for r in out]
     first = out[0]['report'] if out else None

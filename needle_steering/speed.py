@@ -72,6 +72,7 @@ def speed(scene: str = DEFAULT_SCENE, seed: int = 0, rounds: int = DEFAULT_ROUND
                    'startup_s': phases.get('endpoints_matched'),
                    'loop_s': run['loop_wall_s'], 'phases': phases,
                    'exits': [sim['exit'], run['exit']], 'stalls': run['stalls'],
+                   'warnings': run['warnings'], 'kept': run.get('kept'),
                    'same_report': (sim['report'] is not None and run['report'] is not None
                                    and agrees(run['report'], sim['report']))}
             out.append(row)
@@ -79,7 +80,9 @@ def speed(scene: str = DEFAULT_SCENE, seed: int = 0, rounds: int = DEFAULT_ROUND
                 print(f'speed: round {k + 1}/{rounds}: simulate {row["simulate_s"]:.2f} s, '
                       f'run {row["run_s"]:.2f} s ({row["ratio"]:.2f}x), start-up '
                       f'{row["startup_s"]} s, loop {row["loop_s"]} s, same report '
-                      f'{row["same_report"]}', file=progress, flush=True)
+                      f'{row["same_report"]}'
+                      + (f'; {"; ".join(row["warnings"])}; bag and stderr kept in {row["kept"]}'
+                         if row['kept'] else ''), file=progress, flush=True)
     return {'scene': scene, 'seed': seed, 'rounds': out}
 
 

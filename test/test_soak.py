@@ -6,6 +6,7 @@ reports is checked on its own.
 """
 
 import copy
+from pathlib import Path
 
 import pytest
 
@@ -50,3 +51,29 @@ def test_two_consecutive_runs_give_the_same_report():
     assert result['passed'] == 2
     assert all(t['reached'] for t in result['report']['targets'])
     assert 'Soak: 2 consecutive' in '\n'.join(soak.markdown(result))
+
+
+def test_a_stalled_run_keeps_its_bag_and_stderr(tmp_path, monkeypatch):
+    """A stall is rare (about one run in 60): the run that had one is kept to look into."""
+    import subprocess
+
+    bag = tmp_path / 'bag'
+
+    def fake_run(*args, **kwargs):
+        (bag / 'logs').mkdir(parents=True)
+        (bag / 'logs' / 'startup.json').write_text('{}')
+        stderr = ('warning: /needle/tracker_status fell silent 1 time(s) for 5 s; the clock '
+                  'went on without it\n')
+        return subprocess.CompletedProcess(args[0], 0, '', stderr)
+
+    monkeypatch.setattr(soak.subprocess, 'run', fake_run)
+    monkeypatch.setattr(soak.tempfile, 'mkdtemp', lambda prefix: str(tmp_path / prefix))
+    run = soak.one_run('biopsy-3d-7-moving', 0, bag)
+    assert run['stalls'] == 1 and run['report'] is None
+    kept = Path(run['kept'])
+    assert (kept / 'logs' / 'startup.json').exists()
+    assert 'tracker_status fell silent' in (kept / 'run.stderr').read_text()
+    bag2 = tmp_path / 'clean'
+    monkeypatch.setattr(soak.subprocess, 'run', lambda *a, **k: subprocess.CompletedProcess(
+        a[0], 0, '', ''))
+    assert 'kept' not in soak.one_run('biopsy-3d-7-moving', 0, bag2)
