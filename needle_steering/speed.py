@@ -8,7 +8,7 @@ gives both walls and their ratio, the run's start-up (to its first clock step), 
 loop and its end (the nodes stopped, the bag closed, the report), from the run's own lines and
 `BAG/logs/startup.json`; and whether the run's report (from its bag) is the in-process one
 (`agrees`: every target reached at the same time, its error within 1e-9 m, the insertion
-length within 1e-6 m, the same duration). Issue 11's bar: the whole run within 2.5x the whole
+length within 1e-9 m, the same duration). Issue 11's bar: the whole run within 2.5x the whole
 simulate, start-up within 3 s.
 """
 
@@ -25,9 +25,9 @@ from .soak import DEFAULT_SCENE, one_run
 
 DEFAULT_ROUNDS = 3
 ERROR_TOLERANCE_M = 1e-9       # issue 11: the reports' errors
-# The truth of a ROS run is apart from the in-process one by the rounding of the commands'
-# durations to whole ns (conversions.command_to_msg): tens of nm of insertion in a run.
-LENGTH_TOLERANCE_M = 1e-6
+# A bag's insertion length is its encoders' forward travel (bag_run), the simulation's exact
+# cut up to the commands' durations in whole ns (conversions.command_to_msg): pm in a run.
+LENGTH_TOLERANCE_M = 1e-9
 
 
 def agrees(ros: dict, simulated: dict) -> bool:
@@ -72,6 +72,7 @@ def speed(scene: str = DEFAULT_SCENE, seed: int = 0, rounds: int = DEFAULT_ROUND
                    'startup_s': phases.get('endpoints_matched'),
                    'loop_s': run['loop_wall_s'], 'phases': phases,
                    'exits': [sim['exit'], run['exit']], 'stalls': run['stalls'],
+                   'warnings': run['warnings'], 'kept': run.get('kept'),
                    'same_report': (sim['report'] is not None and run['report'] is not None
                                    and agrees(run['report'], sim['report']))}
             out.append(row)
@@ -79,7 +80,9 @@ def speed(scene: str = DEFAULT_SCENE, seed: int = 0, rounds: int = DEFAULT_ROUND
                 print(f'speed: round {k + 1}/{rounds}: simulate {row["simulate_s"]:.2f} s, '
                       f'run {row["run_s"]:.2f} s ({row["ratio"]:.2f}x), start-up '
                       f'{row["startup_s"]} s, loop {row["loop_s"]} s, same report '
-                      f'{row["same_report"]}', file=progress, flush=True)
+                      f'{row["same_report"]}'
+                      + (f'; {"; ".join(row["warnings"])}; bag and stderr kept in {row["kept"]}'
+                         if row['kept'] else ''), file=progress, flush=True)
     return {'scene': scene, 'seed': seed, 'rounds': out}
 
 
