@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import math
 import os
 from pathlib import Path
@@ -69,6 +70,13 @@ def check_output(path: str | None, what: str) -> None:
         existing = existing.parent
     if not existing.is_dir() or not os.access(existing, os.W_OK):
         raise BadInput(f'{what} {path}: cannot write there')
+
+
+def write_log_json(path: Path, data: object) -> None:
+    """Write a log's JSON at once (a temporary file renamed): a reader never sees half."""
+    tmp = path.with_suffix(path.suffix + '.tmp')
+    tmp.write_text(json.dumps(data, indent=1) + '\n', encoding='utf8')
+    tmp.replace(path)
 
 
 def scene_path(name: str) -> Path:

@@ -51,7 +51,6 @@ import contextlib
 import dataclasses
 from dataclasses import dataclass, field
 from functools import partial
-import json
 import math
 import os
 from pathlib import Path
@@ -61,7 +60,7 @@ import time
 from typing import IO
 
 
-from .cmdline import BadInput
+from .cmdline import BadInput, write_log_json
 from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F401 (Gate)
                         NODE_SPECS, NodeSpec, TRACKER_STATUS, TRUTH_NODES)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
@@ -69,11 +68,11 @@ from .rosenv import (add_network_arguments, child_environment, choose_domain_id,
 from .processes import (batch_scheduling, cpu_seconds, describe_exit, NodeProcess,
                         stop_processes, stop_server, STOP_GRACE_S)
 from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
+from .run_graph import RunGraph
 from .run_plan import default_params_file, load_params_file, seconds_to_ns, timer_plan
 
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
-TRANSITION_TIMEOUT_S = 30.0    # wall [s] for a managed node to answer a lifecycle transition
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
 SCHEDULING = ('auto', 'batch', 'normal')
@@ -265,14 +264,13 @@ class ClosedLoopRun:
         self.plan = timer_plan(self.scene, self.params, config.delta_s, config.specs,
                                coarse=config.speed is None)
         self.processes: list[NodeProcess] = []
+        self.graph = RunGraph(config.specs, config.namespace, config.log_dir, self._wait)
         self._progress = Progress(progress, self.scene.target_names())
         self._progress_stream = progress
-        self._graph: dict[str, dict] = {}
         self._sim_time_s = 0.0
         self._env: Mapping[str, str] = {}
         self.respawn: Respawner | None = None
         self.live = None  # live.LiveView with --foxglove
-        self.matches = None  # ros/matches.MatchWatcher, once the driver exists
         self.startup_s: float | None = None  # wall [s] from execute() to the first clock step
         self.phases: dict[str, float] = {}  # start-up phase -> wall [s] since execute()
         self._wall0 = time.monotonic()
@@ -296,60 +294,6 @@ class ClosedLoopRun:
             values['budget_fraction'] = 0.0
         return values
 
-    def qualified(self, topic: str) -> str:
-        """Return a topic of ros/graph.py as it is named in this run's graph."""
-        return qualify(topic, self.config.namespace)
-
-    def present(self, driver) -> set[str]:
-        """Return the names of the nodes of this run's namespace in the graph."""
-        namespace = self.config.namespace
-        return {name for name, ns in driver.get_node_names_and_namespaces() if ns == namespace}
-
-    def missing(self, driver) -> list[str]:
-        """
-        Return what the graph still lacks, from the orchestrator's view; [] when connected.
-
-        Every node present with the endpoints of its spec, every topic a node subscribes to
-        published by someone, /clock matched by every node, and every recorded topic matched
-        by as many publishers as the specs promise.
-        """
-        from .ros.qos import TOPIC_TYPES
-        recorded = {self.qualified(t) for t in TOPIC_TYPES}
-        missing = []
-        present = self.present(driver)
-        publishers_of: dict[str, int] = {}
-        for spec in self.config.specs:
-            for topic in spec.publishes:
-                publishers_of[self.qualified(topic)] = (
-                    publishers_of.get(self.qualified(topic), 0) + 1)
-            if spec.name not in present:
-                missing.append(f'node {spec.name} is not in the graph')
-                continue
-            subs, pubs = self._endpoints(driver, spec.name)
-            clock = self.qualified('/clock')
-            missing += [f'{spec.name} does not subscribe to {t}'
-                        for t in [clock] + [self.qualified(t) for t in spec.subscribes]
-                        if t not in subs]
-            missing += [f'{spec.name} does not publish {t}'
-                        for t in map(self.qualified, spec.publishes) if t not in pubs]
-            missing += [f'nobody publishes {t} ({spec.name} subscribes to it)'
-                        for t in sorted(subs) if t in recorded and t != clock
-                        and driver.count_publishers(t) == 0]
-        if driver.clock_subscribers < len(self.config.specs):
-            missing.append(f'/clock matched {driver.clock_subscribers} of '
-                           f'{len(self.config.specs)} subscriptions')
-        for topic, matched in driver.matched_publishers().items():
-            expected = publishers_of.get(topic, 0)
-            if matched < expected:
-                missing.append(f'recording {topic}: matched {matched} of {expected} publishers')
-        return missing
-
-    def reporting(self) -> list[str]:
-        """Return the nodes that report their endpoint matches: the project's own modules."""
-        from .ros.graph import SPECS
-        return [spec.name for spec in self.config.specs
-                if spec.name in SPECS and spec.module == SPECS[spec.name].module]
-
     def batch(self) -> bool:
         """Whether the nodes run under SCHED_BATCH (processes.batch_scheduling)."""
         if self.config.scheduling == 'auto':  # lockstep at full speed: throughput only
@@ -358,104 +302,7 @@ class ClosedLoopRun:
 
     def receipts(self) -> bool:
         """Whether the device acknowledges each command (the project's own device does)."""
-        return 'insertion_device' in self.reporting()
-
-    def unmatched(self) -> list[str]:
-        """
-        Return the endpoints that have not matched their peers yet, as the nodes report them.
-
-        A node started from another module (`--node`) does not report; its peers' reports
-        still cover the pairs it is in.
-        """
-        from .ros.qos import TOPIC_TYPES
-        if self.matches is None:
-            return []
-        return self.matches.unmatched(self.config.specs, TOPIC_TYPES, self.reporting())
-
-    def _endpoints(self, driver, name: str) -> tuple[set[str], set[str]]:
-        namespace = self.config.namespace
-        try:
-            subs = driver.get_subscriber_names_and_types_by_node(name, namespace)
-            pubs = driver.get_publisher_names_and_types_by_node(name, namespace)
-        except Exception:  # noqa: BLE001 - the node left the graph between the two queries
-            return set(), set()
-        return {t for t, _ in subs}, {t for t, _ in pubs}
-
-    def snapshot_graph(self, driver, when: str) -> None:
-        """Add the live endpoints of every node to graph.json in the log directory."""
-        graph = {}
-        for spec in self.config.specs:
-            subs, pubs = self._endpoints(driver, spec.name)
-            if subs or pubs:
-                graph[spec.name] = {'subscribes': sorted(subs), 'publishes': sorted(pubs)}
-        self._graph[when] = graph
-        _write_json(self.config.log_dir / 'graph.json', self._graph)
-
-    # --- Managed nodes ------------------------------------------------------------------------
-
-    def _service(self, name: str, service: str) -> str:
-        return qualify(f'/{name}/{service}', self.config.namespace)
-
-    def is_managed(self, driver, spec: NodeSpec) -> bool | None:
-        """
-        Return whether a node of the run is a lifecycle node (None: not known yet).
-
-        A managed spec's node (the device) offers ~/change_state; a stand-in started in its
-        place (`--node`) is a plain node, whose endpoints are there from the start.
-        """
-        if not spec.managed:
-            return False
-        if spec.name not in self.present(driver):
-            return None
-        with contextlib.suppress(Exception):  # left the graph meanwhile
-            services = {n for n, _ in driver.get_service_names_and_types_by_node(
-                spec.name, self.config.namespace)}
-            if self._service(spec.name, 'change_state') in services:
-                return True
-            _, pubs = self._endpoints(driver, spec.name)
-            if all(self.qualified(t) in pubs for t in spec.publishes):
-                return False
-        return None
-
-    def bring_up(self, driver, spec: NodeSpec) -> None:
-        """
-        Configure and activate a managed node (lifecycle_msgs services), checking its state.
-
-        Its ~/transition_event is recorded: the bag's recorder is matched with it first.
-
-        :raises NodeDied: a node process exited meanwhile
-        :raises RuntimeError: a transition failed or was not answered
-        """
-        from lifecycle_msgs.msg import State, Transition
-        from lifecycle_msgs.srv import ChangeState, GetState
-
-        events = self.qualified(f'/{spec.name}/transition_event')
-        timeout = TRANSITION_TIMEOUT_S
-        if not self._wait(driver, lambda: driver.matched_publishers().get(events, 0) >= 1,
-                          timeout):
-            raise RuntimeError(f'{spec.name}: its transition_event did not match the recorder')
-        change = driver.create_client(ChangeState, self._service(spec.name, 'change_state'))
-        get = driver.create_client(GetState, self._service(spec.name, 'get_state'))
-        try:
-            if not self._wait(driver, lambda: change.service_is_ready() and
-                              get.service_is_ready(), timeout):
-                raise RuntimeError(f'{spec.name}: lifecycle services not available')
-            steps = ((Transition.TRANSITION_CONFIGURE, State.PRIMARY_STATE_INACTIVE),
-                     (Transition.TRANSITION_ACTIVATE, State.PRIMARY_STATE_ACTIVE))
-            for transition, goal in steps:
-                future = change.call_async(ChangeState.Request(
-                    transition=Transition(id=transition)))
-                if not self._wait(driver, future.done, timeout) or not future.result().success:
-                    raise RuntimeError(f'{spec.name}: lifecycle transition {transition} failed')
-                future = get.call_async(GetState.Request())
-                if not self._wait(driver, future.done, timeout):
-                    raise RuntimeError(f'{spec.name}: get_state not answered')
-                state = future.result().current_state
-                if state.id != goal:
-                    raise RuntimeError(f'{spec.name}: in state {state.label}, not {goal}')
-        finally:
-            driver.destroy_client(change)
-            driver.destroy_client(get)
+        return 'insertion_device' in self.graph.reporting()
 
     # --- Processes ----------------------------------------------------------------------------
 
@@ -478,8 +325,8 @@ class ClosedLoopRun:
                            spawn=self.config.spawn, batch=self.batch())
 
     def _write_processes(self) -> None:
-        _write_json(self.config.log_dir / 'processes.json',
-                    [{'name': p.name, 'pid': p.pid, 'argv': p.argv} for p in self.processes])
+        write_log_json(self.config.log_dir / 'processes.json',
+                       [{'name': p.name, 'pid': p.pid, 'argv': p.argv} for p in self.processes])
 
     def check_processes(self) -> bool:
         """
@@ -581,8 +428,8 @@ class ClosedLoopRun:
                                          gated=config.gated,
                                          rejoin_timeout_s=config.startup_timeout_s,
                                          namespace=config.namespace)
-                self.matches = MatchWatcher(driver)
-                self.respawn.attach(driver, self.matches)
+                self.graph.matches = MatchWatcher(driver)
+                self.respawn.attach(driver, self.graph.matches)
                 self._attach_monitors(driver)
                 self._phase('recorder_created')
                 if not config.spawn:
@@ -631,7 +478,7 @@ class ClosedLoopRun:
         times = os.times()
         cpu = {p.name: cpu_seconds(p.pid) for p in self.processes}
         cpu['orchestrator'] = round(times.user + times.system, 2)
-        _write_json(self.config.log_dir / 'cpu.json', cpu)
+        write_log_json(self.config.log_dir / 'cpu.json', cpu)
 
     def _drain(self, driver, dead: str) -> None:
         """
@@ -678,7 +525,7 @@ class ClosedLoopRun:
             if phase not in self.phases and not any(
                     m.startswith((spec.name + ' ', spec.name + ':')) or f'({spec.name} ' in m
                     for m in missing):
-                if what == 'matched' or spec.name in self.present(driver):
+                if what == 'matched' or spec.name in self.graph.present(driver):
                     self._phase(phase)
         return missing
 
@@ -686,7 +533,7 @@ class ClosedLoopRun:
         """Note a phase's wall time since execute() (logs/startup.json; the end's too)."""
         self.phases[name] = round(time.monotonic() - self._wall0, 3)
         if self.config.log_dir.is_dir():  # not before the bag's directory exists
-            _write_json(self.config.log_dir / 'startup.json', self.phases)
+            write_log_json(self.config.log_dir / 'startup.json', self.phases)
 
     def _drive(self, driver, gates: Sequence[str]) -> RunOutcome:
         config, plan = self.config, self.plan
@@ -695,33 +542,33 @@ class ClosedLoopRun:
         # (A node that does not come up is reported with the rest of the graph below.)
         deadline = time.monotonic() + config.startup_timeout_s
         for spec in config.specs:
-            managed = self.is_managed(driver, spec)
+            managed = self.graph.is_managed(driver, spec)
             while managed is None and time.monotonic() < deadline:
                 self._wait(driver, lambda: False, 0.05)
-                managed = self.is_managed(driver, spec)
+                managed = self.graph.is_managed(driver, spec)
             if managed:
                 self._phase(f'{spec.name}_in_graph')
                 try:
-                    self.bring_up(driver, spec)
+                    self.graph.bring_up(driver, spec)
                 except RuntimeError as exc:
                     return RunOutcome('not_connected', str(exc))
                 self._phase(f'{spec.name}_active')
         # Connected: the orchestrator's view of the graph is complete, and so is every node's
         # own (each endpoint matched with its peers, as the nodes report: ros/matches.py). A
         # message sent before its subscriber matched would be lost to it and hold the clock.
-        if not self._wait(driver, lambda: not self._note_nodes(driver, self.missing(driver)),
+        if not self._wait(driver, lambda: not self._note_nodes(driver, self.graph.missing(driver)),
                           max(deadline - time.monotonic(), 0.0)):
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: '
-                              + '; '.join(self.missing(driver)))
+                              + '; '.join(self.graph.missing(driver)))
         self._phase('graph_connected')
-        if not self._wait(driver, lambda: not self.missing(driver) and not self._note_nodes(
-                driver, self.unmatched(), 'matched'), max(deadline - time.monotonic(), 0.0)):
-            missing = self.missing(driver) + self.unmatched()
+        if not self._wait(driver, lambda: not self.graph.missing(driver) and not self._note_nodes(
+                driver, self.graph.unmatched(), 'matched'), max(deadline - time.monotonic(), 0.0)):
+            missing = self.graph.missing(driver) + self.graph.unmatched()
             return RunOutcome('not_connected', 'the graph did not connect within '
                               f'{config.startup_timeout_s:g} s: ' + '; '.join(missing))
         self._phase('endpoints_matched')
-        self.snapshot_graph(driver, 'connected')
+        self.graph.snapshot_graph(driver, 'connected')
         self.startup_s = time.monotonic() - self._wall0
         timeout_ns = seconds_to_ns(config.timeout_s)
         gates = [topic for topic in gates if config.gated and topic in plan.gate_periods_ns]
@@ -802,7 +649,7 @@ class ClosedLoopRun:
         wall = time.monotonic() - start
         self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start), force=True)
         self._progress.finish()
-        self.snapshot_graph(driver, 'end')
+        self.graph.snapshot_graph(driver, 'end')
         message = ('procedure done' if status == 'done'
                    else f'timed out at {config.timeout_s:g} s simulated before procedure_done')
         return RunOutcome(status, message, sim_time_s=t / NS_PER_S, wall_time_s=wall,
@@ -826,9 +673,3 @@ def _spin(executor, stop: threading.Event) -> None:
                 if stop.is_set() or not executor.context.ok():
                     break  # a last event lost as the run stops (see ros/node_main.spin)
                 raise
-
-
-def _write_json(path: Path, data: object) -> None:
-    tmp = path.with_suffix(path.suffix + '.tmp')
-    tmp.write_text(json.dumps(data, indent=1) + '\n', encoding='utf8')
-    tmp.replace(path)
