@@ -49,6 +49,8 @@ The parts it is made of, one responsibility each:
 - `target_motion`: the targets' and obstacles' motion predicted from their tracked history;
 - `steering_law`: how far kappa_max is trusted (kappa_low, the reserve) and the
   turn-then-straight path each interval replans;
+- `final_approach`: the last interval's single arc, its verification an interval later
+  and the lead beyond the predicted target;
 - this module: the MT-RRT_3D script (5.4) and the goals, plans and commands it drives.
 
 Messages in, messages out: tracked poses and anatomy go in through `observe_tip`,
@@ -74,6 +76,7 @@ import numpy as np
 from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasurement
 from .duty_cycle import DutyCycleModel
 from .entry_choice import entry_starts, has_entry_choice, nearest_entry
+from .final_approach import aim_beyond, final_arc, plan_end, ReachVerifier
 from .kinematics import (arc_local_position, arc_points, arc_to_point, arc_transform,
                          interval_profile, make_pose, reachable)
 from .multi_target import entry_pose, retraction_states
@@ -320,9 +323,9 @@ class ReplanningProcedure:
         self._script = (self._script_multi() if strategy == 'multi'
                         else self._script_sequential())
         self._script_done = False
-        # Final approaches not verified yet, in order: [target, end, from the entry, lead,
-        # the tip estimate at the end (None before it)].
-        self._pending: list[list] = []
+        self._reach = ReachVerifier(scene.target_radius, cfg.reach_fraction,
+                                    cfg.verify_window_s, self._delta, cfg.lead_after,
+                                    cfg.lead_noise, cfg.max_lead)
         self._approach_depth = 0.0
         self._done = False
         self._issued_insert = False
@@ -333,7 +336,6 @@ class ReplanningProcedure:
         self._roll_nest = 0.0
         self._t_next = 0.0
         self._events: list[Event] = []
-        self._leads: list[float] = []
         self.replan_latencies: list[float] = []
 
     # -- public state -------------------------------------------------------------------------
@@ -430,11 +432,9 @@ class ReplanningProcedure:
         if issued.cmd.kind == 'retract' and self._est.run is not None and \
                 self._est.run.end is not None and abs(self._est.run.end - stamp) <= _EPS_T:
             self._est.run.end = None
-        taken = [p for p in self._pending if abs(p[1] - (stamp + self._delta)) <= _EPS_T]
-        if taken:
+        j = self._reach.take_back(stamp + self._delta)
+        if j is not None:
             # Its final approach, not verified yet: approach the target again.
-            j = taken[0][0]
-            self._pending.remove(taken[0])
             self._unvisited.add(j)
             if self._goal is not None and self._goal.target == j:
                 self._goal.final_issued = False
@@ -515,42 +515,15 @@ class ReplanningProcedure:
             self._x_nest = self._est.shaft.pose(self._depth_nest, self._est.roll_now)
 
     def _verify_reach(self, now: float, estimate: np.ndarray) -> None:
-        """
-        Declare each final approach reached or missed once the target is seen around its end.
-
-        At the end of an approach the newest target samples are a latency old, and a target
-        the needle pushes was still moving ahead: the prediction at the end lags the push (by
-        some 0.3 mm along the needle, biopsy-3d-7-clinical). So the tip estimate of the end is
-        kept and compared, one interval later, with where the target was at the end seen
-        from the samples on both sides of it (`MotionPredictor.around`); the prediction when
-        the tracker gave no samples there.
-        """
-        for pending in self._pending:
-            if pending[4] is None and now >= pending[1] - _EPS_T:
-                pending[4] = estimate.copy()
-        w = self._cfg.verify_window_s
-        while self._pending and self._pending[0][4] is not None:
-            j, end, from_entry, lead, tip = self._pending[0]
-            if self._targets.latest_stamp < end + w and now < end + 2.0 * self._delta - _EPS_T:
-                return      # not seen after the end yet
-            target = self._targets.around(end, w) if self._targets.count else None
-            if target is None:
-                target = self._targets.predict(end)
-            self._pending.pop(0)
-            self._verify_one(now, j, end, from_entry, lead, tip, target[j])
-
-    def _verify_one(self, now: float, j: int, end: float, from_entry: bool, lead: float,
-                    tip: np.ndarray, target: np.ndarray) -> None:
-        error = float(np.linalg.norm(tip[:3, 3] - target))
-        # What a near miss fell short along the needle: the lead it would have needed.
-        if error <= 2.0 * self._scene.target_radius:
-            self._leads.append(lead + float((target - tip[:3, 3]) @ tip[:3, 2]))
-        if error <= self._cfg.reach_fraction * self._scene.target_radius:
-            self._events.append(Event('target_reached', end, self._names[j],
-                                      {'estimated_error_m': error}))
-            return
-        self._unvisited.add(j)
-        self._failed(j, from_entry, 'missed', now, error)
+        """Declare each final approach reached or missed (`ReachVerifier.verify`)."""
+        for verdict in self._reach.verify(now, estimate, self._targets):
+            j = verdict.target
+            if verdict.reached:
+                self._events.append(Event('target_reached', verdict.end, self._names[j],
+                                          {'estimated_error_m': verdict.error}))
+                continue
+            self._unvisited.add(j)
+            self._failed(j, verdict.from_entry, 'missed', now, verdict.error)
 
     # -- commands -----------------------------------------------------------------------------
 
@@ -622,7 +595,7 @@ class ReplanningProcedure:
             self._goal = None
         moving = in_flight is not None and in_flight.kind != 'hold'
         if self._script_done and not moving and self._depth_nest <= _EPS_D and not self._done \
-                and not self._pending:
+                and not self._reach.pending:
             self._done = True
             self._events.append(Event('procedure_done', self._t_next - self._delta))
         return self._issue_hold()
@@ -1052,78 +1025,22 @@ class ReplanningProcedure:
 
     def _final_approach(self, j: int, goal: np.ndarray, rest: float,
                         previous: _Plan | None = None) -> IntervalCommand:
-        """
-        Return the last interval: the single arc that stops the tip at the target.
-
-        This step cannot be corrected any more, so its duty cycle comes from the best
-        estimate of kappa_max, not from the low one that makes the others over-steer. When
-        the new estimate leaves no such arc, the arc to where the previous plan ended, then
-        the arc that ends nearest the target (best effort).
-        """
-        kappa = self._curv.final()
-        lead = self._lead()
-        if lead > 0.0:
-            ahead = goal - self._x_nest[:3, 3]
-            goal = goal + lead * ahead / max(float(np.linalg.norm(ahead)), _EPS_D)
+        """Issue the last interval (`final_approach.final_arc`), aimed the lead beyond."""
+        lead = self._reach.lead()
+        goal = aim_beyond(self._x_nest, goal, lead)
         longest = 1.2 * max(rest, self._cfg.final_stretch * self._step)
-        arcs = self._single(self._x_nest, goal, kappa, strict=False)
-        exact = arcs is not None and arcs[0][0] <= longest
-        if not exact and previous is not None and previous.arcs:
-            end = previous.start
-            for arc in previous.arcs:
-                end = end @ arc_transform(*arc)
-            arcs = self._single(self._x_nest, end[:3, 3], kappa, strict=False)
-            exact = arcs is not None and arcs[0][0] <= longest
-            goal = end[:3, 3] if exact else goal
-        if not exact:
-            arcs, _ = self._closest_arc(self._x_nest, goal, kappa, longest)
-        if arcs is None:
-            arcs = [(0.0, 0.0, 0.0)]
-        length, curvature, phi = arcs[0]
-        alpha = self._curv.alpha_for(curvature)
-        if exact:
-            # The duty cycle's straight spins lag the equivalent arc (by up to a few hundredths
-            # of a millimetre): aim off by what the duty-cycled motion would miss.
-            aim = goal
-            for _ in range(2):
-                probe = IntervalCommand(self._t_next, self._delta, 'insert', length, phi, alpha)
-                end = self._x_nest @ turn(phi) @ command_motion(probe, self._curv.still)
-                aim = aim + (goal - end[:3, 3])
-                better = self._single(self._x_nest, aim, kappa, strict=False)
-                if better is None:
-                    break
-                length, curvature, phi = better[0]
-                alpha = self._curv.alpha_for(curvature)
+        previous_end = (plan_end(previous.start, previous.arcs)
+                        if previous is not None and previous.arcs else None)
+        length, curvature, phi, alpha = final_arc(
+            self._x_nest, goal, self._curv.final(), longest, previous_end, self._single,
+            self._closest_arc, self._curv, self._t_next, self._delta)
         self._display = (self._x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
-        self._pending.append([j, self._t_next + self._delta, self._goal.from_entry, lead, None])
+        self._reach.expect(j, self._t_next + self._delta, self._goal.from_entry, lead)
         self._unvisited.discard(j)
         self._approach_depth = self._depth_nest + length
         return self._issue('insert', length, phi, alpha)
-
-    def _lead(self) -> float:
-        """
-        Return how far beyond the predicted target final approaches aim [m].
-
-        Tissue pushes a target ahead of the needle as the tip nears it, so an approach aimed
-        at where the target is seen stops short along the needle. Every verified approach
-        that ended near the target (within two target radii: a far miss went wrong for
-        other reasons) says how much lead it would have needed (the lead it had plus the
-        estimated shortfall along the needle axis); the lead is their median less its
-        standard error (nothing while the shortfalls are within their noise, nor before
-        `lead_after` of them), never negative: the needle pushes, it does not pull. Measured
-        after the approach (`_verify_reach`), one shortfall is already worth following: the
-        first target is otherwise missed and given up before the lead is learnt.
-        """
-        if len(self._leads) < self._cfg.lead_after:
-            return 0.0
-        needs = np.array(self._leads[-20:])
-        sem = 1.25 * max(float(np.std(needs)), self._cfg.lead_noise) / math.sqrt(needs.size)
-        need = float(np.median(needs))
-        # A lead beyond the noise is followed whole: one less its standard error stopped
-        # short by that error on every approach (0.3 mm, biopsy-3d-7-clinical).
-        return float(np.clip(need, 0.0, self._cfg.max_lead)) if need > sem else 0.0
 
     def _step_along(self, plan: _Plan, step: float) -> IntervalCommand:
         """
@@ -1205,7 +1122,7 @@ class ReplanningProcedure:
 
     def _open(self) -> bool:
         """Whether targets are left: unvisited, or approached and not verified yet."""
-        return bool(self._unvisited or self._pending)
+        return bool(self._unvisited or self._reach.pending)
 
     def _script_multi(self):
         """MT-RRT_3D on current positions (5.4); yields goals, receives their outcomes."""
