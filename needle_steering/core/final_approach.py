@@ -9,11 +9,14 @@ compared with where the target was then: within `reach_fraction` of the target r
 reached, else missed and tried again later.
 
 - `final_arc`: the arc (and duty cycle) of the last interval;
+- `HorizonError`: how far the targets' predictions a final approach's horizon ahead erred,
+  measured once the tracker saw those instants (it sets how long the last interval is);
 - `ReachVerifier`: the approaches not verified yet, their verdicts and the lead.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 import math
 from typing import Callable
@@ -95,6 +98,52 @@ def final_arc(start: np.ndarray, goal: np.ndarray, kappa: float, longest: float,
             length, curvature, phi = better[0]
             alpha = curv.alpha_for(curvature)
     return length, curvature, phi, alpha
+
+
+class HorizonError:
+    """
+    The error of the targets' predictions a final approach's horizon ahead, as it turned out.
+
+    Every update predicts where the targets will be when a final approach planned now would
+    end; once the tracker has seen that instant on both sides (`MotionPredictor.around`),
+    the prediction's error is kept. Their root mean square says how far the last interval
+    must be able to correct sideways: a periodic motion is predicted to some 0.04 mm, a
+    breathing that varies breath by breath and a target the needle pushes to 0.5-1 mm.
+
+    :param window_s: the targets are seen from their samples within this of an instant [s]
+    :param memory: the errors kept (per target and instant)
+    """
+
+    def __init__(self, window_s: float, memory: int = 200) -> None:
+        """Start with nothing predicted and nothing measured."""
+        self._window = float(window_s)
+        self._due: deque[tuple[float, np.ndarray]] = deque()
+        self._errors: deque[float] = deque(maxlen=memory)
+
+    @property
+    def count(self) -> int:
+        """The errors measured so far (kept)."""
+        return len(self._errors)
+
+    def predicted(self, t: float, points: np.ndarray) -> None:
+        """Take the targets predicted for time t [s], (n, 3) [m]."""
+        if not self._due or t > self._due[-1][0] + _EPS_T:
+            self._due.append((float(t), np.array(points, dtype=float)))
+
+    def resolve(self, targets: MotionPredictor) -> None:
+        """Measure the predictions whose instant the tracker has seen on both sides."""
+        while self._due and targets.count and \
+                self._due[0][0] + self._window <= targets.latest_stamp:
+            t, points = self._due.popleft()
+            seen = targets.around(t, self._window)
+            if seen is not None and seen.shape == points.shape:
+                self._errors.extend(np.linalg.norm(seen - points, axis=1).tolist())
+
+    def rms(self) -> float:
+        """Return the root mean square of the errors measured [m] (0 before any)."""
+        if not self._errors:
+            return 0.0
+        return math.sqrt(float(np.mean(np.square(self._errors))))
 
 
 @dataclass

@@ -76,7 +76,7 @@ import numpy as np
 from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasurement
 from .duty_cycle import DutyCycleModel
 from .entry_choice import entry_starts, has_entry_choice, nearest_entry
-from .final_approach import aim_beyond, final_arc, plan_end, ReachVerifier
+from .final_approach import aim_beyond, final_arc, HorizonError, plan_end, ReachVerifier
 from .kinematics import (arc_local_position, arc_points, arc_to_point, arc_transform,
                          interval_profile, make_pose, reachable)
 from .multi_target import entry_pose, retraction_states
@@ -114,6 +114,9 @@ class ProcedureConfig:
         arc, planned against the target predicted 2 s ahead, corrects kappa l^2 / 2 sideways
         (kappa 18 /m: 0.35 mm at 1.25 v Delta, 0.9 mm at 2; biopsy-3d-7-clinical seeds 0-49 with
         max_entry_failures 5: reached 323/350 -> 342/350, insertion 80.7 -> 76.6 cm)
+    :param stretch_sigmas: the last interval is long enough to correct this many times the
+        root mean square error of the targets' predictions 2 s ahead, as measured
+        (`ReplanningProcedure._final_length`), within v Delta and `final_stretch` v Delta
     :param goal_radius: goal region of the replanning ST-IRRT [m]; its connect-to-goal aims
         at the target's centre
     :param rrt: forest of each interval's ST-IRRT and of a new branch
@@ -180,6 +183,7 @@ class ProcedureConfig:
     reserve_gain: float = 2.0
     kappa_reserve: float = 0.95
     final_stretch: float = 2.0
+    stretch_sigmas: float = 2.0
     goal_radius: float = 2e-4
     rrt: RRTConfig = RRTConfig(trees=16, max_iterations=100, quorum=0.5, goal_fraction=0.0)
     entry_rrt: RRTConfig = RRTConfig(trees=64, max_iterations=200, quorum=0.75,
@@ -326,6 +330,7 @@ class ReplanningProcedure:
         self._reach = ReachVerifier(scene.target_radius, cfg.reach_fraction,
                                     cfg.verify_window_s, self._delta, cfg.lead_after,
                                     cfg.lead_noise, cfg.max_lead)
+        self._horizon = HorizonError(cfg.verify_window_s)
         self._approach_depth = 0.0
         self._done = False
         self._issued_insert = False
@@ -677,9 +682,38 @@ class ReplanningProcedure:
         return self._curv.reach(0 if j is None else int(self._attempts[j]))
 
     def _intervals_for(self, length: float) -> int:
-        """Intervals needed to insert `length` [m], the last up to final_stretch v Delta."""
-        return max(1, int(math.ceil(length / self._step - (self._cfg.final_stretch - 1.0)
+        """Intervals needed to insert `length` [m], the last `_final_length` long."""
+        return max(1, int(math.ceil((length - self._final_length()) / self._step + 1.0
                                     - 1e-9)))
+
+    def _final_length(self) -> float:
+        """
+        Return how long the last interval of an insertion is [m].
+
+        Its one arc, planned against the target predicted about 2 s ahead, corrects kappa
+        l^2 / 2 sideways; long enough for `stretch_sigmas` times the root mean square error
+        those predictions turned out to have (`HorizonError`), between v Delta and
+        `final_stretch` v Delta. A long last interval also carries the error of kappa_max
+        further (with final_stretch 2 always, the ideal world's mean error rose from 0.14
+        to 0.17 mm); an even share (v Delta) corrects only 0.2 mm at kappa 15 1/m, so
+        that the clinical world's final approaches mostly fell back on the plan made an
+        interval earlier, against a prediction 3 s ahead.
+        """
+        sigma = self._horizon.rms()
+        kappa = max(self._curv.final(), 1e-6)
+        length = math.sqrt(2.0 * self._cfg.stretch_sigmas * sigma / kappa)
+        return min(max(length, self._step), self._cfg.final_stretch * self._step)
+
+    def _share(self, rest: float, left: int) -> float:
+        """
+        Return the next interval's length when `left` intervals share `rest` [m].
+
+        The last one is kept `_final_length` long.
+        """
+        if left <= 1:
+            return rest
+        per = (rest - self._final_length()) / (left - 1)
+        return per if per >= 0.5 * self._step else rest / left
 
     def _goal_at(self, j: int, length: float) -> np.ndarray:
         """Target j predicted when a path of `length` [m] from X_nest would reach it."""
@@ -846,7 +880,7 @@ class ReplanningProcedure:
         if left == 1:
             return self._final_approach(j, self._targets.predict(self._t_next + self._delta)[j],
                                         rest)
-        return self._step_along(self._plan, rest / left)
+        return self._step_along(self._plan, self._share(rest, left))
 
     @staticmethod
     def _path_arcs(start: np.ndarray, arcs: list) -> tuple:
@@ -913,7 +947,11 @@ class ReplanningProcedure:
         """
         if goal.arrival is not None:
             left = max(1, int(round((goal.arrival - self._t_next) / self._delta)) + 1)
-            if left == 1 or 0.5 * self._step <= rest / left <= 1.5 * self._step:
+            # The intervals before the last share what the last's stretch leaves: an even
+            # share put the check's edge where two intervals are left (15 mm), and the
+            # arrival re-fixed there moved the target aimed at by millimetres.
+            share = (rest - self._final_length()) / max(left - 1, 1)
+            if left == 1 or (0.5 * self._step <= rest / left and share <= 1.5 * self._step):
                 return left
         left = self._still_arrival(goal.target, self._intervals_for(rest), rest)
         goal.arrival = self._t_next + (left - 1) * self._delta
@@ -936,7 +974,11 @@ class ReplanningProcedure:
         j = goal.target
         previous = self._plan if self._plan is not None and self._plan.target == j else None
         self._plan = previous
-        soon = self._targets.predict(self._t_next + self._delta)[j]
+        # The prediction a final approach planned now would aim at, to be measured later.
+        self._horizon.resolve(self._targets)
+        soon_all = self._targets.predict(self._t_next + self._delta)
+        self._horizon.predicted(self._t_next + self._delta, soon_all)
+        soon = soon_all[j]
         rest = self._length(previous.arcs) if previous else float(
             arc_to_point(self._x_nest, soon, self._planar).length)
         left = self._commit(goal, rest)
@@ -963,7 +1005,7 @@ class ReplanningProcedure:
                     arcs is None or arcs[0][0] <= 0.0:
                 return None
             self._plan = _Plan(j, False, self._x_nest, arcs)
-        return self._step_along(self._plan, self._length(self._plan.arcs) / left)
+        return self._step_along(self._plan, self._share(self._length(self._plan.arcs), left))
 
     def _target_speed(self, j: int, t: float) -> float:
         """Return the predicted speed of target j at time t [m/s]."""
@@ -1028,7 +1070,9 @@ class ReplanningProcedure:
         """Issue the last interval (`final_approach.final_arc`), aimed the lead beyond."""
         lead = self._reach.lead()
         goal = aim_beyond(self._x_nest, goal, lead)
-        longest = 1.2 * max(rest, self._cfg.final_stretch * self._step)
+        # The plan's rest is short by an interval the device refused: the chord counts too.
+        longest = 1.2 * max(rest, self._final_length(),
+                            float(np.linalg.norm(goal - self._x_nest[:3, 3])))
         previous_end = (plan_end(previous.start, previous.arcs)
                         if previous is not None and previous.arcs else None)
         length, curvature, phi, alpha = final_arc(
