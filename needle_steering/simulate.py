@@ -25,6 +25,7 @@ import sys
 import time
 
 import numpy as np
+import yaml
 
 from .cmdline import BadInput, check_output, resolve_scene
 from .core.plan import write_json_atomic
@@ -67,8 +68,8 @@ class RunResult:
 
 
 @functools.lru_cache(maxsize=None)
-def _scene(path: str, world: str | None = None) -> Scene:
-    return load_scene(path, world)
+def _scene(path: str, world: str | None = None, world_keys: tuple = ()) -> Scene:
+    return load_scene(path, world, world_keys)
 
 
 def _run_closed_loop(scene: Scene, strategy: str, seed: int, delta: float):
@@ -122,16 +123,18 @@ def _failed(strategy: str, seed: int, wall_s: float, error: str) -> RunResult:
 
 def simulate_one(task: tuple) -> RunResult:
     """
-    Run one seeded closed loop: task (scene, strategy, seed, delta, keep_path[, world]).
+    Run one seeded closed loop: task (scene, strategy, seed, delta, keep_path[, world[, keys]]).
 
-    delta is in seconds, world a preset name or None (the scene's). A run that raises comes
-    back as a RunResult with `error` set, so one bad seed does not hide the others.
+    delta is in seconds, world a preset name or None (the scene's), keys (key path, value)
+    pairs set over the scene's world keys. A run that raises comes back as a RunResult with
+    `error` set, so one bad seed does not hide the others.
     """
     scene_file, strategy, seed, delta, keep_path, *rest = task
     world = rest[0] if rest else None
+    keys = tuple(rest[1]) if len(rest) > 1 else ()
     t0 = time.perf_counter()
     try:
-        record = _run_closed_loop(_scene(scene_file, world), strategy, seed, delta)
+        record = _run_closed_loop(_scene(scene_file, world, keys), strategy, seed, delta)
         return reduce_record(record, time.perf_counter() - t0, keep_path)
     except Exception as exc:  # noqa: BLE001 - reported per seed, the run exits 1
         return _failed(strategy, seed, time.perf_counter() - t0,
@@ -140,7 +143,8 @@ def simulate_one(task: tuple) -> RunResult:
 
 def simulate_runs(scene_file: str, strategies: Sequence[str], seeds: Sequence[int],
                   delta: float = 1.0, jobs: int | None = None, keep_paths: bool = False,
-                  progress=None, world: str | None = None) -> dict[str, list[RunResult]]:
+                  progress=None, world: str | None = None,
+                  world_keys: Sequence[tuple[str, object]] = ()) -> dict[str, list[RunResult]]:
     """
     Run every strategy with every seed; return the results per strategy, in seed order.
 
@@ -152,8 +156,10 @@ def simulate_runs(scene_file: str, strategies: Sequence[str], seeds: Sequence[in
     :param keep_paths: keep every run's executed path (memory: about 1 MB per run)
     :param progress: a text stream for one line per finished run, or None
     :param world: a world preset overriding the scene's (docs/world.md); None: the scene's
+    :param world_keys: (key path, value) pairs set over the scene's world keys (--world-key)
     """
-    tasks = [(scene_file, strategy, int(seed), float(delta), keep_paths, world)
+    keys = tuple((str(path), value) for path, value in world_keys)
+    tasks = [(scene_file, strategy, int(seed), float(delta), keep_paths, world, keys)
              for strategy in strategies for seed in seeds]
     jobs = min(2, len(tasks)) if jobs is None else min(jobs, len(tasks))
     results = []
@@ -194,6 +200,7 @@ def summarize(results: Sequence[RunResult]) -> dict:
     Return the statistics over runs of one strategy.
 
     Per target: reached count, targeting error mean and max over the runs that reached it;
+    over every reached target of every run: the error's mean, p95 and max;
     insertion length mean/min/max [m]; the worst obstacle clearance [m] and its seed;
     replanning latency p50/p95/max over every replanning of every run [s]; wall times [s].
     """
@@ -218,6 +225,7 @@ def summarize(results: Sequence[RunResult]) -> dict:
         'reached': sum(t['reached'] for t in targets),
         'attempted': sum(t['runs'] for t in targets),
         'error_mean_m': float(np.mean(all_errors)) if all_errors else None,
+        'error_p95_m': float(np.percentile(all_errors, 95.0)) if all_errors else None,
         'error_max_m': float(np.max(all_errors)) if all_errors else None,
         'insertion_length_m': ((float(lengths.mean()), float(lengths.min()),
                                 float(lengths.max())) if len(lengths) else None),
@@ -249,7 +257,8 @@ def format_summary(summary: dict, strategy: str) -> str:
     rate = summary['reached'] / summary['attempted'] if summary['attempted'] else 0.0
     lines.append(f'  reach rate {summary["reached"]}/{summary["attempted"]} '
                  f'({rate * 100:.1f} %), targeting error mean {_mm(summary["error_mean_m"])} '
-                 f'mm, max {_mm(summary["error_max_m"])} mm')
+                 f'mm, p95 {_mm(summary.get("error_p95_m"))} mm, max '
+                 f'{_mm(summary["error_max_m"])} mm')
     if summary['insertion_length_m'] is not None:
         mean, low, high = summary['insertion_length_m']
         lines.append(f'  insertion length mean {mean * 100:.2f} cm '
@@ -421,6 +430,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--world', metavar='PRESET',
                         help='world preset overriding the scene\'s: ideal, clinical or hard '
                         '(docs/world.md; the controllers never see it)')
+    parser.add_argument('--world-key', action='append', default=[], metavar='KEY=VALUE',
+                        help='set one world key over the scene\'s and the preset\'s, e.g. '
+                        'tracker.dof=5 (repeatable; docs/world.md)')
     parser.add_argument('--compare', action='store_true',
                         help='run both strategies with the same seeds (ignores --strategy)')
 
@@ -438,23 +450,45 @@ def _check_args(args: argparse.Namespace) -> None:
     check_output(args.plot, '--plot')
 
 
+def world_keys(texts: Sequence[str]) -> tuple[tuple[str, object], ...]:
+    """
+    Return the (key path, value) pairs of --world-key KEY=VALUE options, values read as YAML.
+
+    The key paths and values are checked when the scene is loaded (a SceneError naming
+    world.KEY); a text without '=' is a BadInput.
+    """
+    pairs = []
+    for text in texts:
+        path, sep, value = text.partition('=')
+        if not sep or not path.strip():
+            raise BadInput(f'--world-key: expected KEY=VALUE (e.g. tracker.dof=5), got {text!r}')
+        try:
+            pairs.append((path.strip(), yaml.safe_load(value)))
+        except yaml.YAMLError:
+            raise BadInput(f'--world-key {path.strip()}: cannot read the value {value!r}') \
+                from None
+    return tuple(pairs)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run `needle-steering simulate`; print the summary; return the exit code."""
     _check_args(args)
     scene_file = resolve_scene(args.scene)
     world = getattr(args, 'world', None)
-    scene = load_scene(scene_file, world)
+    keys = world_keys(getattr(args, 'world_key', None) or [])
+    scene = load_scene(scene_file, world, keys)
     strategies = STRATEGIES if args.compare else (args.strategy,)
     seeds = list(range(args.seed, args.seed + args.runs))
     jobs = min(2, args.runs * len(strategies)) if args.jobs is None else args.jobs
     keep = args.plot is not None and args.runs == 1 and not args.compare
     print(f'scene {scene.name} ({scene.dimension}D), {args.runs} run(s) per strategy '
           f'(seeds {seeds[0]}..{seeds[-1]}), delta {args.delta:g} s, {jobs} job(s), '
-          f'world {scene.world.preset}', flush=True)
+          f'world {scene.world.preset}'
+          + ''.join(f', {path}={value}' for path, value in keys), flush=True)
     t0 = time.perf_counter()
     progress = sys.stderr if sys.stderr.isatty() else None
     results = simulate_runs(scene_file, strategies, seeds, args.delta, jobs, keep, progress,
-                            world)
+                            world, keys)
     wall = time.perf_counter() - t0
     failed = [r for rs in results.values() for r in rs if r.error]
     for r in failed:
@@ -474,6 +508,8 @@ def run(args: argparse.Namespace) -> int:
         doc = {'scene': scene.name, 'strategy': strategies[0], 'world': scene.world.preset,
                'retries': summarize(results[strategies[0]])['retries'],
                'runs': [r.report for r in results[strategies[0]]]}
+        if keys:
+            doc['world_keys'] = dict(keys)
         if args.compare:
             doc['compare'] = {'strategy': 'sequential',
                               'runs': [r.report for r in results['sequential']],

@@ -128,3 +128,54 @@ def test_simulate_runs_the_world_given_and_reports_retries(tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc['world'] == 'clinical' and doc['runs'][0]['world'] == 'clinical'
     assert doc['retries'] == doc['runs'][0]['retries'] >= 0
+
+
+def test_world_keys_set_one_key_over_the_preset():
+    doc = _doc('biopsy-3d-7-clinical')
+    world = parse_scene(doc, world='ideal', world_keys=(('tracker.dof', 5),)).world
+    assert world.preset == 'ideal' and world.tracker.dof == 5 and world.given == ('tracker.dof',)
+    rest = world.to_dict()
+    ideal = parse_scene(doc, world='ideal').world.to_dict()
+    assert rest.pop('tracker').pop('dof') == 5 and ideal.pop('tracker').pop('dof') == 6
+    assert rest == ideal
+    # Over the file's own keys, top-level and nested alike; the file's others stay.
+    doc['world'] = {'preset': 'hard', 'duty_cycle_power': 1.1, 'tracker': {'latency_s': 0.05}}
+    world = parse_scene(doc, world_keys=(('duty_cycle_power', 1.3),
+                                         ('tracker.dropout_rate', 0.02))).world
+    assert (world.duty_cycle_power, world.tracker.latency_s, world.tracker.dropout_rate) == (
+        1.3, 0.05, 0.02)
+    assert doc['world'] == {'preset': 'hard', 'duty_cycle_power': 1.1,
+                            'tracker': {'latency_s': 0.05}}   # the document is not changed
+
+
+@pytest.mark.parametrize('keys, path', [((('tracker.dfo', 5),), 'world.tracker.dfo'),
+                                        ((('preset', 'hard'),), 'world.preset'),
+                                        ((('tracker.dof', 4),), 'world.tracker.dof'),
+                                        ((('kappa0_error', 'a'),), 'world.kappa0_error')])
+def test_a_bad_world_key_names_its_path(keys, path):
+    with pytest.raises(SceneError) as info:
+        load_scene(SCENES / 'biopsy-3d-7-moving.yaml', world_keys=keys)
+    assert info.value.key_path == path
+
+
+def test_simulate_world_key_runs_one_key_alone(tmp_path, capsys):
+    out = tmp_path / 'runs.json'
+    assert main(['simulate', str(SCENES / 'short-3d-2.yaml'), '--world', 'ideal',
+                 '--world-key', 'tracker.latency_s=0.08', '--jobs', '1',
+                 '--json', str(out)]) == 0
+    text = capsys.readouterr().out
+    assert 'world ideal, tracker.latency_s=0.08' in text and ', p95 ' in text
+    doc = json.loads(out.read_text())
+    assert doc['world'] == 'ideal' and doc['world_keys'] == {'tracker.latency_s': 0.08}
+
+
+@pytest.mark.parametrize('bad, message', [('dof', '--world-key: expected KEY=VALUE'),
+                                          ('tracker.dof=4', 'world.tracker.dof: expected 5 or 6'),
+                                          ('kappa0=0.1', 'world.kappa0: unknown key')])
+def test_simulate_refuses_a_bad_world_key_before_writing(bad, message, tmp_path, capsys):
+    out = tmp_path / 'runs.json'
+    assert main(['simulate', str(SCENES / 'short-3d-2.yaml'), '--world-key', bad,
+                 '--json', str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and message in err
+    assert list(tmp_path.iterdir()) == []

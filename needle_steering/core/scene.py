@@ -569,11 +569,13 @@ def _yaml_message(exc: yaml.YAMLError) -> str:
     return f'YAML error: {exc}'
 
 
-def load_scene(path: str | os.PathLike, world: str | None = None) -> Scene:
+def load_scene(path: str | os.PathLike, world: str | None = None, world_keys=()) -> Scene:
     """
     Read, validate and return the scene in a YAML file.
 
     :param world: a world preset overriding the file's `world.preset` (the CLI's --world)
+    :param world_keys: (key path, value) pairs set over the file's `world` keys, e.g.
+        (('tracker.dof', 5),) (the CLI's --world-key)
     :raises SceneError: for a file that cannot be read or a scene that breaks a rule
     """
     source = os.fsdecode(os.fspath(path))
@@ -597,7 +599,7 @@ def load_scene(path: str | os.PathLike, world: str | None = None) -> Scene:
         raise SceneError(source, _yaml_message(exc)) from None
     except RecursionError:
         raise SceneError(source, 'YAML nesting too deep') from None
-    return parse_scene(doc, source, world)
+    return parse_scene(doc, source, world, world_keys)
 
 
 # --- Validation -------------------------------------------------------------------------------
@@ -798,7 +800,8 @@ def _parse_tracking(value: object) -> Tracking:
             spec.get('orientation_noise_deg', 0.0), 'tracking.orientation_noise_deg')))
 
 
-def parse_scene(doc: object, source: str = '<scene>', world: str | None = None) -> Scene:
+def parse_scene(doc: object, source: str = '<scene>', world: str | None = None,
+                world_keys=()) -> Scene:
     """
     Validate a loaded YAML document and return the scene.
 
@@ -806,9 +809,10 @@ def parse_scene(doc: object, source: str = '<scene>', world: str | None = None) 
     :param source: name used as the key path of document-level problems (the file path)
     :param world: a world preset (core.world.PRESET_NAMES) overriding the document's
         `world.preset`; None: the document's (ideal without a `world` key)
+    :param world_keys: (key path, value) pairs set over the document's `world` keys
     :raises SceneError: naming the key path of the first broken rule
     """
-    from .world import check_preset, parse_world
+    from .world import check_preset, parse_world, with_keys
     if world is not None:
         check_preset(world)
     if doc is None:
@@ -877,8 +881,9 @@ def parse_scene(doc: object, source: str = '<scene>', world: str | None = None) 
 
     tissue = _parse_tissue(spec['tissue']) if 'tissue' in spec else Tissue()
     tracking = _parse_tracking(spec['tracking']) if 'tracking' in spec else Tracking()
-    resolved = parse_world(spec.get('world'), kappa0=kappa0, tissue=tissue, tracking=tracking,
-                           targets=tuple(targets), obstacles=tuple(obstacles), preset=world)
+    resolved = parse_world(with_keys(spec.get('world'), world_keys), kappa0=kappa0,
+                           tissue=tissue, tracking=tracking, targets=tuple(targets),
+                           obstacles=tuple(obstacles), preset=world)
     scene = Scene(
         name=name, dimension=dimension,
         workspace=Workspace(_lift(low, dimension, -math.inf), _lift(high, dimension, math.inf)),

@@ -212,6 +212,29 @@ _CHECKS = {
 }
 
 
+def with_keys(value: object, keys) -> object:
+    """
+    Return a scene's `world` value with some keys set (the CLI's --world-key).
+
+    :param value: the scene's `world` value (None when it has none); left as it is for
+        parse_world to refuse when it is not a mapping
+    :param keys: (key path, value) pairs, e.g. ('tracker.dof', 5), set over the file's keys
+    :raises SceneError: for a key path that names no key of world.md
+    """
+    if not keys or (value is not None and not isinstance(value, dict)):
+        return value
+    merged = {k: dict(v) if isinstance(v, dict) else v for k, v in (value or {}).items()}
+    for path, item in keys:
+        if path not in _CHECKS:
+            raise SceneError(f'world.{path}', f'unknown key (allowed: {", ".join(_CHECKS)})')
+        section, _, key = path.rpartition('.')
+        if not section:
+            merged[key] = item
+        elif isinstance(merged.get(section, {}), dict):
+            merged[section] = {**merged.get(section, {}), key: item}
+    return merged
+
+
 def parse_world(value: object, *, kappa0: float, tissue: Tissue, tracking,
                 targets: tuple[Target, ...], obstacles: tuple[Obstacle, ...],
                 preset: str | None = None) -> World:
