@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from .bench_cells import _f, _plan_cell, _scene, _table, stats
 from .core.multi_target import default_config, plan_scene
 from .core.plan import validate_plan
 
@@ -27,7 +28,6 @@ ENTRY_SCENES = (('template-prostate-10', 'prostate-10'), ('region-biopsy-3d-7', 
 
 def budget_run(task: tuple) -> dict:
     """One whole plan: (scene, strategy, budget [s] or None for the default effort, seed)."""
-    from .bench import _scene
     name, strategy, budget, seed = task
     scene = _scene(name)
     config = default_config(scene)
@@ -49,7 +49,6 @@ def _cells(runner, tasks: list[tuple], sizes: list[int]) -> list[list[dict]]:
 
 
 def _cell(runs: list[dict], **fields) -> dict:
-    from .bench import _plan_cell, stats
     cell = _plan_cell(runs, **fields)
     cell['cpu_s'] = stats(r['cpu_s'] for r in runs)
     cell['invalid'] = sum(not r['valid'] for r in runs)
@@ -108,15 +107,6 @@ def entry_choice(runner, config) -> dict:
 
 
 # --- Markdown ------------------------------------------------------------------------------
-
-def _f(value, digits: int = 2, scale: float = 1.0) -> str:
-    return '-' if value is None else f'{value * scale:.{digits}f}'
-
-
-def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
-    return lines + ['| ' + ' | '.join(row) + ' |' for row in rows]
-
 
 def md_plan_quality(s: dict) -> list[str]:
     """Markdown of `plan_quality`."""

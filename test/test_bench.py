@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from needle_steering import bench
+from needle_steering import bench, bench_2d, bench_3d
+from needle_steering.cmdline import scene_path
 from needle_steering.core.multi_target import plan_scene
 from needle_steering.core.scene import load_scene
 
@@ -30,7 +31,7 @@ def test_table4_3_cells(results):
     cells = {(c['target'], c['bias']): c for c in section['cells']}
     assert set(cells) == {(t, b) for t in ('T_io', 'T_bo') for b in ('bias2', 'bias4')}
     for (target, _), c in cells.items():
-        scene = load_scene(bench.scene_path(dict(bench.TARGETS_2D)[target]))
+        scene = load_scene(scene_path(dict(bench_2d.TARGETS_2D)[target]))
         chord = np.linalg.norm(scene.target_positions(0.0)[0] - scene.entry_position)
         # A failure is a run without a path: exactly the runs that have no cost.
         assert c['n'] == 3
@@ -48,7 +49,7 @@ def test_table4_4_scenes(results):
     section = results['sections']['table4_4']
     assert 'error' not in section
     assert section['seeds'] == [5, 7]
-    assert [e['scene'] for e in section['scenes']] == list(bench.WORKSPACES_2D)
+    assert [e['scene'] for e in section['scenes']] == list(bench_2d.WORKSPACES_2D)
     for e in section['scenes']:
         for strategy in ('multi', 'sequential'):
             c = e[strategy]
@@ -60,7 +61,7 @@ def test_table4_4_scenes(results):
 
 
 def test_plan_runs_match_the_plan_command_seeds(results):
-    scene = load_scene(bench.scene_path('workspace-small'))
+    scene = load_scene(scene_path('workspace-small'))
     first = results['sections']['table4_4']['scenes'][0]['multi']['runs']['cost_m'][0]
     assert first == pytest.approx(plan_scene(scene, 'multi', seed=5).insertion_length)
 
@@ -91,28 +92,28 @@ def test_outputs_are_strict_json_markdown_and_figures(results, tmp_path):
 
 
 def test_replanning_poses_lie_on_the_plan_with_the_target_ahead():
-    scene = load_scene(bench.scene_path('biopsy-3d-7'))
+    scene = load_scene(scene_path('biopsy-3d-7'))
     plan = plan_scene(scene, 'multi', seed=0)
-    paths = bench.target_paths(plan)
+    paths = bench_3d.target_paths(plan)
     assert sorted(name for name, _ in paths) == sorted(plan.reached)
     for _, segments in paths:
         total = sum(s.length for s in segments)
-        assert np.allclose(bench.pose_along(segments, total), segments[-1].end)
-        assert np.allclose(bench.pose_along(segments, 0.0)[:3, 3], scene.entry_position)
+        assert np.allclose(bench_3d.pose_along(segments, total), segments[-1].end)
+        assert np.allclose(bench_3d.pose_along(segments, 0.0)[:3, 3], scene.entry_position)
     rng = np.random.default_rng(0)
     for _ in range(20):
-        name, pose, remaining = bench.replan_pose(plan, rng)
-        assert bench.REPLAN_WINDOW[0] <= remaining <= bench.REPLAN_WINDOW[1]
+        name, pose, remaining = bench_3d.replan_pose(plan, rng)
+        assert bench_3d.REPLAN_WINDOW[0] <= remaining <= bench_3d.REPLAN_WINDOW[1]
         target = scene.target_positions(0.0)[scene.target_names().index(name)]
         # Along an arc the chord is shorter than the path, and the reach ends within 1 mm.
         assert np.linalg.norm(target - pose[:3, 3]) <= remaining + scene.target_radius
 
 
 def test_scene_path_and_bad_options():
-    assert bench.scene_path('prostate-10').name == 'prostate-10.yaml'
-    assert bench.scene_path('prostate-10.yaml') == bench.scene_path('prostate-10')
+    assert scene_path('prostate-10').name == 'prostate-10.yaml'
+    assert scene_path('prostate-10.yaml') == scene_path('prostate-10')
     with pytest.raises(FileNotFoundError):
-        bench.scene_path('no-such-scene')
+        scene_path('no-such-scene')
     with pytest.raises(ValueError):
         bench.run_bench(bench.BenchConfig(sections=('table9',)))
     for argv in (['--jobs', '0'], ['--seed', '-1'], ['--only', 'table9'], ['--replan-budget',
