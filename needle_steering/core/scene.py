@@ -3,7 +3,8 @@ Scene files: loading, validation, and the collision geometry of obstacles.
 
 A scene (docs/scene.md) is one procedure: workspace, needle, entry point, targets and
 obstacles, and for closed-loop runs the tissue and the tracker. `load_scene` reads a YAML file
-and refuses any broken rule with one `SceneError` naming the key path, before anything runs.
+and refuses any broken rule with one `SceneError` naming the key path, before anything runs
+(the `entry` key is parsed by core.entry_scene, the `world` key by core.world).
 
 Everything is lifted to 3D at load time: a 2D vector [y, z] is the point [0, y, z] of the plane
 x = 0; 2D workspaces and boxes span all x, and polygons are measured in the (y, z) plane, so
@@ -812,6 +813,7 @@ def parse_scene(doc: object, source: str = '<scene>', world: str | None = None,
     :param world_keys: (key path, value) pairs set over the document's `world` keys
     :raises SceneError: naming the key path of the first broken rule
     """
+    from .entry_scene import check_entry_outside_obstacles, parse_entry, parse_entry_direction
     from .world import check_preset, parse_world, with_keys
     if world is not None:
         check_preset(world)
@@ -836,15 +838,9 @@ def parse_scene(doc: object, source: str = '<scene>', world: str | None = None,
     if not 0.0 < max_turn_deg <= 180.0:
         raise SceneError('needle.max_turn_deg', f'must be in (0, 180], got {max_turn_deg:g}')
 
-    entry, entry_position, entry_candidates, entry_region = _parse_entry(
+    entry, entry_position, entry_candidates, entry_region = parse_entry(
         spec['entry'], low, high, dimension)
-    entry_direction = None
-    if 'direction' in entry:
-        direction = _lift(_vector(entry['direction'], 'entry.direction', dimension), dimension)
-        norm = float(np.linalg.norm(direction))
-        if norm == 0.0:
-            raise SceneError('entry.direction', 'must not be zero')
-        entry_direction = direction / norm
+    entry_direction = parse_entry_direction(entry, dimension)
 
     target_radius = _positive(spec.get('target_radius', 0.001), 'target_radius')
     safety_margin = _non_negative(spec.get('safety_margin', 0.0), 'safety_margin')
@@ -893,68 +889,8 @@ def parse_scene(doc: object, source: str = '<scene>', world: str | None = None,
         tissue=tissue, tracking=tracking, has_tissue='tissue' in spec,
         has_tracking='tracking' in spec, world=resolved,
         entry_candidates=entry_candidates, entry_region=entry_region)
-    if entry_candidates is not None:
-        points = [(f'entry.candidates[{i}]', p) for i, p in enumerate(entry_candidates)]
-    elif entry_region is not None:
-        points = [('entry.region', scene.entry_position)]   # its centre, the nominal entry
-    else:
-        points = [('entry.position', scene.entry_position)]
-    for path, point in points:
-        inside = scene.obstacles_at(0.0).distances(point) < 0.0
-        if inside.any():
-            hit = scene.obstacles[int(np.argmax(inside))].name
-            what = 'centre ' if path == 'entry.region' else ''
-            raise SceneError(path, f'{what}inside obstacle {hit!r} at t = 0')
+    check_entry_outside_obstacles(scene)
     return scene
-
-
-_ENTRY_POINTS = ('position', 'candidates', 'region')
-
-
-def _parse_entry(value: object, low: np.ndarray, high: np.ndarray, dimension: int) -> tuple:
-    """
-    Return (entry mapping, nominal position, candidates (K, 3) or None, region or None).
-
-    `entry` has exactly one of position, candidates and region (scene.md); every point, and
-    the region, lies inside the workspace. Vectors come back lifted to 3D but the nominal
-    position, which the caller lifts.
-    """
-    entry = _mapping(value, 'entry', (), _ENTRY_POINTS + ('direction',))
-    given = [k for k in _ENTRY_POINTS if k in entry]
-    if not given:
-        raise SceneError('entry.position', 'required key missing (or give entry.candidates '
-                                           'or entry.region instead)')
-    if len(given) > 1:
-        raise SceneError(f'entry.{given[1]}', f'give only one of entry.{given[0]} and '
-                                              f'entry.{given[1]} (scene.md: exactly one of '
-                                              'position, candidates, region)')
-    if 'position' in entry:
-        position = _vector(entry['position'], 'entry.position', dimension)
-        _check_inside(position, low, high, 'entry.position', dimension)
-        return entry, position, None, None
-    if 'candidates' in entry:
-        items = _list(entry['candidates'], 'entry.candidates')
-        if not items:
-            raise SceneError('entry.candidates', 'expected at least one point')
-        points = []
-        for i, item in enumerate(items):
-            point = _vector(item, f'entry.candidates[{i}]', dimension)
-            _check_inside(point, low, high, f'entry.candidates[{i}]', dimension)
-            points.append(point)
-        points = np.array(points)
-        nominal = points[int(np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1)))]
-        return entry, nominal, np.array([_lift(p, dimension) for p in points]), None
-    region = _mapping(entry['region'], 'entry.region', ('min', 'max'))
-    lo = _vector(region['min'], 'entry.region.min', dimension)
-    hi = _vector(region['max'], 'entry.region.max', dimension)
-    for axis, a, b in zip(_axes(dimension), lo, hi):
-        if b < a:
-            raise SceneError('entry.region.max', f'must be >= entry.region.min on every axis '
-                                                 f'({axis}: {b:g} < {a:g})')
-    _check_inside(lo, low, high, 'entry.region.min', dimension)
-    _check_inside(hi, low, high, 'entry.region.max', dimension)
-    box = Workspace(_lift(lo, dimension), _lift(hi, dimension))
-    return entry, 0.5 * (lo + hi), None, box
 
 
 def translated(obstacle: Obstacle, delta: np.ndarray) -> Obstacle:
