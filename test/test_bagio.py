@@ -98,6 +98,10 @@ def test_bag_layout_and_metadata(written):
         meta = entry['topic_metadata']
         assert meta['type'] == TOPICS[meta['name']]
         assert meta['type_description_hash'] == store.hash_rihs01(meta['type'])
+    # Written by libyaml's emitter where there is one: the text PyYAML's own would write.
+    text = (path / 'metadata.yaml').read_text()
+    assert text == yaml.safe_dump(yaml.safe_load(text), default_flow_style=False,
+                                  sort_keys=False)
 
 
 def test_read_bag_decodes_every_message(written, msg_fields):
