@@ -21,6 +21,11 @@ interval and every gate period, except those of the nodes that handle each tick 
 stepped over (the device's truth, the tracker's samples, which follow the truth): one
 replanning interval with the shipped nodes, each interval's samples out before its boundary
 is handled, after a first step of one tracker period (time 0 is no jump of a node's clock).
+The early step: once the replanner has begun its update at a boundary (/needle/update_started:
+it has every measurement of it), the clock goes on to the interval's last tick while it plans,
+for the command it computes is due only at the next boundary; the world's ticks and the
+replanner's planning then share the two cores instead of taking turns. The clock enters the
+next boundary only with that command at the device, as before: the same run.
 `--speed` caps the pace in simulated seconds per wall second, and then the clock steps at
 every gate's period (40 ms, one tracker period), so a run watched live moves smoothly; by
 default the clock goes as fast as the nodes keep up. A node that stays silent (a tracker gap,
@@ -62,7 +67,7 @@ from typing import IO
 
 from .cmdline import BadInput, write_log_json
 from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F401 (Gate)
-                        NODE_SPECS, NodeSpec, TRACKER_STATUS, TRUTH_NODES)
+                        NODE_SPECS, NodeSpec, TRACKER_STATUS, TRUTH_NODES, UPDATE_STARTED)
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
                      clock_topic, environment, init_ros, network_environment, qualify)
 from .processes import (batch_scheduling, cpu_seconds, describe_exit, NodeProcess,
@@ -74,6 +79,8 @@ from .run_plan import default_params_file, load_params_file, seconds_to_ns, time
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
+# The early step's most ticks: within the replanner's queue of tip poses (qos.TIP_QOS, 50).
+EARLY_TICKS_MAX = 40
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
 SCHEDULING = ('auto', 'batch', 'normal')
 PROGRESS_PERIOD_S = 0.2        # wall [s] between progress line updates
@@ -304,6 +311,17 @@ class ClosedLoopRun:
         """Whether the device acknowledges each command (the project's own device does)."""
         return 'insertion_device' in self.graph.reporting()
 
+    def early_steps(self) -> bool:
+        """
+        Whether the clock takes the early step (module docstring) in each interval.
+
+        In lockstep at full speed, with the project's own replanner (it says when an update
+        begins) and a plan whose step is more than one tick.
+        """
+        return (self.config.gated and self.config.speed is None
+                and self.plan.step_ns > self.plan.first_step_ns > 0
+                and 'replanner' in self.graph.reporting())
+
     # --- Processes ----------------------------------------------------------------------------
 
     def start_processes(self, env: Mapping[str, str]) -> None:
@@ -419,7 +437,8 @@ class ClosedLoopRun:
                 config.log_dir.mkdir(parents=True, exist_ok=True)
                 if config.spawn:
                     self.start_processes(env)
-                watched = gates + ([COMMAND_RECEIVED] if self.receipts() else [])
+                watched = (gates + ([COMMAND_RECEIVED] if self.receipts() else [])
+                           + ([UPDATE_STARTED] if self.early_steps() else []))
                 driver = ClockDriverNode(config.bag_path, TOPIC_TYPES, watched, context=context,
                                          namespace=config.namespace, exist_ok=True,
                                          self_written=TargetingMonitor.TOPICS,
@@ -573,6 +592,7 @@ class ClosedLoopRun:
         timeout_ns = seconds_to_ns(config.timeout_s)
         gates = [topic for topic in gates if config.gated and topic in plan.gate_periods_ns]
         receipts = self.receipts()
+        early = self.early_steps() and COMMAND in gates
         waited = plan.gate_ticks(config.specs)  # the newest tick waited for, per gate [ns]
         stalls = dict.fromkeys(gates, 0)
         open_gate: dict[str, int] = {}  # topic -> arrivals when its gate opened
@@ -634,7 +654,10 @@ class ClosedLoopRun:
                     return driver.progress_ns(topic) >= stamp and (
                         not receipt or driver.progress_ns(COMMAND_RECEIVED) >= stamp)
 
-                if self._wait(driver, lambda: arrived() or driver.done, config.stall_timeout_s):
+                timeout_s = config.stall_timeout_s
+                if early and topic == COMMAND and not owed and t >= fine_until:
+                    timeout_s -= self._early_step(driver, tick, t, arrived)
+                if self._wait(driver, lambda: arrived() or driver.done, max(timeout_s, 0.0)):
                     if not arrived():
                         # After procedure_done a node may fall silent (the replanner sends no
                         # more commands): the last step's messages get a short grace only.
@@ -655,6 +678,33 @@ class ClosedLoopRun:
         return RunOutcome(status, message, sim_time_s=t / NS_PER_S, wall_time_s=wall,
                           gate_stalls={k: v for k, v in stalls.items() if v},
                           startup_s=self.startup_s)
+
+    def _early_step(self, driver, boundary_ns: int, t_ns: int,
+                    arrived: Callable[[], bool]) -> float:
+        """
+        Step the clock on to the last tick before the next boundary while the replanner plans.
+
+        Only once its update at `boundary_ns` has begun: it then has every measurement of
+        that boundary, and no later one reaches it before it is done (one executor thread),
+        so what the world does meanwhile cannot change its command. Without that signal
+        the clock stays (and the command's gate goes on as before, for what is left of its
+        stall timeout). The step stops short of the queues of the replanner's subscriptions.
+
+        :param arrived: whether the command (and its receipt) is in already
+        :returns: the wall time waited [s]
+        """
+        plan = self.plan
+        early_ns = boundary_ns + min(plan.step_ns - plan.first_step_ns,
+                                     EARLY_TICKS_MAX * plan.first_step_ns)
+        if early_ns <= t_ns:
+            return 0.0
+        wall0 = time.monotonic()
+        started = self._wait(driver, lambda: driver.progress_ns(UPDATE_STARTED) >= boundary_ns
+                             or arrived() or driver.done, self.config.stall_timeout_s)
+        if started and not arrived() and not driver.done:
+            driver.publish_clock(early_ns)
+            self._sim_time_s = early_ns / NS_PER_S
+        return time.monotonic() - wall0
 
     @staticmethod
     def _speed(t_ns: int, start: float) -> float:

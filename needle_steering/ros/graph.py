@@ -45,6 +45,11 @@ DEVICE_TRANSITIONS = '/insertion_device/transition_event'
 # device got its own (a command a soak run's device got after its interval began was refused
 # as late and the run went another way, with no stall).
 COMMAND_RECEIVED = '/needle/command_received'
+# The replanner's start of each update (std_msgs/Header: stamp the boundary, frame_id
+# 'world'), published once it has every measurement of that boundary and before it plans. In
+# lockstep the world may then go on through the interval while it plans: its command is due
+# only at the next boundary (orchestrator.py, the early step).
+UPDATE_STARTED = '/needle/update_started'
 # The truth's targeting error and needle path for the live view, published by the
 # orchestrator's own node (ros/targeting_monitor.py; world side, no controller reads them).
 TARGETING_ERROR = '/sim/targeting_error'
@@ -124,7 +129,8 @@ NODE_SPECS = (
              subscribes=(TIP_POSE, JOINT_STATES, TRACKER_STATUS),
              gate=Gate(KAPPA, 'delta', at_zero=False)),
     NodeSpec('replanner', 'needle_steering.ros.replanner_node',
-             publishes=(COMMAND, ENTRY_AIM, PLAN, PLAN_MARKERS, EVENTS, DIAGNOSTICS),
+             publishes=(COMMAND, ENTRY_AIM, PLAN, PLAN_MARKERS, EVENTS, DIAGNOSTICS,
+                        UPDATE_STARTED),
              subscribes=(TIP_POSE, TARGETS, OBSTACLES, KAPPA, DUTY, JOINT_STATES,
                          TRACKER_STATUS),
              gate=Gate(COMMAND, 'delta', ahead=True)),

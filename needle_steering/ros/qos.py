@@ -121,6 +121,7 @@ TOPIC_TYPES = {
     graph.TRACKER_STATUS: 'sensor_msgs/msg/TimeReference',
     graph.DEVICE_TRANSITIONS: 'lifecycle_msgs/msg/TransitionEvent',
     graph.COMMAND_RECEIVED: 'std_msgs/msg/Header',
+    graph.UPDATE_STARTED: 'std_msgs/msg/Header',
     graph.TARGETING_ERROR: 'geometry_msgs/msg/Vector3Stamped',
     graph.NEEDLE_PATH: 'visualization_msgs/msg/MarkerArray',
 }
@@ -146,6 +147,7 @@ TOPIC_QOS = {
     graph.TRACKER_STATUS: STATUS_QOS,
     graph.DEVICE_TRANSITIONS: TRANSITION_QOS,
     graph.COMMAND_RECEIVED: COMMAND_QOS,
+    graph.UPDATE_STARTED: COMMAND_QOS,
     graph.TARGETING_ERROR: SENSOR_QOS,
     graph.NEEDLE_PATH: ESTIMATE_QOS,  # reliable: a lost piece would leave a gap in the path
 }

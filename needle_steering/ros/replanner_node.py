@@ -22,8 +22,10 @@ predictor use them all); poses with non-finite values are rejected and counted.
 
 Out: `/needle/command` (conversions.interval_command_to_msg), `/needle/plan` (nav_msgs/Path
 of the latest plan, latched), `/needle/plan_markers` (the estimated executed tree),
-`/needle/events` (`procedure_started` first, then the procedure's events) and, after every
-update, a `/diagnostics` status with `replan_latency_s` (wall time of that update) and
+`/needle/events` (`procedure_started` first, then the procedure's events),
+`/needle/update_started` (std_msgs/Header stamped t as an update at t begins: the lockstep
+clock then goes on through the interval while it plans) and, after every update, a
+`/diagnostics` status with `replan_latency_s` (wall time of that update) and
 `deadline_misses`: an update misses its deadline when its command goes out more than
 delta / 2 after the boundary, on the node clock or in wall time (WARN, counted, logged).
 
@@ -49,13 +51,14 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
+from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 from . import graph
 from .clock_ticks import create_ticks
 from .conversions import (diagnostics_to_msg, duty_from_msg, event_to_msg,
                           interval_command_to_msg, kappa_from_msg, markers_to_obstacles,
-                          plan_tree_to_cdr, pose_from_msg, pose_to_msg,
+                          nanoseconds_to_stamp, plan_tree_to_cdr, pose_from_msg, pose_to_msg,
                           positions_from_pose_array, positions_to_path_cdr, seconds_to_stamp,
                           stamp_to_nanoseconds, tracker_status_from_msg)
 from .node_main import (declare_delta, declare_preoperative_scene, declare_seed, Endpoints,
@@ -180,6 +183,7 @@ class ReplannerNode(Node):
         self._markers_pub = endpoints.publisher(graph.PLAN_MARKERS)
         self._events_pub = endpoints.publisher(graph.EVENTS)
         self._diag_pub = endpoints.publisher(graph.DIAGNOSTICS)
+        self._started_pub = endpoints.publisher(graph.UPDATE_STARTED)
         self._tip_sub = endpoints.subscription(graph.TIP_POSE, self._on_tip)
         # Targets and obstacles are latched (depth 1): a deeper queue keeps every sample.
         self._targets_sub = endpoints.subscription(
@@ -191,7 +195,9 @@ class ReplannerNode(Node):
         # The device's joint state (its encoders, not the simulation truth) says whether it
         # executed a command: one that came late it refused, and held.
         self._joints_sub = endpoints.subscription(graph.JOINT_STATES, self._on_joints)
-        self._status_sub = endpoints.subscription(graph.TRACKER_STATUS, self._on_status)
+        # A queue of a whole interval's statuses: in lockstep the world goes on while it plans.
+        self._status_sub = endpoints.subscription(
+            graph.TRACKER_STATUS, self._on_status, recording_qos(TOPIC_QOS[graph.TRACKER_STATUS]))
         self._fallback_ticks = create_ticks(self, 1.0 / self._scene.tracking.rate_hz,
                                             self._on_fallback)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diagnostics_tick)
@@ -438,6 +444,7 @@ class ReplannerNode(Node):
         t_ns = self._next_ns
         t = t_ns / _NS_PER_S
         wall0 = time.perf_counter()
+        self._started_pub.publish(Header(stamp=nanoseconds_to_stamp(t_ns), frame_id='world'))
         if self._updates == 0:
             self._events_pub.publish(event_to_msg({
                 'event': 'procedure_started', 'strategy': self._strategy, 'seed': self._seed,
