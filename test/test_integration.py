@@ -143,6 +143,25 @@ def test_clock_never_stalled_and_nodes_stopped_cleanly(ros_run):
     assert 'did not stop cleanly' not in result.stderr, result.stderr
 
 
+def test_the_world_goes_on_while_the_replanner_plans(recorded):
+    """The early step: after an update has begun at t, the clock goes to t + 0.96 s."""
+    _, messages = recorded
+    clock = [_seconds(m.clock) for _, m in messages['/clock']]
+    started = [_seconds(m.stamp) for _, m in messages['/needle/update_started']]
+    assert started and started == sorted(started) and started[0] == 0.0
+    early = [t for t in clock if round(t % 1.0, 9) == 0.96]
+    # Some updates are done before the orchestrator looks (then there is no early step).
+    assert len(early) >= len(started) // 2, (clock, started)
+    for t in early:  # only ever after the replanner began that interval's update
+        assert round(t - 0.96, 9) in started, t
+    # And the clock never entered a boundary before its command was at the device.
+    commands = {_seconds(m.stamp): t_ns for t_ns, m in messages['/needle/command_received']}
+    for t_ns, m in messages['/clock']:
+        t = _seconds(m.clock)
+        if t in commands:
+            assert commands[t] < t_ns, t  # logged at an earlier clock
+
+
 def test_in_process_and_ros_runs_agree(bag_report):
     record = run_closed_loop(load_scene(SCENE), strategy='multi', seed=SEED, delta=1.0)
     simulated = report_from_record(record)
