@@ -71,7 +71,7 @@ from .ros.graph import (COMMAND, COMMAND_RECEIVED, Gate, NODE_NAMES,  # noqa: F4
 from .rosenv import (add_network_arguments, child_environment, choose_domain_id,  # noqa: F401
                      clock_topic, environment, init_ros, network_environment, qualify)
 from .processes import (batch_scheduling, cpu_seconds, describe_exit, NodeProcess,
-                        stop_processes, stop_server, STOP_GRACE_S)
+                        process_age_s, stop_processes, stop_server, STOP_GRACE_S)
 from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
 from .run_graph import RunGraph
 from .run_plan import default_params_file, load_params_file, seconds_to_ns, timer_plan
@@ -160,6 +160,7 @@ class RunOutcome:
     exit_codes: dict[str, int | None] = field(default_factory=dict)
     restarts: list = field(default_factory=list)  # respawn.Restart, in order
     startup_s: float | None = None  # wall [s] from the start to the first clock step
+    command_s: float | None = None  # wall [s] the command had run before that start
 
     @property
     def speed(self) -> float:
@@ -417,6 +418,9 @@ class ClosedLoopRun:
                                 static_peers=config.static_peers)
         context = Context()
         wall0 = self._wall0 = time.monotonic()
+        command_s = process_age_s()  # its imports and input checks: start-up as well
+        if command_s is not None:
+            self.phases['command_start'] = -round(command_s, 3)
         outcome = RunOutcome('interrupted', 'interrupted')
         gates = [spec.gate.topic for spec in config.specs if spec.gate is not None]
         self._start_live_view()
@@ -677,7 +681,8 @@ class ClosedLoopRun:
                    else f'timed out at {config.timeout_s:g} s simulated before procedure_done')
         return RunOutcome(status, message, sim_time_s=t / NS_PER_S, wall_time_s=wall,
                           gate_stalls={k: v for k, v in stalls.items() if v},
-                          startup_s=self.startup_s)
+                          startup_s=self.startup_s,
+                          command_s=-self.phases.get('command_start', math.nan))
 
     def _early_step(self, driver, boundary_ns: int, t_ns: int,
                     arrived: Callable[[], bool]) -> float:

@@ -291,6 +291,23 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
+def process_age_s() -> float | None:
+    """
+    Return how long this process has run [s], from the kernel's start time (Linux).
+
+    To 10 ms (a clock tick): what a start-up counted from the command's start adds to one
+    counted from a point inside it. None where /proc does not say.
+    """
+    try:
+        with open('/proc/self/stat', encoding='ascii') as stat:
+            start_ticks = int(stat.read().rsplit(')', 1)[1].split()[19])
+        with open('/proc/uptime', encoding='ascii') as uptime:
+            up_s = float(uptime.read().split()[0])
+    except (OSError, IndexError, ValueError):
+        return None
+    return max(up_s - start_ticks / os.sysconf('SC_CLK_TCK'), 0.0)
+
+
 def stop_processes(processes: Sequence[NodeProcess], grace_s: float = STOP_GRACE_S,
                    exited: Callable[[str], None] | None = None) -> dict:
     """

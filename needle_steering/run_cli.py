@@ -186,8 +186,10 @@ def _print_outcome(outcome: RunOutcome, closed_loop: ClosedLoopRun, config: RunC
     lossy = truth.dropout_rate > 0.0 or truth.latency_s > 0.0
     kept_up = tracker if ticks is None or not lossy else ticks
     if outcome.startup_s is not None:
-        print(f'first clock step after {outcome.startup_s:.2f} s wall (processes, discovery, '
-              'every endpoint matched)', file=err)
+        since = ('' if outcome.command_s is None or math.isnan(outcome.command_s)
+                 else f'{outcome.command_s + outcome.startup_s:.2f} s after the command started; ')
+        print(f'first clock step after {outcome.startup_s:.2f} s wall ({since}processes, '
+              'discovery, every endpoint matched)', file=err)
     print(f'{outcome.message}: {outcome.sim_time_s:.2f} s simulated in '
           f'{outcome.wall_time_s:.2f} s wall ({outcome.speed:.1f}x); tracker messages '
           f'{tracker} of {expected}'

@@ -70,6 +70,10 @@ def speed(scene: str = DEFAULT_SCENE, seed: int = 0, rounds: int = DEFAULT_ROUND
             row = {'simulate_s': sim['wall_s'], 'run_s': run['wall_s'],
                    'ratio': run['wall_s'] / sim['wall_s'] if sim['wall_s'] > 0 else None,
                    'startup_s': phases.get('endpoints_matched'),
+                   # From the command's start: its imports and input checks as well.
+                   'command_startup_s': (phases['endpoints_matched'] - phases['command_start']
+                                         if {'endpoints_matched', 'command_start'}
+                                         <= phases.keys() else None),
                    'loop_s': run['loop_wall_s'], 'phases': phases,
                    'exits': [sim['exit'], run['exit']], 'stalls': run['stalls'],
                    'warnings': run['warnings'], 'kept': run.get('kept'),
@@ -79,7 +83,8 @@ def speed(scene: str = DEFAULT_SCENE, seed: int = 0, rounds: int = DEFAULT_ROUND
             if progress is not None:
                 print(f'speed: round {k + 1}/{rounds}: simulate {row["simulate_s"]:.2f} s, '
                       f'run {row["run_s"]:.2f} s ({row["ratio"]:.2f}x), start-up '
-                      f'{row["startup_s"]} s, loop {row["loop_s"]} s, same report '
+                      f'{row["command_startup_s"]} s ({row["startup_s"]} s in the orchestrator), '
+                      f'loop {row["loop_s"]} s, same report '
                       f'{row["same_report"]}'
                       + (f'; {"; ".join(row["warnings"])}; bag and stderr kept in {row["kept"]}'
                          if row['kept'] else ''), file=progress, flush=True)
@@ -96,13 +101,14 @@ def markdown(s: dict) -> list[str]:
     lines = [f'### Speed: whole `run` against whole `simulate --runs 1`, {s["scene"]}, '
              f'seed {s["seed"]}', '',
              '| round | simulate [s] | run [s] | ratio | first clock step [s] '
-             '| loop [s] | after the loop [s] | same report |',
-             '|---|---|---|---|---|---|---|---|']
+             '| of it, in the orchestrator [s] | loop [s] | after the loop [s] | same report |',
+             '|---|---|---|---|---|---|---|---|---|']
     for k, r in enumerate(s['rounds'], 1):
         phases = r['phases']
         after = (phases['bag_closed'] - phases['run_ended']
                  if {'bag_closed', 'run_ended'} <= phases.keys() else None)
         cells = [f'{r["simulate_s"]:.2f}', f'{r["run_s"]:.2f}', f'{r["ratio"]:.2f}x',
+                 '' if r.get('command_startup_s') is None else f'{r["command_startup_s"]:.2f}',
                  '' if r['startup_s'] is None else f'{r["startup_s"]:.2f}',
                  '' if r['loop_s'] is None else f'{r["loop_s"]:.2f}',
                  '' if after is None else f'{after:.2f}', 'yes' if r['same_report'] else 'NO']
@@ -110,9 +116,10 @@ def markdown(s: dict) -> list[str]:
     ratios = sorted(r['ratio'] for r in s['rounds'] if r['ratio'] is not None)
     if ratios:
         lines += ['', f'Median ratio {ratios[len(ratios) // 2]:.2f}x (issue 11: <= 2.5x); '
-                  'the first clock step is counted from the orchestrator\'s start (after the '
-                  'command\'s imports); "after the loop" is stopping the nodes and closing the '
-                  'bag, the report comes after it.']
+                  'the first clock step is counted from the command\'s start (the kernel\'s '
+                  'start time of its process), and of that the part from the orchestrator\'s '
+                  'start (after the command\'s imports and input checks); "after the loop" is '
+                  'stopping the nodes and closing the bag, the report comes after it.']
     return lines
 
 

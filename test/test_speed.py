@@ -38,6 +38,8 @@ def test_one_round_of_short_3d_2_measures_both_and_agrees():
     assert row['same_report']  # the lockstep run is the in-process run
     assert row['simulate_s'] > 0 and row['run_s'] > row['loop_s'] > 0
     assert 0 < row['startup_s'] < row['run_s']
+    # From the command's start: the orchestrator's part, and the imports and checks before it.
+    assert row['startup_s'] < row['command_startup_s'] < row['run_s']
     assert {'processes_started', 'endpoints_matched', 'run_ended', 'bag_closed'} <= set(
         row['phases'])
     text = '\n'.join(speed.markdown(result))
