@@ -673,6 +673,9 @@ class ClosedLoopRun:
                         owed[topic] = stamp
                     fine_until = max(fine_until, (t // plan.step_ns + 2) * plan.step_ns)
             self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start))
+        if early and driver.clock_ns > t:
+            t = driver.clock_ns
+            self._drain_early(driver, gates, t, receipts)
         wall = time.monotonic() - start
         self._progress.update(t / NS_PER_S, driver.events, self._speed(t, start), force=True)
         self._progress.finish()
@@ -710,6 +713,24 @@ class ClosedLoopRun:
             driver.publish_clock(early_ns)
             self._sim_time_s = early_ns / NS_PER_S
         return time.monotonic() - wall0
+
+    def _drain_early(self, driver, gates: Sequence[str], t_ns: int, receipts: bool) -> None:
+        """
+        After the last update, let the world's ticks of an early step reach the bag.
+
+        The procedure ended while the clock was past its last boundary (the early step of
+        that update): the device and the tracker are still sending the ticks up to `t_ns`,
+        and the device may not have acknowledged the last command yet. Waited for, so the
+        bag holds every tick up to the clock's last time (the run's end) and every receipt.
+        """
+        periods = self.plan.gate_periods_ns
+        catching_up = [spec.gate.topic for spec in self.config.specs
+                       if spec.gate is not None and spec.gate.catches_up
+                       and spec.gate.topic in gates]
+        self._wait(driver, lambda: all(driver.progress_ns(topic) >= t_ns // periods[topic]
+                                       * periods[topic] for topic in catching_up)
+                   and (not receipts or driver.progress_ns(COMMAND_RECEIVED)
+                        >= driver.progress_ns(COMMAND)), self.config.stall_timeout_s)
 
     @staticmethod
     def _speed(t_ns: int, start: float) -> float:
