@@ -121,6 +121,8 @@ def interval_messages(scene, t: float, stamp, pose: np.ndarray, t1: np.ndarray) 
         ('/sim/needle_path', t_ns + 15, conv.plan_tree_to_markers([plan[:, :3, 3]], stamp)),
         ('/needle/command_received', t_ns + 18,
          Header(stamp=conv.seconds_to_stamp(t + 1.0), frame_id='queued')),
+        ('/needle/update_started', t_ns + 19,
+         Header(stamp=conv.seconds_to_stamp(t), frame_id='world')),
     ]
 
 
