@@ -34,7 +34,8 @@ from .bagio import bag_namespace, BagContents, BagMessage, read_bag, without_nam
 from .cmdline import BadInput
 from .core.encoders import forward_travel
 from .core.report import compute_report, min_obstacle_clearance
-from .core.scene import parse_scene, Scene
+from .core.scene import Scene
+from .core.scene_yaml import parse_scene
 
 TIP_TOPIC = '/sim/tip_pose'
 TARGETS_TOPIC = '/sim/targets'

@@ -17,7 +17,7 @@ import numpy as np
 
 from .cmdline import scene_path
 from .core.multi_target import checker_for, default_config, plan_scene
-from .core.scene import load_scene
+from .core.scene_yaml import load_scene
 
 
 # --- Runs (module level, so worker processes can run them) -----------------------------------

@@ -23,7 +23,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _load_scene(path: str):
-    from .core.scene import load_scene
+    from .core.scene_yaml import load_scene
     return load_scene(resolve_scene(path))
 
 

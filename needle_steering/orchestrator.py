@@ -256,7 +256,7 @@ class ClosedLoopRun:
 
     def __init__(self, config: RunConfig, progress: IO[str] | None = None) -> None:
         """Load the scene and parameters (errors here are bad input: nothing started yet)."""
-        from .core.scene import load_scene
+        from .core.scene_yaml import load_scene
         self.config = config
         self.scene = load_scene(config.scene_file, config.world)
         self.params = load_params_file(config.params_file)

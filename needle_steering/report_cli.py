@@ -24,7 +24,7 @@ from .bagio import BagContents
 from .cmdline import check_output
 from .core.plan import write_json_atomic
 from .core.report import cut_length, format_report, nearest_indices
-from .core.scene import load_scene
+from .core.scene_yaml import load_scene
 
 
 def _loss_line(contents: BagContents) -> str:

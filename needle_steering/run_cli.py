@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     """Run `needle-steering run`: the closed loop as ROS 2 nodes; print the report."""
     if not args.spawn:
         start_server()  # it imports the nodes' modules while this process checks the input
-    from .core.scene import load_scene
+    from .core.scene_yaml import load_scene
     scene_file = resolve_scene(args.scene)
     load_scene(scene_file, args.world)  # SceneError: exit 2 before anything is written
     _check_bag_dir(args.record)
@@ -241,7 +241,7 @@ def _print_report(bag: Path, scene_file: Path, recorded=None) -> None:
         2.2 s the report took, BENCHMARKS.md, issue 11); None: read the bag
     """
     from .core.report import format_report
-    from .core.scene import load_scene
+    from .core.scene_yaml import load_scene
     from .bagio import without_namespace
     from .bag_run import extract_run, open_bag, REPORT_TOPICS, report_from_bag
     try:

@@ -30,7 +30,8 @@ import yaml
 from .cmdline import BadInput, check_output, resolve_scene
 from .core.plan import write_json_atomic
 from .core.report import nearest_indices, report_from_record
-from .core.scene import load_scene, Scene
+from .core.scene import Scene
+from .core.scene_yaml import load_scene
 from .run_figure import plot_run
 
 STRATEGIES = ('multi', 'sequential')

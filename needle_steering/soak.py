@@ -72,7 +72,7 @@ def one_run(scene: str, seed: int, bag: Path, timeout_s: float = RUN_TIMEOUT_S,
            'report': None}
     if (bag / 'metadata.yaml').exists():
         from .bagio import read_bag
-        from .core.scene import load_scene
+        from .core.scene_yaml import load_scene
         from .bag_run import extract_run, REPORT_TOPICS, report_from_bag
         from .simulate import resolve_scene
         contents = read_bag(bag, REPORT_TOPICS)

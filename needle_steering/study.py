@@ -30,7 +30,8 @@ import yaml
 
 from .cmdline import BadInput, int_arg, RunFailure
 from .core.plan import write_json_atomic
-from .core.scene import _StrictLoader, _yaml_message, SceneError
+from .core.scene import SceneError
+from .core.scene_checks import _StrictLoader, _yaml_message
 from .study_run import COLUMNS, format_cell, IDEAL, parse_row, RunTask, scene_from_text
 
 STRATEGIES = ('multi', 'sequential')

@@ -25,7 +25,9 @@ import numpy as np
 import yaml
 
 from .core.report import report_from_record
-from .core.scene import _StrictLoader, _yaml_message, parse_scene, Scene, SceneError
+from .core.scene import Scene, SceneError
+from .core.scene_checks import _StrictLoader, _yaml_message
+from .core.scene_yaml import parse_scene
 
 # The columns of results.csv, in contract order (study.md).
 COLUMNS = ('scene', 'world', 'strategy', 'seed', 'targets', 'reached', 'error_mean_m',
@@ -68,7 +70,7 @@ class RunTask:
 
 def parse_scene_with_world(doc: object, source: str, world: str | None) -> Scene:
     """
-    Return core.scene.parse_scene(doc, source, world=world).
+    Return core.scene_yaml.parse_scene(doc, source, world=world).
 
     Until the world model (issue 9) gives parse_scene its `world` parameter, a preset other
     than None or 'ideal' cannot be honoured and is refused rather than silently run ideal.
@@ -83,7 +85,7 @@ def parse_scene_with_world(doc: object, source: str, world: str | None) -> Scene
 
 def scene_from_text(text: str, source: str, world: str | None = None) -> Scene:
     """
-    Validate a scene file's text as core.scene.load_scene does and return the scene.
+    Validate a scene file's text as core.scene_yaml.load_scene does and return the scene.
 
     :param text: the YAML text
     :param source: the file it came from (the key path of document-level problems)

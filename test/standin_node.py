@@ -27,7 +27,7 @@ from rclpy.node import Node
 from std_msgs.msg import String
 
 from needle_steering.core.kinematics import make_pose
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 from needle_steering.ros.graph import NODE_SPECS
 from needle_steering.run_plan import timer_plan
 from needle_steering.ros import conversions as conv

@@ -29,7 +29,8 @@ from needle_steering.cli import main
 from needle_steering.core import multi_target
 from needle_steering.core.plan import read_plan, validate_plan
 from needle_steering.core.rrt import RRTConfig
-from needle_steering.core.scene import load_scene, SceneError
+from needle_steering.core.scene import SceneError
+from needle_steering.core.scene_yaml import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / 'config' / 'scenes'

@@ -9,7 +9,7 @@ import pytest
 from needle_steering import bench, bench_2d, bench_3d
 from needle_steering.cmdline import scene_path
 from needle_steering.core.multi_target import plan_scene
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 
 CONFIG = bench.BenchConfig(sections=('table4_3', 'table4_4'), runs=3, jobs=1, iterations=200,
                            seed=5)

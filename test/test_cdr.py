@@ -199,7 +199,7 @@ def test_light_decoding_of_the_sample_bag_gives_the_same_run():
     from pathlib import Path
 
     from needle_steering.bag_run import extract_run, open_bag, REPORT_TOPICS, report_from_bag
-    from needle_steering.core.scene import load_scene
+    from needle_steering.core.scene_yaml import load_scene
 
     bag = Path(__file__).resolve().parents[1] / 'bags' / 'short-3d-2'
     scene = load_scene(bag.parents[1] / 'config' / 'scenes' / 'short-3d-2.yaml')

@@ -10,7 +10,7 @@ import yaml
 
 from needle_steering.cli import main
 from needle_steering.core.plan import read_plan, validate_plan
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / 'config' / 'scenes'

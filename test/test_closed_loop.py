@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from needle_steering.core.closed_loop import run_closed_loop, RunRecord, targeting_errors
-from needle_steering.core.scene import load_scene, parse_scene
+from needle_steering.core.scene_yaml import load_scene, parse_scene
 
 SCENES = Path(__file__).resolve().parent.parent / 'config' / 'scenes'
 

@@ -8,7 +8,7 @@ from needle_steering.core.encoders import (encoder_readings, executed_interval,
                                            forward_travel)
 from needle_steering.core.kinematics import interval_profile
 from needle_steering.core.needle_sim import NeedleInTissue
-from needle_steering.core.scene import parse_scene
+from needle_steering.core.scene_yaml import parse_scene
 
 NS = 10**9
 SCENE = parse_scene({

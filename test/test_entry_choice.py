@@ -9,7 +9,7 @@ import pytest
 from needle_steering.cli import main
 from needle_steering.core import multi_target as mt
 from needle_steering.core.plan import Plan, read_plan, validate_plan
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 
 SCENES = Path(__file__).resolve().parents[1] / 'config' / 'scenes'
 

@@ -37,7 +37,7 @@ import yaml
 from needle_steering import orchestrator as orch  # noqa: E402, I100
 from needle_steering.bagio import read_bag  # noqa: E402
 from needle_steering.cli import main  # noqa: E402
-from needle_steering.core.scene import load_scene  # noqa: E402
+from needle_steering.core.scene_yaml import load_scene  # noqa: E402
 from needle_steering.report_cli import extract_run, report_from_bag  # noqa: E402
 from needle_steering.ros import conversions as conv  # noqa: E402
 

@@ -22,7 +22,7 @@ from rosbags.highlevel import AnyReader  # noqa: E402
 
 from needle_steering.core.closed_loop import run_closed_loop  # noqa: E402
 from needle_steering.core.report import report_from_record  # noqa: E402
-from needle_steering.core.scene import load_scene  # noqa: E402
+from needle_steering.core.scene_yaml import load_scene  # noqa: E402
 from needle_steering.ros.conversions import interval_command_from_msg as conv_command  # noqa
 from needle_steering.ros.qos import TOPIC_TYPES  # noqa: E402
 

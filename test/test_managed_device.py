@@ -23,7 +23,7 @@ from trajectory_msgs.msg import JointTrajectory
 from needle_steering.core.curvature_estimator import CurvatureEstimator
 from needle_steering.core.datatypes import IntervalCommand
 from needle_steering.core.needle_sim import NeedleInTissue
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 from needle_steering.ros import conversions as conv
 from needle_steering.ros.curvature_estimator_node import CurvatureEstimatorNode
 from needle_steering.ros.insertion_device_node import InsertionDeviceNode

@@ -19,7 +19,7 @@ from needle_steering.core.datatypes import IntervalCommand
 from needle_steering.core.kinematics import frame_from_direction, make_pose
 from needle_steering.core.needle_sim import NeedleInTissue
 from needle_steering.core.report import compute_report, cut_length, report_from_record
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 
 # Two targets 6 cm apart behind a wall: no branch of one reaches the other (a 5 cm radius
 # turns 2 cm sideways in 4 cm), so each is a trunk of its own, from the hole below it.

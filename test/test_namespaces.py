@@ -18,7 +18,7 @@ from rosbags.highlevel import AnyReader
 
 from needle_steering.core.closed_loop import run_closed_loop
 from needle_steering.core.report import report_from_record
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 from needle_steering.ros.qos import TOPIC_TYPES
 
 ROOT = Path(__file__).resolve().parents[1]

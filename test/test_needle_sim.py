@@ -10,7 +10,7 @@ from needle_steering.core.kinematics import (arc_transform, execute_profile, int
                                              make_pose, rot_x, rot_z)
 from needle_steering.core.needle_sim import NeedleInTissue
 from needle_steering.core.tip_estimation import interval_motion, spin_angle
-from needle_steering.core.scene import parse_scene
+from needle_steering.core.scene_yaml import parse_scene
 
 
 def _scene(tissue=None, workspace_max_z=0.1):

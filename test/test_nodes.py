@@ -31,7 +31,8 @@ from needle_steering.core.encoders import encoder_readings  # noqa: E402
 from needle_steering.core.multi_target import entry_pose  # noqa: E402
 from needle_steering.core.needle_sim import NeedleInTissue  # noqa: E402
 from needle_steering.core.procedure import ProcedureConfig, ReplanningProcedure  # noqa: E402
-from needle_steering.core.scene import load_scene, SceneError  # noqa: E402
+from needle_steering.core.scene import SceneError  # noqa: E402
+from needle_steering.core.scene_yaml import load_scene  # noqa: E402
 from needle_steering.core.tracker import TrackerConfig, UltrasoundTracker  # noqa: E402
 from needle_steering.ros import conversions as conv  # noqa: E402
 from needle_steering.ros.curvature_estimator_node import CurvatureEstimatorNode  # noqa: E402

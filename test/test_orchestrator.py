@@ -18,7 +18,7 @@ import yaml
 from needle_steering import orchestrator as orch
 from needle_steering import run_plan
 from needle_steering.cli import main
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = ROOT / 'config' / 'scenes' / 'short-3d-2.yaml'

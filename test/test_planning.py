@@ -14,7 +14,7 @@ from needle_steering.core.multi_target import checker_for, default_config, plan_
 from needle_steering.core.plan import plan_from_dict, plan_to_dict, read_plan, validate_plan, \
     write_plan
 from needle_steering.core.rrt import PlanStatus, Problem, st_rrt
-from needle_steering.core.scene import load_scene, parse_scene
+from needle_steering.core.scene_yaml import load_scene, parse_scene
 
 SCENES = Path(__file__).resolve().parents[1] / 'config' / 'scenes'
 ALL = sorted(p.stem for p in SCENES.glob('*.yaml'))

@@ -12,7 +12,7 @@ import pytest
 from needle_steering.core.kinematics import make_pose
 from needle_steering.core.multi_target import default_config, plan_scene
 from needle_steering.core.plan import PlanBuilder
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 from needle_steering import plotting
 
 SCENES = Path(__file__).resolve().parent.parent / 'config' / 'scenes'

@@ -12,7 +12,8 @@ from needle_steering.core.datatypes import Event
 from needle_steering.core.report import (
     compute_report, cut_length, format_report, latency_summary, min_obstacle_clearance,
     nearest_indices, report_from_record)
-from needle_steering.core.scene import load_scene, Motion, Obstacle
+from needle_steering.core.scene import Motion, Obstacle
+from needle_steering.core.scene_yaml import load_scene
 
 REPORT_KEYS = ['scene', 'strategy', 'seed', 'targets', 'insertion_length_m',
                'min_obstacle_clearance_m', 'replan_latency_s', 'duration_s', 'deadline_misses',

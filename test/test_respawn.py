@@ -25,7 +25,7 @@ import pytest
 from needle_steering.bagio import read_bag  # noqa: E402, I100
 from needle_steering.core.closed_loop import run_closed_loop  # noqa: E402
 from needle_steering.core.report import report_from_record  # noqa: E402
-from needle_steering.core.scene import load_scene  # noqa: E402
+from needle_steering.core.scene_yaml import load_scene  # noqa: E402
 
 from test_orchestrator import run_cli, SCENE, standin_args  # noqa: E402, I100
 

@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 from needle_steering.core.datatypes import IntervalCommand
 from needle_steering.core.kinematics import make_pose
 from needle_steering.core.needle_sim import NeedleInTissue
-from needle_steering.core.scene import load_scene
+from needle_steering.core.scene_yaml import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / 'config' / 'scenes'

@@ -1,4 +1,4 @@
-"""Tests of scene loading, validation and obstacle geometry (needle_steering.core.scene)."""
+"""Tests of scene loading, validation (core.scene_yaml) and obstacle geometry (core.scene)."""
 
 import copy
 import math
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import yaml
 
-from needle_steering.core.scene import (
-    load_scene, Motion, Obstacle, ObstacleSet, parse_scene, SceneError, Tissue, Workspace)
+from needle_steering.core.scene import Motion, Obstacle, ObstacleSet, SceneError, Tissue, Workspace
+from needle_steering.core.scene_yaml import load_scene, parse_scene
 
 HERE = Path(__file__).resolve().parent
 SCENES = HERE.parent / 'config' / 'scenes'

@@ -242,7 +242,7 @@ def test_a_scene_that_does_not_load_is_refused(tmp_path, capsys):
 
 def test_a_world_this_build_cannot_run_is_refused(tmp_path, capsys):
     import inspect
-    from needle_steering.core.scene import parse_scene
+    from needle_steering.core.scene_yaml import parse_scene
     if 'world' in inspect.signature(parse_scene).parameters:
         pytest.skip('the world model is here: clinical runs')
     path = write_study(tmp_path, STUDY.replace('[ideal]', '[ideal, clinical]'))

@@ -32,7 +32,7 @@ from needle_steering.core.curvature_estimator import CurvatureEstimate  # noqa: 
 from needle_steering.core.datatypes import IntervalCommand  # noqa: E402
 from needle_steering.core.duty_cycle import DutyCycleModel  # noqa: E402
 from needle_steering.core.kinematics import make_pose  # noqa: E402
-from needle_steering.core.scene import load_scene  # noqa: E402
+from needle_steering.core.scene_yaml import load_scene  # noqa: E402
 from needle_steering.ros import conversions as conv  # noqa: E402
 from needle_steering.ros.qos import TOPIC_TYPES  # noqa: E402
 

@@ -10,7 +10,8 @@ from needle_steering.core.anatomy import Anatomy, JitteredSinusoid
 from needle_steering.core.datatypes import IntervalCommand
 from needle_steering.core.kinematics import make_pose, rot_x, rot_z
 from needle_steering.core.needle_sim import NeedleInTissue
-from needle_steering.core.scene import Motion, parse_scene
+from needle_steering.core.scene import Motion
+from needle_steering.core.scene_yaml import parse_scene
 from needle_steering.core.tracker import axis_rotation, TrackerConfig, UltrasoundTracker
 
 

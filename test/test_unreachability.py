@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from needle_steering.core.scene import load_scene, Obstacle, ObstacleSet
+from needle_steering.core.scene import Obstacle, ObstacleSet
+from needle_steering.core.scene_yaml import load_scene
 from needle_steering.core.unreachability import (
     _displacement_box, prove_scene_unreachable, prove_unreachable_2d)
 

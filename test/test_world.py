@@ -9,7 +9,8 @@ import pytest
 import yaml
 
 from needle_steering.cli import main
-from needle_steering.core.scene import load_scene, parse_scene, SceneError
+from needle_steering.core.scene import SceneError
+from needle_steering.core.scene_yaml import load_scene, parse_scene
 from needle_steering.core.world import PRESET_NAMES, PRESETS
 
 SCENES = Path(__file__).resolve().parent.parent / 'config' / 'scenes'

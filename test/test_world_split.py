@@ -18,7 +18,8 @@ from needle_steering.core import closed_loop
 from needle_steering.core.anatomy import Anatomy
 from needle_steering.core.needle_sim import NeedleInTissue
 from needle_steering.core.procedure import ProcedureConfig
-from needle_steering.core.scene import load_scene, Motion, Tissue
+from needle_steering.core.scene import Motion, Tissue
+from needle_steering.core.scene_yaml import load_scene
 from needle_steering.core.tracker import UltrasoundTracker
 from needle_steering.core.world import World
 

@@ -1,7 +1,7 @@
 """
 A scene's `entry` key: one position, candidates or a region (scene.md), and its direction.
 
-core.scene parses the rest of a scene and calls these; core.entry_choice is what the planners
+core.scene_yaml parses the rest of a scene and calls these; core.entry_choice is what the planners
 make of the entry points. Every problem is a SceneError naming the key path, like the rest of
 a scene's.
 """
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .scene import (_axes, _check_inside, _lift, _list, _mapping, _vector, SceneError,
-                    Workspace)
+from .scene import SceneError, Workspace
+from .scene_checks import _axes, _check_inside, _lift, _list, _mapping, _vector
 
 ENTRY_POINTS = ('position', 'candidates', 'region')
 

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 import math
 import numbers
 
-from .scene import (_describe, _mapping, _non_negative, _number, _positive, Obstacle,
-                    SceneError, Target, Tissue)
+from .scene import Obstacle, SceneError, Target, Tissue
+from .scene_checks import _describe, _mapping, _non_negative, _number, _positive
 
 PRESET_NAMES = ('ideal', 'clinical', 'hard')
 DEFAULT_PRESET = 'ideal'

@@ -16,7 +16,8 @@ from . import cdr, graph
 from .conversions import message_type
 from .matches import MatchReporter
 from .qos import subscription_qos, TOPIC_QOS, TOPIC_TYPES
-from ..core.scene import load_scene, Scene, SceneError
+from ..core.scene import Scene, SceneError
+from ..core.scene_yaml import load_scene
 
 RELIABLE_SENSORS = 'reliable_sensors'  # parameter of every node (Endpoints)
 SPIN_TIMEOUT_S = 0.1  # how soon a spin notices shutdown (SIGINT, SIGTERM)
