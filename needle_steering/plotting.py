@@ -6,7 +6,8 @@ labels show centimetres, the unit clinicians read. Trunks (full insertions from 
 bold, branches thin, each full insertion and everything branching off it in one colour; the
 retraction states where branches leave are marked, and each reached target carries its reach
 order (the subscripts of Fig. 4.7). matplotlib is imported inside the functions, with the Agg
-canvas and no pyplot, so the rest of the package never needs it.
+canvas and no pyplot, so the rest of the package never needs it. The style, the colours and
+the PNG write that every figure shares (plans, runs, studies) are in figure_style.
 """
 
 from __future__ import annotations
@@ -16,34 +17,21 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 import math
 import os
-from pathlib import Path
-import tempfile
 
 import numpy as np
 
 from .core.kinematics import arc_points
 from .core.plan import Plan
 from .core.scene import Obstacle, ObstacleSet, Scene
+from .figure_style import (_cm_formatter, CM, DPI, OBSTACLE_EDGE, OBSTACLE_FACE, PALETTE,
+                           save_png_atomic, STATE_3D_COLORS, STYLE, style_3d_axes, UNREACHED)
 
-DPI = 200
-CM = 100.0             # tick labels in cm, data in m
 POINT_STEP = 2e-4      # spacing of the points drawn along a segment [m]
-# Colour-blind safe (Okabe-Ito, then Tol); red stays free for unreached targets.
-PALETTE = ('#0072B2', '#E69F00', '#009E73', '#CC79A7', '#56B4E9', '#882255', '#999933',
-           '#332288', '#44AA99', '#AA4499', '#117733', '#6699CC')
-UNREACHED = '#D62728'
-OBSTACLE_FACE = '#B0B0B0'
 TISSUE = '#FCFAF7'
-OBSTACLE_EDGE = '#505050'
 ENTRY_OPTION = '#8C8C8C'   # entry candidates / region (scene.md), grey under the used ones
 TRUNK_WIDTH = 2.2
 BRANCH_WIDTH = 1.1
-STATE_3D_COLORS = ('#202020', '#1F5FBF')   # r_i on a trunk, r_i2 on a branch (Fig. 5.3)
 ORDER_GID = 'reach-order'
-# Light grids (mplot3d reads them when an axes is made) and crisp small type.
-STYLE = {'grid.color': '0.88', 'grid.linewidth': 0.4, 'font.size': 8,
-         'axes.titlesize': 9, 'axes.labelsize': 8, 'xtick.labelsize': 7.5,
-         'ytick.labelsize': 7.5}
 
 
 @dataclass(frozen=True)
@@ -132,11 +120,6 @@ def _default_title(plan: Plan, scene: Scene) -> str:
     return (f'{scene.name}, {plan.strategy}\n'
             f'insertion length {plan.insertion_length * CM:.1f} cm, '
             f'{reached}/{len(scene.targets)} targets reached')
-
-
-def _cm_formatter():
-    from matplotlib.ticker import FuncFormatter
-    return FuncFormatter(lambda v, _: f'{v * CM:.4g}'.replace('-', '\u2212'))
 
 
 # --- Label placement -----------------------------------------------------------------------------
@@ -454,22 +437,6 @@ def _order_handle() -> list:
 
 # --- 3D ------------------------------------------------------------------------------------------
 
-def style_3d_axes(ax, lo: np.ndarray, hi: np.ndarray, title: str, zoom: float) -> None:
-    """Give a 3D axes the box [lo, hi] [m] at true aspect, cm ticks, clear panes, labels."""
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(hi - lo, zoom=zoom)
-    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
-        axis.set_major_formatter(_cm_formatter())
-        axis.set_pane_color((1.0, 1.0, 1.0, 0.0))
-    ax.set_xlabel('x [cm]', labelpad=-2)
-    ax.set_ylabel('y [cm]', labelpad=-2)
-    ax.set_zlabel('z, insertion depth [cm]', labelpad=2)
-    ax.tick_params(pad=0)
-    ax.set_title(title)
-
-
 def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Return the 8 corners of an axis-aligned box, index bits (x, y, z), shape (8, 3)."""
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
@@ -606,33 +573,6 @@ def _draw_3d(ax, plan: Plan, scene: Scene, title: str, retraction_states: bool):
 
 # --- Figures -------------------------------------------------------------------------------------
 
-def _save_atomic(fig, placers: list, path: str | os.PathLike) -> None:
-    """Lay out, place the labels, and write the PNG whole or not at all (temp file, rename)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    FigureCanvasAgg(fig)
-    fig.canvas.draw()
-    # Freeze the layout so the labels placed on it stay where they were put.
-    fig.set_layout_engine('none')
-    for place in placers:
-        place()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix='.' + path.name, suffix='.tmp')
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            fig.savefig(f, format='png', dpi=DPI, bbox_inches='tight', pad_inches=0.05)
-            # mkstemp makes the file private; a figure is for everyone to read.
-            os.fchmod(f.fileno(), 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    finally:
-        fig.clear()
-
-
 def _label_of(handle) -> str:
     """Return the legend label of a handle (the last artist's, for an overlaid tuple)."""
     return (handle[-1] if isinstance(handle, tuple) else handle).get_label()
@@ -690,7 +630,7 @@ def plot_plan(plan: Plan, scene: Scene, path: str | os.PathLike, *, title: str |
             ax = fig.add_subplot()
             handles, place = _draw_2d(ax, plan, scene, title, retraction_states)
             _legend(ax, handles, loc='center left', bbox_to_anchor=(1.02, 0.5))
-        _save_atomic(fig, [place], path)
+        save_png_atomic(fig, [place], path)
 
 
 def plot_plans_side_by_side(plans: Sequence[Plan], scene: Scene, path: str | os.PathLike, *,
@@ -741,4 +681,4 @@ def _side_by_side(plans: Sequence[Plan], scene: Scene, path: str | os.PathLike,
     fig.suptitle(scene.name if title is None else title, fontsize=10)
     legend = list(handles.values())
     _legend(fig, legend, loc='outside lower center', ncols=min(5, len(legend)))
-    _save_atomic(fig, placers, path)
+    save_png_atomic(fig, placers, path)

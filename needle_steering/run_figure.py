@@ -24,7 +24,7 @@ def _sphere_mesh(center: np.ndarray, radius: float) -> np.ndarray:
 def _draw_obstacles(ax, obstacles) -> None:
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    from .plotting import OBSTACLE_EDGE, OBSTACLE_FACE
+    from .figure_style import OBSTACLE_EDGE, OBSTACLE_FACE
 
     faces = (0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)
     for obstacle in obstacles:
@@ -61,8 +61,8 @@ def plot_run(path: str | os.PathLike, *, path_points: np.ndarray,
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
-    from .plotting import (_save_atomic, DPI, PALETTE, STATE_3D_COLORS, STYLE, style_3d_axes,
-                           UNREACHED)
+    from .figure_style import (DPI, PALETTE, save_png_atomic, STATE_3D_COLORS, STYLE,
+                               style_3d_axes, UNREACHED)
 
     points = np.asarray(path_points, dtype=float).reshape(-1, 3)
     initial = np.asarray(initial_targets, dtype=float).reshape(-1, 3)
@@ -117,4 +117,4 @@ def plot_run(path: str | os.PathLike, *, path_points: np.ndarray,
                                   label='not reached'))
         fig.legend(handles=handles, loc='outside lower center', ncols=2, fontsize=7,
                    frameon=False)
-        _save_atomic(fig, [], path)
+        save_png_atomic(fig, [], path)

@@ -283,7 +283,7 @@ def format_summary(summary: dict, strategy: str) -> str:
 
 def _error_boxes(ax, results: Sequence[RunResult], names: Sequence[str], title: str) -> None:
     """Box plots of the targeting error per target [mm] over runs (Figs. 5.5a, 5.6a)."""
-    from .plotting import PALETTE
+    from .figure_style import PALETTE
 
     data = [[r.report['targets'][k]['error_m'] * 1e3 for r in results
              if r.report['targets'][k]['reached']] for k in range(len(names))]
@@ -303,7 +303,7 @@ def _curvature_per_target(ax, results: Sequence[RunResult], names: Sequence[str]
     """Draw the true and estimated curvature of the intervals steered to each target (5.5b)."""
     from matplotlib.patches import Patch
 
-    from .plotting import PALETTE
+    from .figure_style import PALETTE
 
     kappa = np.vstack([r.kappa for r in results]) if results else np.zeros((0, 5))
     style = {'widths': 0.32, 'flierprops': {'markersize': 2}, 'patch_artist': True}
@@ -325,7 +325,7 @@ def _curvature_per_target(ax, results: Sequence[RunResult], names: Sequence[str]
 
 def _curvature_by_depth(ax, results: Sequence[RunResult], scene: Scene) -> None:
     """Estimate against tip depth over the tissue's depth bands (Fig. 5.4, all runs)."""
-    from .plotting import CM, PALETTE
+    from .figure_style import CM, PALETTE
 
     kappa = np.vstack([r.kappa for r in results]) if results else np.zeros((0, 5))
     lo, hi = scene.workspace.min[2], scene.workspace.max[2]
@@ -361,7 +361,7 @@ def plot_monte_carlo(path: str | os.PathLike, results: Sequence[RunResult], scen
     from matplotlib import rc_context
     from matplotlib.figure import Figure
 
-    from .plotting import _save_atomic, DPI, STYLE
+    from .figure_style import DPI, save_png_atomic, STYLE
 
     names = scene.target_names()
     with rc_context(STYLE):
@@ -371,7 +371,7 @@ def plot_monte_carlo(path: str | os.PathLike, results: Sequence[RunResult], scen
         _curvature_per_target(axes[1], results, names)
         _curvature_by_depth(axes[2], results, scene)
         fig.suptitle(title, fontsize=10)
-        _save_atomic(fig, [], path)
+        save_png_atomic(fig, [], path)
 
 
 def plot_comparison(path: str | os.PathLike, multi: Sequence[RunResult],
@@ -380,7 +380,7 @@ def plot_comparison(path: str | os.PathLike, multi: Sequence[RunResult],
     from matplotlib import rc_context
     from matplotlib.figure import Figure
 
-    from .plotting import _save_atomic, DPI, PALETTE, STYLE
+    from .figure_style import DPI, PALETTE, save_png_atomic, STYLE
 
     ratios = cost_ratios(multi, sequential)
     with rc_context(STYLE):
@@ -407,7 +407,7 @@ def plot_comparison(path: str | os.PathLike, multi: Sequence[RunResult],
         ax.set_title('b) cost ratio per seed')
         ax.legend(fontsize=6.5, frameon=False, loc='lower center')
         fig.suptitle(title, fontsize=10)
-        _save_atomic(fig, [], path)
+        save_png_atomic(fig, [], path)
 
 
 # --- Command line --------------------------------------------------------------------------------

@@ -156,7 +156,7 @@ def write_figures(out: Path, study, rows: Mapping[tuple, dict]) -> list[Path]:
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
 
-    from .plotting import _save_atomic, DPI, PALETTE, STYLE
+    from .figure_style import DPI, PALETTE, save_png_atomic, STYLE
 
     worlds, strategies = study.worlds, study.strategies
     offsets = _offsets(len(strategies))
@@ -206,6 +206,6 @@ def write_figures(out: Path, study, rows: Mapping[tuple, dict]) -> list[Path]:
                        ncols=len(strategies))
             fig.suptitle(f'{study.name}: {what} per world, {len(study.seeds)} seeds',
                          fontsize=9)
-        _save_atomic(error_fig, [], paths[0])
-        _save_atomic(rate_fig, [], paths[1])
+        save_png_atomic(error_fig, [], paths[0])
+        save_png_atomic(rate_fig, [], paths[1])
     return paths
