@@ -342,3 +342,29 @@ def test_estimator_never_raises_on_garbage(intervals, seed):
             estimator.add_position(stamp, position)
         estimate = estimator.close_interval(stamp, alpha, phi)
         assert math.isfinite(estimate.kappa) and estimate.variance >= 0.0
+
+
+def test_a_tracker_noisier_than_its_datasheet_is_learnt_and_still_measures():
+    # 0.5 mm per axis against a configured 0.2 mm (biopsy-3d-7-hard): with the configured
+    # noise alone every fit failed the residual gate and kappa_max stayed at the prior.
+    finals, accepted = [], []
+    for seed in range(6):
+        rng = np.random.default_rng(300 + seed)
+        points, phis = _insertion(rng, [17.0] * 30, [0.0] * 30)
+        estimator = CurvatureEstimator(20.0, position_noise=2e-4)
+        estimates = _run(estimator, rng, points, [0.0] * 30, phis, 5e-4)
+        accepted.append(sum(e.accepted for e in estimates))
+        finals.append(estimates[-1].kappa)
+    assert min(accepted) >= 15, accepted
+    assert np.mean(finals) == pytest.approx(17.0, rel=0.08), finals
+
+
+def test_a_jump_is_still_rejected_with_a_configured_noise():
+    rng = np.random.default_rng(9)
+    points, phis = _insertion(rng, [17.0] * 12, [0.0] * 12)
+    estimator = CurvatureEstimator(20.0, position_noise=1e-4)
+    _run(estimator, rng, points[:10], [0.0] * 10, phis[:10], 1e-4)
+    jumped = points[10] + rng.normal(0.0, 1e-4, points[10].shape) + 5e-3 * np.array(
+        [0.6, -0.8, 0.0])
+    outlier = estimator.update_from_points(jumped, 0.0, 11.0, phi=phis[10])
+    assert not outlier.accepted and outlier.reason == 'residual'

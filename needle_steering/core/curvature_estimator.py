@@ -72,6 +72,8 @@ _MAD_TO_STD = 1.4826  # std of a normal distribution per median absolute deviati
 # [m]: far below an ultrasound tracker's noise, above the chain model's own misfit (the spins
 # of a duty cycle leave ~3 um), so exact data do not trip the residual gate.
 _NOISE_FLOOR = 1e-5
+_FIT_NOISE_MEMORY = 10   # chain fits whose residual noise says how noisy the tracker is
+_FIT_NOISE_AFTER = 3     # fits before that is trusted over the configured noise
 
 
 # --- Appendix B: PCA plane and circle fit of one sub-trajectory --------------------------------
@@ -476,6 +478,9 @@ class CurvatureEstimator:
         self._recover_after = int(recover_after)
         self._interval = float(interval)
         self._duty = DutyCycleLearner() if learn_duty_cycle else None
+        # The robust residual noise of the latest fits, accepted or not: what the tracker
+        # actually gives (a sensor is often noisier than its datasheet). Kept over resets.
+        self._fit_noise: deque[float] = deque(maxlen=_FIT_NOISE_MEMORY)
         self.reset()
 
     def reset(self, kappa0_prior: float | None = None, prior_std: float | None = None) -> None:
@@ -640,6 +645,8 @@ class CurvatureEstimator:
         except (ValueError, np.linalg.LinAlgError):
             self._drop_newest()
             return self._reject(stamp, 'fit failed')
+        if math.isfinite(fit.noise):
+            self._fit_noise.append(fit.noise)
         if not self._residual_ok(fit.rms_last, fit.noise):
             self._drop_newest()
             return self._reject(stamp, 'residual')
@@ -657,11 +664,21 @@ class CurvatureEstimator:
         return estimate
 
     def _residual_ok(self, rms: float, fallback_noise: float) -> bool:
-        """Compare an RMS residual with the tracker noise (configured, learnt, or robust)."""
+        """
+        Compare an RMS residual with the tracker noise (configured, learnt, or robust).
+
+        The configured noise (a datasheet's) is the least assumed: when the median robust
+        residual noise of the latest fits is above it, the tracker is noisier than said and
+        the gate widens to it (biopsy-3d-7-hard, 0.5 mm per axis against a 0.2 mm datasheet:
+        every fit was dropped and kappa_max stayed at its first estimate, 20 % high). A jump
+        is still one interval far above the median.
+        """
         if not (math.isfinite(rms) and math.isfinite(fallback_noise)):
             return False
         if self._position_noise is not None:
             noise = float(self._position_noise)
+            if len(self._fit_noise) >= _FIT_NOISE_AFTER:
+                noise = max(noise, float(np.median(self._fit_noise)))
         elif self._noise_history:
             noise = float(np.median(self._noise_history))
         else:
