@@ -68,3 +68,24 @@ def test_reach_verifier_declares_reached_within_the_fraction_and_learns_the_lead
     assert not verdict.reached and verdict.error == pytest.approx(1.5e-3)
     assert verifier.take_back(2.0) is None and not verifier.pending
     assert math.isfinite(verifier.lead())
+
+
+def test_a_miss_far_along_the_needle_but_close_sideways_teaches_the_lead():
+    # A target pushed 2.2 mm ahead: the miss is beyond two radii, but all of it is along
+    # the needle; a far miss sideways teaches nothing.
+    cfg = ProcedureConfig()
+    verifier = ReachVerifier(0.001, cfg.reach_fraction, 0.2, 1.0, 1, 1.5e-4, 0.004)
+    predictor = MotionPredictor('constant')
+    target = np.array([0.0, 0.0, 0.05])
+    for k in range(60):
+        predictor.add(k / 25.0, target[None])
+    tip = np.eye(4)
+    tip[:3, 3] = target - [0.003, 0.0, 0.0]            # 3 mm aside
+    verifier.expect(0, 1.0, True, 0.0)
+    verdict, = verifier.verify(1.0, tip, predictor)
+    assert not verdict.reached and verifier.lead() == 0.0
+    tip[:3, 3] = target - [0.0003, 0.0, 0.0022]        # 2.2 mm short, 0.3 mm aside
+    verifier.expect(0, 2.0, True, 0.0)
+    verdict, = verifier.verify(2.0, tip, predictor)
+    assert not verdict.reached and verdict.error > 0.002
+    assert verifier.lead() == pytest.approx(0.0022)

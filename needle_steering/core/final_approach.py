@@ -237,10 +237,16 @@ class ReachVerifier:
 
     def _verdict(self, approach: Approach, target: np.ndarray) -> Verdict:
         tip = approach.tip
-        error = float(np.linalg.norm(tip[:3, 3] - target))
-        # What a near miss fell short along the needle: the lead it would have needed.
-        if error <= 2.0 * self._radius:
-            self.leads.append(approach.lead + float((target - tip[:3, 3]) @ tip[:3, 2]))
+        offset = target - tip[:3, 3]
+        error = float(np.linalg.norm(offset))
+        along = float(offset @ tip[:3, 2])
+        lateral = math.sqrt(max(error * error - along * along, 0.0))
+        # What an approach that went right sideways fell short along the needle: the lead it
+        # would have needed. Sideways, not in all: a target pushed 2 mm ahead misses by 2 mm
+        # along the needle, and counting only misses within 2 radii left the first of those
+        # out (biopsy-3d-7-hard: two targets given up before a lead was learnt).
+        if lateral <= 2.0 * self._radius and along <= self._max_lead:
+            self.leads.append(approach.lead + along)
         return Verdict(approach.target, approach.end, approach.from_entry, error,
                        error <= self._fraction * self._radius)
 
@@ -250,8 +256,9 @@ class ReachVerifier:
 
         Tissue pushes a target ahead of the needle as the tip nears it, so an approach aimed
         at where the target is seen stops short along the needle. Every verified approach
-        that ended near the target (within two target radii: a far miss went wrong for
-        other reasons) says how much lead it would have needed (the lead it had plus the
+        that ended near the needle's line through the target (within two target radii
+        sideways: a far lateral miss went wrong for other reasons) says how much lead it
+        would have needed (the lead it had plus the
         estimated shortfall along the needle axis); the lead is their median once it is
         beyond its standard error (nothing while the shortfalls are within their noise, nor
         before `lead_after` of them), never negative: the needle pushes, it does not pull.
