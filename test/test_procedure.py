@@ -239,6 +239,21 @@ def test_turn_then_straight_reaches_the_goal_and_is_shortest():
     assert turn_then_straight(np.eye(4), np.array([0.01, 0.0, 0.001]), 20.0) is None
 
 
+def test_curvature_budget_gives_up_only_beyond_the_spread_of_its_estimates():
+    from needle_steering.core.steering_law import CurvatureBudget
+    budget = CurvatureBudget(20.0, 30.0, 0.1, (0.03, 0.2), 2.0, 0.95)
+    for k, kappa in enumerate([15.0, 15.0, 15.0, 15.0]):
+        budget.observe(float(k), kappa)
+    # Estimates that agree: the least reserve, little beyond the estimate.
+    assert budget.optimistic() == pytest.approx(15.0 * 1.03)
+    rng = np.random.default_rng(3)
+    for k in range(4, 30):
+        budget.observe(float(k), float(rng.normal(15.0, 2.0)))
+    # Estimates that scatter by 13 %: up to the largest reserve beyond the estimate.
+    assert budget.optimistic() == pytest.approx(budget.kappa * 1.2)
+    assert budget.optimistic() > budget.high() > budget.plan()
+
+
 def test_motion_predictor_identifies_a_breathing_motion():
     rng = np.random.default_rng(2)
     centre = np.array([[0.01, 0.0, 0.05], [0.0, -0.01, 0.07]])

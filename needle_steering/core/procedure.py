@@ -999,10 +999,14 @@ class ReplanningProcedure:
             # for a miss).
             # The plan is the whole arc: its length is what is left to insert (a plan one
             # step long made the next interval the final approach, 10 to 40 mm short).
-            kappa_hi = self._curv.high()
-            arcs, miss = self._closest_arc(self._x_nest, target, kappa_hi, 1.2 * rest)
-            if miss > 0.5 * self._cfg.reach_fraction * self._scene.target_radius or \
-                    arcs is None or arcs[0][0] <= 0.0:
+            tolerance = 0.5 * self._cfg.reach_fraction * self._scene.target_radius
+            arcs, miss = self._closest_arc(self._x_nest, target, self._curv.high(), 1.2 * rest)
+            if miss > tolerance:
+                # The tissue may bend more than estimated, by the estimates' spread: an
+                # abort cuts 10-40 mm for nothing when it does (biopsy-3d-7-hard).
+                arcs, miss = self._closest_arc(self._x_nest, target, self._curv.optimistic(),
+                                               1.2 * rest)
+            if miss > tolerance or arcs is None or arcs[0][0] <= 0.0:
                 return None
             self._plan = _Plan(j, False, self._x_nest, arcs)
         return self._step_along(self._plan, self._share(self._length(self._plan.arcs), left))

@@ -107,6 +107,15 @@ class CurvatureBudget:
         """Return the curvature corrections may use: kappa_low, up to the estimate's reserve."""
         return max(self.low(), self._kappa_reserve * self.kappa)
 
+    def optimistic(self) -> float:
+        """
+        Return the most the tissue may bend at, as far as the estimates tell [1/m].
+
+        The estimate plus the reserve (their relative spread, twice): a branch is given up
+        only when even this cannot reach its target.
+        """
+        return self.kappa * (1.0 + self.reserve())
+
     def alpha_for(self, curvature: float, kappa_max: float | None = None) -> float:
         """Return the duty cycle that bends at `curvature` [1/m] (default: at the estimate)."""
         return float(self.duty.alpha_for(curvature, self.kappa if kappa_max is None
