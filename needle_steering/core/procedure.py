@@ -79,6 +79,7 @@ from .entry_choice import entry_starts, has_entry_choice, nearest_entry
 from .final_approach import aim_beyond, final_arc, HorizonError, plan_end, ReachVerifier
 from .kinematics import (arc_local_position, arc_points, arc_to_point, arc_transform,
                          interval_profile, make_pose, reachable)
+from .mt_rrt_script import DEPTH_EPS as _EPS_D, Goal, MTRRTScript
 from .multi_target import entry_pose, retraction_states
 from .rrt import PathArc, Problem, RRTConfig, single_arcs, st_rrt
 from .scene import ObstacleSet
@@ -89,7 +90,6 @@ from .tip_estimation import (command_motion, Issued, planarize, Run, TipEstimato
 from .validity import ArcChecker
 
 _EPS_T = 1e-6   # [s] stamps closer than this are the same instant
-_EPS_D = 1e-7   # [m] depths closer than this are the same depth
 _TAKE_BACK = 16  # commands back that not_executed looks (a replanner late by many intervals)
 
 
@@ -239,22 +239,9 @@ class _Plan:
     arcs: list                         # (length [m], curvature [1/m], phi [rad])
 
 
-@dataclass
-class _Goal:
-    """What the script asked for: insert toward a target, or retract to a depth."""
-
-    kind: str                          # 'insert' | 'retract'
-    target: int = -1
-    depth: float = 0.0
-    from_entry: bool = False
-    started: bool = False
-    final_issued: bool = False
-    arrival: float | None = None       # start of the final interval, once fixed [s]
-
-
 # --- The procedure ----------------------------------------------------------------------------
 
-class ReplanningProcedure:
+class ReplanningProcedure(MTRRTScript):
     """
     Replan every interval and issue the next interval's command (thesis 5.3, MT-RRT_3D).
 
@@ -322,7 +309,7 @@ class ReplanningProcedure:
         self._plan: _Plan | None = None
         self._display: tuple[np.ndarray, list] | None = None
         self._branches: list[list[np.ndarray]] = []
-        self._goal: _Goal | None = None
+        self._goal: Goal | None = None
         self._outcome: str | None = None
         self._script = (self._script_multi() if strategy == 'multi'
                         else self._script_sequential())
@@ -605,7 +592,7 @@ class ReplanningProcedure:
             self._events.append(Event('procedure_done', self._t_next - self._delta))
         return self._issue_hold()
 
-    def _goal_step(self, goal: _Goal) -> IntervalCommand | None:
+    def _goal_step(self, goal: Goal) -> IntervalCommand | None:
         """Return the goal's next command, or None with `_outcome` set when it is complete."""
         if goal.kind == 'retract':
             remaining = self._depth_nest - goal.depth
@@ -818,7 +805,7 @@ class ReplanningProcedure:
     def _length(arcs: list | None) -> float:
         return math.inf if arcs is None else float(sum(a[0] for a in arcs))
 
-    def _start_insertion(self, goal: _Goal) -> IntervalCommand | None:
+    def _start_insertion(self, goal: Goal) -> IntervalCommand | None:
         """Plan a new insertion (from the entry or a retraction state) and issue its step."""
         j = goal.target
         free = goal.from_entry and self._scene.entry_direction is None
@@ -927,7 +914,7 @@ class ReplanningProcedure:
                 best = (score, path)
         return best[1]
 
-    def _commit(self, goal: _Goal, rest: float) -> int:
+    def _commit(self, goal: Goal, rest: float) -> int:
         """
         Return the intervals left until the tip reaches the target, fixing the arrival time.
 
@@ -969,7 +956,7 @@ class ReplanningProcedure:
             return earliest
         return options[best]
 
-    def _insertion_step(self, goal: _Goal) -> IntervalCommand | None:
+    def _insertion_step(self, goal: Goal) -> IntervalCommand | None:
         """Replan from X_nest toward the target and issue the next interval's command."""
         j = goal.target
         previous = self._plan if self._plan is not None and self._plan.target == j else None
@@ -1119,105 +1106,3 @@ class ReplanningProcedure:
         return self._issue('insert', length, phi, alpha)
 
     # -- the procedure scripts ----------------------------------------------------------------
-
-    def _farthest(self) -> int:
-        positions = self._targets.predict(self._t_next)
-        return max(sorted(self._unvisited), key=lambda j: self._entry_distance(positions[j]))
-
-    def _entry_distance(self, point: np.ndarray) -> float:
-        """Return the distance of a point from its nearest entry point [m]."""
-        return float(np.linalg.norm(point - nearest_entry(self._scene, point)))
-
-    def _retraction_depths(self, deepest: float, shallowest: float,
-                           inclusive: bool) -> list[float]:
-        """
-        Return the retraction states: depths from `deepest` up, `retraction_spacing` apart.
-
-        Equally spaced along the executed path (5.4), so they fall between the estimated
-        interval ends when the speed varies; the shaft model interpolates its frames there.
-        """
-        spacing = self._cfg.retraction_spacing
-        count = int(math.floor((deepest - shallowest) / spacing + 1e-9))
-        out = [deepest - k * spacing for k in range(count + 1)]
-        out = [d for d in out if d > shallowest + _EPS_D]
-        if inclusive:
-            out.append(shallowest)
-        return out
-
-    def _reachable_from(self, candidates: list[int] | None = None) -> list[int]:
-        """
-        Return the unvisited targets a single collision-free arc reaches from X_nest.
-
-        Closest first; targets that failed `max_attempts` times are left to a trunk.
-        """
-        order = sorted(j for j in (self._unvisited if candidates is None
-                                   else set(candidates) & self._unvisited)
-                       if self._attempts[j] < self._cfg.max_attempts)
-        if not order:
-            return []
-        now_positions = self._targets.predict(self._t_next)[order]
-        lengths = np.linalg.norm(now_positions - self._x_nest[:3, 3], axis=1)
-        for _ in range(2):
-            goals = np.array([self._goal_at(j, float(length))
-                              for j, length in zip(order, lengths)])
-            arcs, ok = single_arcs(self._x_nest[None], goals, self._kappa_reach(),
-                                   self._checker(), self._planar, self._scene.max_turn)
-            ok &= np.array([arcs.curvature[0, c] <= self._kappa_reach(j) * (1.0 + 1e-9)
-                            for c, j in enumerate(order)])
-            lengths = np.where(np.isfinite(arcs.length[0]), arcs.length[0], lengths)
-        ranked = sorted((float(arcs.length[0, c]), j) for c, j in enumerate(order) if ok[0, c])
-        return [j for _, j in ranked]
-
-    def _open(self) -> bool:
-        """Whether targets are left: unvisited, or approached and not verified yet."""
-        return bool(self._unvisited or self._reach.pending)
-
-    def _script_multi(self):
-        """MT-RRT_3D on current positions (5.4); yields goals, receives their outcomes."""
-        while self._unvisited:
-            yield _Goal('retract', depth=0.0)
-            if not self._unvisited:
-                break
-            outcome = yield _Goal('insert', self._farthest(), from_entry=True)
-            if outcome != 'approach':
-                continue
-            # Fully retracted, an insertion from the entry may choose its entry point (and
-            # orientation) again: with candidates or a region it is a new trunk, not a branch.
-            for depth in self._retraction_depths(self._approach_depth, 0.0,
-                                                 inclusive=not self._entry_choice):
-                if not self._open():
-                    break
-                yield _Goal('retract', depth=depth)
-                queue = self._reachable_from()
-                while queue and self._unvisited:
-                    q = queue.pop(0)
-                    if q not in self._reachable_from([q]):
-                        continue
-                    outcome = yield _Goal('insert', q)
-                    if outcome == 'approach':
-                        yield from self._second_level(depth)
-                    yield _Goal('retract', depth=depth)
-                    queue = self._reachable_from(queue)
-        yield _Goal('retract', depth=0.0)
-        if self._unvisited:
-            yield from self._script_multi()
-
-    def _second_level(self, root: float):
-        """Retract along the branch just cut and reach what its states reach (S_r2)."""
-        for depth in self._retraction_depths(self._approach_depth, root, inclusive=False):
-            if not self._open():
-                return
-            yield _Goal('retract', depth=depth)
-            for q in self._reachable_from():
-                if q not in self._reachable_from([q]):
-                    continue
-                yield _Goal('insert', q)
-                yield _Goal('retract', depth=depth)
-
-    def _script_sequential(self):
-        """One full insertion and retraction per target, in scene order (Fig. 4.5)."""
-        while self._unvisited:
-            j = min(self._unvisited)
-            yield _Goal('retract', depth=0.0)
-            yield _Goal('insert', j, from_entry=True)
-            yield _Goal('retract', depth=0.0)
