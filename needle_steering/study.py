@@ -26,12 +26,11 @@ from pathlib import Path
 import sys
 import time
 
-import yaml
 
 from .cmdline import BadInput, int_arg, RunFailure
 from .core.plan import write_json_atomic
 from .core.scene import SceneError
-from .core.scene_checks import _StrictLoader, _yaml_message
+from .core.scene_checks import load_strict_yaml
 from .study_run import COLUMNS, format_cell, IDEAL, parse_row, RunTask, scene_from_text
 
 STRATEGIES = ('multi', 'sequential')
@@ -200,12 +199,7 @@ def load_study(path: str) -> Study:
     :raises BadInput: for a scene that does not load (named by its entry and file)
     """
     text = read_text(path)
-    try:
-        doc = yaml.load(text, Loader=_StrictLoader)
-    except yaml.YAMLError as exc:
-        raise SceneError(path, _yaml_message(exc)) from None
-    except RecursionError:
-        raise SceneError(path, 'YAML nesting too deep') from None
+    doc = load_strict_yaml(text, path)
     spec = parse_study(doc, path)
     base = Path(path).parent
     scenes, names = [], {}

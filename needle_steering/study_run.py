@@ -22,11 +22,10 @@ import math
 import time
 
 import numpy as np
-import yaml
 
 from .core.report import report_from_record
 from .core.scene import Scene, SceneError
-from .core.scene_checks import _StrictLoader, _yaml_message
+from .core.scene_checks import load_strict_yaml
 from .core.scene_yaml import parse_scene
 
 # The columns of results.csv, in contract order (study.md).
@@ -92,12 +91,7 @@ def scene_from_text(text: str, source: str, world: str | None = None) -> Scene:
     :param world: world preset overriding the scene's, or None
     :raises SceneError: naming the key path of the first broken rule
     """
-    try:
-        doc = yaml.load(text, Loader=_StrictLoader)
-    except yaml.YAMLError as exc:
-        raise SceneError(source, _yaml_message(exc)) from None
-    except RecursionError:
-        raise SceneError(source, 'YAML nesting too deep') from None
+    doc = load_strict_yaml(text, source)
     return parse_scene_with_world(doc, source, world)
 
 

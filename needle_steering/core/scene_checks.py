@@ -113,6 +113,21 @@ def _yaml_message(exc: yaml.YAMLError) -> str:
     return f'YAML error: {exc}'
 
 
+def load_strict_yaml(text: str, source: str) -> object:
+    """
+    Return the document of a YAML text read strictly (_StrictLoader).
+
+    :raises SceneError: at `source`, one line: the YAML error with its line and column, or
+        nesting too deep
+    """
+    try:
+        return yaml.load(text, Loader=_StrictLoader)
+    except yaml.YAMLError as exc:
+        raise SceneError(source, _yaml_message(exc)) from None
+    except RecursionError:
+        raise SceneError(source, 'YAML nesting too deep') from None
+
+
 def _mapping(value: object, path: str, required: tuple[str, ...] = (),
              optional: tuple[str, ...] = (), what: str = '') -> Mapping:
     """Check a mapping: no unknown keys, then no missing required keys."""

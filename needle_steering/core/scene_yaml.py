@@ -14,14 +14,13 @@ import math
 import os
 
 import numpy as np
-import yaml
 
 from .entry_scene import check_entry_outside_obstacles, parse_entry, parse_entry_direction
 from .scene import (Motion, MOTION_KINDS, Obstacle, OBSTACLE_KINDS, Scene, SceneError, Target,
                     Tissue, Tracking, Workspace)
 from .scene_checks import (_check_increasing, _check_inside, _describe, _lift, _list, _mapping,
-                           _name, _non_negative, _number, _positive, _show, _StrictLoader,
-                           _vector, _yaml_message)
+                           _name, _non_negative, _number, _positive, _show, _vector,
+                           load_strict_yaml)
 from .world import check_preset, parse_world, with_keys
 
 
@@ -49,12 +48,7 @@ def load_scene(path: str | os.PathLike, world: str | None = None, world_keys=())
     except UnicodeDecodeError as exc:
         raise SceneError(source, f'not UTF-8 text (byte 0x{data[exc.start]:02x} at offset '
                                  f'{exc.start})') from None
-    try:
-        doc = yaml.load(text, Loader=_StrictLoader)
-    except yaml.YAMLError as exc:
-        raise SceneError(source, _yaml_message(exc)) from None
-    except RecursionError:
-        raise SceneError(source, 'YAML nesting too deep') from None
+    doc = load_strict_yaml(text, source)
     return parse_scene(doc, source, world, world_keys)
 
 
