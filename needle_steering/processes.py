@@ -280,15 +280,20 @@ class NodeProcess:
         return ''
 
 
-def cpu_seconds(pid: int) -> float | None:
-    """Return the CPU time [s] (user + system) a running process has used; None if unknown."""
+def _stat_ticks(pid: int | str, *fields: int) -> list[int] | None:
+    """Return fields of /proc/PID/stat, numbered as in proc(5) (14: utime, 22: starttime)."""
     try:
         with open(f'/proc/{pid}/stat', encoding='ascii') as stat:
-            fields = stat.read().rsplit(')', 1)[1].split()
-    except (OSError, IndexError):
+            after = stat.read().rsplit(')', 1)[1].split()  # after the command: field 3 on
+        return [int(after[n - 3]) for n in fields]
+    except (OSError, IndexError, ValueError):
         return None
-    # utime and stime are fields 14 and 15 of proc(5), after the command's ')' 11 and 12
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """Return the CPU time [s] (user + system) a running process has used; None if unknown."""
+    ticks = _stat_ticks(pid, 14, 15)  # utime, stime
+    return None if ticks is None else sum(ticks) / os.sysconf('SC_CLK_TCK')
 
 
 def process_age_s() -> float | None:
@@ -298,13 +303,15 @@ def process_age_s() -> float | None:
     To 10 ms (a clock tick): what a start-up counted from the command's start adds to one
     counted from a point inside it. None where /proc does not say.
     """
+    start = _stat_ticks('self', 22)  # starttime, in ticks after boot
     try:
-        with open('/proc/self/stat', encoding='ascii') as stat:
-            start_ticks = int(stat.read().rsplit(')', 1)[1].split()[19])
         with open('/proc/uptime', encoding='ascii') as uptime:
             up_s = float(uptime.read().split()[0])
     except (OSError, IndexError, ValueError):
         return None
+    if start is None:
+        return None
+    start_ticks = start[0]
     return max(up_s - start_ticks / os.sysconf('SC_CLK_TCK'), 0.0)
 
 

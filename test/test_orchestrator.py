@@ -322,3 +322,14 @@ def test_deadline_misses_and_silent_node_are_reported(tmp_path):
               for m in read_bag(bag).topic('/needle/tip_pose')]
     # 25 Hz from 0 to 3 s, less the silent second (stopped within a step of the end)
     assert 76 - 25 <= len(stamps) <= 76 - 25 + 1
+
+
+def test_cpu_seconds_and_process_age_from_proc():
+    """Both read /proc/PID/stat at proc(5)'s field numbers (utime, stime; starttime)."""
+    import time
+    from needle_steering.processes import cpu_seconds, process_age_s
+    sum(i * i for i in range(200_000))  # some CPU time of its own
+    assert 0.0 < cpu_seconds(os.getpid()) <= time.process_time() + 0.02
+    uptime_s = float(open('/proc/uptime').read().split()[0])
+    assert 0.0 < process_age_s() < uptime_s  # the test process has run a while
+    assert cpu_seconds(2**22 + 12345) is None  # no such process
