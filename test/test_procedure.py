@@ -8,9 +8,9 @@ import pytest
 from needle_steering.core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
 from needle_steering.core.kinematics import arc_transform, make_pose, rot_x
 from needle_steering.core.needle_sim import NeedleInTissue
-from needle_steering.core.procedure import (MotionPredictor, ProcedureConfig,
-                                            ReplanningProcedure, turn_then_straight)
+from needle_steering.core.procedure import MotionPredictor, ProcedureConfig, ReplanningProcedure
 from needle_steering.core.scene_yaml import parse_scene
+from needle_steering.core.steering_law import turn_then_straight
 
 
 def _scene(targets=((0.004, -0.003, 0.03),), entry_direction=None, obstacles=()):

@@ -86,7 +86,7 @@ class MTRRTScript:
             goals = np.array([self._goal_at(j, float(length))
                               for j, length in zip(order, lengths)])
             arcs, ok = single_arcs(self._x_nest[None], goals, self._kappa_reach(),
-                                   self._checker(), self._planar, self._scene.max_turn)
+                                   self._arcs.checker(), self._planar, self._scene.max_turn)
             ok &= np.array([arcs.curvature[0, c] <= self._kappa_reach(j) * (1.0 + 1e-9)
                             for c, j in enumerate(order)])
             lengths = np.where(np.isfinite(arcs.length[0]), arcs.length[0], lengths)

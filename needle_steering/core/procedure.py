@@ -51,7 +51,12 @@ The parts it is made of, one responsibility each:
   turn-then-straight path each interval replans;
 - `final_approach`: the last interval's single arc, its verification an interval later
   and the lead beyond the predicted target;
-- this module: the MT-RRT_3D script (5.4) and the goals, plans and commands it drives.
+- `arc_solving`: the paths a replan chooses from (the single arc, turn-then-straight, the
+  previous plan repaired, the closest arc, ST-IRRT problems), checked against the
+  obstacles predicted for the next interval;
+- `mt_rrt_script`: the MT-RRT_3D script (5.4), which target next and from which retraction
+  state;
+- this module: the goals of the script, their plans and commands, every interval.
 
 Messages in, messages out: tracked poses and anatomy go in through `observe_tip`,
 `observe_anatomy` (any rate) and `update` (once per interval, with the clock's time), which
@@ -73,21 +78,19 @@ import time
 
 import numpy as np
 
+from .arc_solving import ArcSolver, path_arcs, plan_length
 from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasurement
 from .duty_cycle import DutyCycleModel
 from .entry_choice import entry_starts, has_entry_choice, nearest_entry
 from .final_approach import aim_beyond, final_arc, HorizonError, plan_end, ReachVerifier
-from .kinematics import (arc_local_position, arc_points, arc_to_point, arc_transform,
-                         interval_profile, make_pose, reachable)
+from .kinematics import arc_points, arc_to_point, arc_transform, interval_profile, make_pose
 from .mt_rrt_script import DEPTH_EPS as _EPS_D, Goal, MTRRTScript
 from .multi_target import entry_pose, retraction_states
-from .rrt import PathArc, Problem, RRTConfig, single_arcs, st_rrt
-from .scene import ObstacleSet
-from .steering_law import CurvatureBudget, turn_then_straight
+from .rrt import RRTConfig, single_arcs
+from .steering_law import CurvatureBudget
 from .target_motion import MotionPredictor, reference_point, translated
 from .tip_estimation import (command_motion, Issued, planarize, Run, TipEstimator, turn,
                              wrap_angle)
-from .validity import ArcChecker
 
 _EPS_T = 1e-6   # [s] stamps closer than this are the same instant
 _TAKE_BACK = 16  # commands back that not_executed looks (a replanner late by many intervals)
@@ -322,7 +325,8 @@ class ReplanningProcedure(MTRRTScript):
         self._done = False
         self._issued_insert = False
         self._rrt_failed_at = -math.inf
-        self._checker_cache: tuple[float, ArcChecker] | None = None
+        self._arcs = ArcSolver(scene.workspace, scene.safety_margin, scene.max_turn, cfg,
+                               self._planar, self._predicted_obstacles, self._rng)
         self._x_nest = entry_pose(scene)
         self._depth_nest = 0.0
         self._roll_nest = 0.0
@@ -456,7 +460,7 @@ class ReplanningProcedure(MTRRTScript):
         self.observe_tip(tip)
         self.observe_anatomy(anatomy)
         self._curv.observe(now, kappa_max, duty)
-        self._checker_cache = None
+        self._arcs.new_interval()
         self._t_next = now + self._delta
         self._est.forget_before(now - 3.0 * max(self._cfg.smoothing_window_s, self._delta))
         estimate, latest_ok = self._est.update(now, tip, self._curv.still)
@@ -643,26 +647,14 @@ class ReplanningProcedure(MTRRTScript):
 
     # -- planning -----------------------------------------------------------------------------
 
-    def _checker(self, strict: bool = True) -> ArcChecker:
-        """
-        Return the arc checker with the obstacles predicted at the next interval's start.
-
-        New paths keep `plan_clearance` more than the scene's safety margin from them; a
-        path already followed (and a final approach) only the margin, so that a plan hugging
-        an obstacle is not dropped for the noise of the next estimate.
-        """
-        if self._checker_cache is None:
-            obstacles = self._obstacles
-            if obstacles and self._obstacle_refs.count:
-                refs = self._obstacle_refs.predict(self._t_next)
-                obstacles = tuple(translated(o, r - m) for o, r, m in
-                                  zip(obstacles, refs, self._obstacle_ref_latest))
-            obstacles = ObstacleSet(obstacles)
-            margin = self._scene.safety_margin
-            self._checker_cache = tuple(
-                ArcChecker(obstacles, self._scene.workspace, m, self._cfg.collision_step)
-                for m in (margin + self._cfg.plan_clearance, margin))
-        return self._checker_cache[0 if strict else 1]
+    def _predicted_obstacles(self) -> tuple:
+        """Return the obstacles predicted at the next interval's start (the arc checker's)."""
+        obstacles = self._obstacles
+        if obstacles and self._obstacle_refs.count:
+            refs = self._obstacle_refs.predict(self._t_next)
+            obstacles = tuple(translated(o, r - m) for o, r, m in
+                              zip(obstacles, refs, self._obstacle_ref_latest))
+        return obstacles
 
     def _kappa_reach(self, j: int | None = None) -> float:
         """Curvature a new branch to target j may count on: each miss keeps 10 % more back."""
@@ -707,103 +699,18 @@ class ReplanningProcedure(MTRRTScript):
         arrival = self._t_next + self._intervals_for(length) * self._delta
         return self._targets.predict(arrival)[j]
 
-    def _problem(self, start: np.ndarray, goal: np.ndarray, kappa: float,
-                 free: bool = False) -> Problem:
-        return Problem(start, goal, self._cfg.goal_radius, kappa, self._checker(),
-                       free_orientation=free, planar=self._planar,
-                       max_turn=self._scene.max_turn)
-
-    def _rrt(self, problem: Problem, config: RRTConfig, budget: float):
-        return st_rrt(problem, replace(config, time_budget_s=budget), self._rng)
-
-    def _chain_valid(self, start: np.ndarray, arcs: list, kappa: float,
-                     strict: bool = True) -> bool:
-        """Whether a chain of arcs from `start` is reachable at `kappa` and collision-free."""
-        poses = [start]
-        for length, curvature, phi in arcs[:-1]:
-            poses.append(poses[-1] @ arc_transform(length, curvature, phi))
-        a = np.array(arcs, dtype=float).reshape(-1, 3)
-        if np.any(a[:, 1] > kappa * (1.0 + 1e-9)) or np.any(a[:, 0] < 0.0):
-            return False
-        moving = a[:, 0] > 0.0
-        if not moving.any():
-            return bool(self._checker(strict).points_valid(start[None, :3, 3])[0])
-        return bool(self._checker(strict).arcs_valid(
-            np.array(poses)[moving], a[moving, 0], a[moving, 1], a[moving, 2]).all())
-
-    def _single(self, start: np.ndarray, goal: np.ndarray, kappa: float,
-                strict: bool = True) -> list | None:
-        """Return the single arc from a pose to a point, if reachable and collision-free."""
-        arc = arc_to_point(start, goal, self._planar)
-        if not (bool(reachable(arc, kappa, self._scene.max_turn)) and float(arc.length) > 0.0):
-            return None
-        arcs = [(float(arc.length), float(arc.curvature), float(arc.phi))]
-        return arcs if self._chain_valid(start, arcs, kappa, strict) else None
-
-    def _turn_then_straight(self, start: np.ndarray, goal: np.ndarray,
-                            kappa: float) -> list | None:
-        """Return the turn-then-straight path from a pose to a point, if collision-free."""
-        arcs = turn_then_straight(start, goal, kappa, self._scene.max_turn, self._planar)
-        return arcs if arcs is not None and self._chain_valid(start, arcs, kappa) else None
-
-    def _repaired(self, goal: np.ndarray, kappa: float) -> list | None:
-        """Return the previous plan's rest from X_nest, its last arc re-solved to the goal."""
-        plan = self._plan
-        if plan is None or not plan.arcs:
-            return None
-        pose = self._x_nest
-        for length, curvature, phi in plan.arcs[:-1]:
-            pose = pose @ arc_transform(length, curvature, phi)
-        # A trunk keeps its shape (its retraction states were chosen for the branches) until
-        # the approach, which turns first and then goes straight.
-        shape = plan.trunk and self._length(plan.arcs) > self._cfg.approach_length
-        last = (self._single(pose, goal, kappa) if shape else None) or \
-            self._turn_then_straight(pose, goal, kappa) or self._single(pose, goal, kappa)
-        if last is None:
-            return None
-        arcs = list(plan.arcs[:-1]) + last
-        return arcs if self._chain_valid(self._x_nest, arcs, kappa) else None
+    _length = staticmethod(plan_length)
 
     def _closest_arc(self, start: np.ndarray, goal: np.ndarray, kappa: float,
                      max_length: float) -> tuple[list | None, float]:
-        """
-        Return the collision-free arc of at most `max_length` ending nearest the goal.
+        """Return the arc ending nearest the goal (`ArcSolver.closest_arc`)."""
+        return self._arcs.closest_arc(start, goal, kappa, max_length)
 
-        The best effort when no arc reaches the goal: bend toward it, kappa <= `kappa`.
-
-        :returns: the arc (None when every candidate collides) and its end's distance to
-            the goal [m]
-        """
-        local = start[:3, :3].T @ (goal - start[:3, 3])
-        phi = math.atan2(local[0], -local[1])
-        if self._planar:
-            phi = math.pi if local[1] > 0.0 else 0.0
-        rho = math.hypot(local[0], local[1])
-        aim = np.array([0.0, -rho, local[2]])
-        # A coarse grid of (curvature, length), then a fine one around its best point.
-        kappas, lengths = np.linspace(0.0, kappa, 33), np.linspace(0.0, max_length, 65)
-        points = arc_local_position(lengths[None, :], kappas[:, None])        # (K, S, 3)
-        k, s = np.unravel_index(int(np.argmin(np.linalg.norm(points - aim, axis=-1))),
-                                points.shape[:2])
-        kappas = np.clip(kappas[k] + (kappas[1] - kappas[0]) * np.linspace(-1.0, 1.0, 17),
-                         0.0, kappa)
-        lengths = np.clip(lengths[s] + (lengths[1] - lengths[0]) * np.linspace(-1.0, 1.0, 33),
-                          lengths[1], max_length)   # a step moves: zero length is no step
-        points = arc_local_position(lengths[None, :], kappas[:, None])
-        dist = np.linalg.norm(points - aim, axis=-1).ravel()
-        order = np.argsort(dist, kind='stable')[:16]
-        k, s = np.unravel_index(order, (kappas.size, lengths.size))
-        ok = self._checker(strict=False).arcs_valid(
-            np.broadcast_to(start, (order.size, 4, 4)), lengths[s], kappas[k],
-            np.full(order.size, phi))
-        if not ok.any():
-            return None, math.inf
-        i = int(np.argmax(ok))
-        return [(float(lengths[s[i]]), float(kappas[k[i]]), phi)], float(dist[order[i]])
-
-    @staticmethod
-    def _length(arcs: list | None) -> float:
-        return math.inf if arcs is None else float(sum(a[0] for a in arcs))
+    def _repaired(self, goal: np.ndarray, kappa: float) -> list | None:
+        """Return the latest plan from X_nest, its last arc re-solved (`ArcSolver.repaired`)."""
+        plan = self._plan
+        return None if plan is None else self._arcs.repaired(self._x_nest, plan.arcs,
+                                                             plan.trunk, goal, kappa)
 
     def _start_insertion(self, goal: Goal) -> IntervalCommand | None:
         """Plan a new insertion (from the entry or a retraction state) and issue its step."""
@@ -817,25 +724,25 @@ class ReplanningProcedure(MTRRTScript):
         near = nearest_entry(self._scene, now) if choice else start[:3, 3]
         distance = float(np.linalg.norm(now - near))
         target = self._goal_at(j, 1.05 * distance)
-        problem = self._problem(start, target, self._curv.plan(), free)
+        problem = self._arcs.problem(start, target, self._curv.plan(), free)
         if choice:
             problem = replace(problem, starts=entry_starts(
-                self._scene, target, self._rng, self._cfg.entry_rrt.trees, self._checker()))
+                self._scene, target, self._rng, self._cfg.entry_rrt.trees, self._arcs.checker()))
         # A trunk's forest is large (its shape decides the branches); a branch's is the
         # interval's, next to its single arc and turn-then-straight path.
         forest = self._cfg.entry_rrt if goal.from_entry else self._cfg.rrt
-        result = self._rrt(problem, forest, self._entry_budget)
+        result = self._arcs.rrt(problem, forest, self._entry_budget)
         if not result.ok and goal.from_entry:
             retry = replace(self._cfg.entry_rrt, max_iterations=self._cfg.entry_rrt.max_iterations
                             * self._cfg.retry_factor)
-            result = self._rrt(problem, retry, self._cfg.retry_factor * self._entry_budget)
+            result = self._arcs.rrt(problem, retry, self._cfg.retry_factor * self._entry_budget)
         paths = sorted(result.tree_paths, key=lambda p: sum(a.length for a in p)) \
             if result.ok else []
         if not free:
-            for arcs in (self._single(start, target, self._curv.plan()),
-                         self._turn_then_straight(start, target, self._curv.plan())):
+            for arcs in (self._arcs.single(start, target, self._curv.plan()),
+                         self._arcs.turn_then_straight(start, target, self._curv.plan())):
                 if arcs is not None:
-                    paths.append(self._path_arcs(start, arcs))
+                    paths.append(path_arcs(start, arcs))
         if not paths:
             return None
         trunk = goal.from_entry and self._strategy == 'multi'
@@ -869,16 +776,6 @@ class ReplanningProcedure(MTRRTScript):
                                         rest)
         return self._step_along(self._plan, self._share(rest, left))
 
-    @staticmethod
-    def _path_arcs(start: np.ndarray, arcs: list) -> tuple:
-        """Return (length, curvature, phi) arcs from `start` as PathArc records."""
-        out = []
-        for length, curvature, phi in arcs:
-            end = start @ arc_transform(length, curvature, phi)
-            out.append(PathArc(start, length, curvature, phi, end))
-            start = end
-        return tuple(out)
-
     def _choose_trunk(self, paths: list, j: int) -> tuple:
         """
         Keep the trunk that leaves the least to insert (the preoperative MT-RRT's choice).
@@ -895,7 +792,7 @@ class ReplanningProcedure(MTRRTScript):
         goals = np.array([self._goal_at(k, self._entry_distance(now[k])) for k in others])
         states = [retraction_states(p, self._cfg.retraction_spacing) for p in paths]
         arcs, ok = single_arcs(np.concatenate(states), goals, self._kappa_reach(),
-                               self._checker(), self._planar, self._scene.max_turn)
+                               self._arcs.checker(), self._planar, self._scene.max_turn)
         lengths = np.where(ok, arcs.length, np.inf)
         offsets = np.cumsum([0] + [len(s) for s in states])
         best = None
@@ -1006,15 +903,12 @@ class ReplanningProcedure(MTRRTScript):
 
     def _keep_previous(self, previous: _Plan, target: np.ndarray, rest: float) -> bool:
         """Whether the previous plan, re-anchored at X_nest, is clear and still good enough."""
-        if not previous.arcs or not self._chain_valid(self._x_nest, previous.arcs,
-                                                      self._curv.high(), strict=False):
+        if not previous.arcs or not self._arcs.chain_valid(self._x_nest, previous.arcs,
+                                                           self._curv.high(), strict=False):
             return False
         if rest <= self._cfg.final_zone:
             return True
-        end = self._x_nest
-        for arc in previous.arcs:
-            end = end @ arc_transform(*arc)
-        miss = float(np.linalg.norm(end[:3, 3] - target))
+        miss = float(np.linalg.norm(plan_end(self._x_nest, previous.arcs) - target))
         return miss <= self._cfg.reach_fraction * self._scene.target_radius
 
     def _replan(self, previous: _Plan | None, target: np.ndarray, rest: float) -> list | None:
@@ -1032,18 +926,18 @@ class ReplanningProcedure(MTRRTScript):
             repaired = self._repaired(target, kappa_plan)
             if repaired is not None:
                 return repaired
-        shortest = self._turn_then_straight(self._x_nest, target, kappa_plan)
+        shortest = self._arcs.turn_then_straight(self._x_nest, target, kappa_plan)
         if shortest is not None:
             return shortest
         candidates = [arcs for arcs in (self._repaired(target, kappa_plan),
-                                        self._single(self._x_nest, target, kappa_plan))
+                                        self._arcs.single(self._x_nest, target, kappa_plan))
                       if arcs is not None]
         # A forest that found nothing is not regrown for `rrt_retry_s` (the previous plan,
         # if clear, is followed meanwhile): at Delta = 0.1 s it would take most intervals.
         if self._budget > 0.0 and self._t_next >= self._rrt_failed_at + self._cfg.rrt_retry_s \
                 - _EPS_T:
-            result = self._rrt(self._problem(self._x_nest, target, kappa_plan), self._cfg.rrt,
-                               self._budget)
+            result = self._arcs.rrt(self._arcs.problem(self._x_nest, target, kappa_plan),
+                                    self._cfg.rrt, self._budget)
             if result.ok:
                 candidates.append([(a.length, a.curvature, a.phi) for a in result.arcs])
             else:
@@ -1051,8 +945,8 @@ class ReplanningProcedure(MTRRTScript):
         if not candidates:
             kappa_hi = self._curv.high()
             candidates = [arcs for arcs in (self._repaired(target, kappa_hi),
-                                            self._turn_then_straight(self._x_nest, target,
-                                                                     kappa_hi))
+                                            self._arcs.turn_then_straight(
+                                                self._x_nest, target, kappa_hi))
                           if arcs is not None]
         return min(candidates, key=self._length) if candidates else None
 
@@ -1067,8 +961,8 @@ class ReplanningProcedure(MTRRTScript):
         previous_end = (plan_end(previous.start, previous.arcs)
                         if previous is not None and previous.arcs else None)
         length, curvature, phi, alpha = final_arc(
-            self._x_nest, goal, self._curv.final(), longest, previous_end, self._single,
-            self._closest_arc, self._curv, self._t_next, self._delta)
+            self._x_nest, goal, self._curv.final(), longest, previous_end, self._arcs.single,
+            self._arcs.closest_arc, self._curv, self._t_next, self._delta)
         self._display = (self._x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
