@@ -2,18 +2,19 @@
 The MT-RRT_3D script (thesis 5.4): which target next, and from which retraction state.
 
 The real-time multi-target planner reaches the targets from two levels of retraction states.
-First a trunk from the entry to the farthest target. Then, retracting along it state by state
-(`retraction_spacing` apart, equally spaced along the executed path), every target a single
-collision-free arc reaches from that state (S_r1); and from each branch cut so, the states
-along that branch (S_r2). What is left when the needle is out starts another trunk. The
-sequential baseline (thesis Fig. 4.5) inserts and retracts once per target.
+First a trunk from the entry to the farthest target (of the forest's shortest paths, the one
+that leaves the least to insert for the others: `_choose_trunk`). Then, retracting along it
+state by state (`retraction_spacing` apart, equally spaced along the executed path), every
+target a single collision-free arc reaches from that state (S_r1); and from each branch cut
+so, the states along that branch (S_r2). What is left when the needle is out starts another
+trunk. The sequential baseline (thesis Fig. 4.5) inserts and retracts once per target.
 
 A script is a generator: it yields goals (`Goal`: insert toward a target, or retract to a
 depth) and receives each insertion's outcome ('approach' once it reached its final approach).
 `MTRRTScript` is mixed into core.procedure.ReplanningProcedure, which steers toward each goal
 (steering law, final approach) and whose estimates the script reads: the unvisited targets and
 their attempts, the targets' predicted positions, X_nest (the tip's estimated pose at the next
-boundary), kappa_max and the arc checker. The script never changes them.
+boundary), kappa_max and the arc checker (`arc_solving.ArcSolver`). It never changes them.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import math
 import numpy as np
 
 from .entry_choice import nearest_entry
+from .multi_target import retraction_states
 from .rrt import single_arcs
 
 DEPTH_EPS = 1e-7  # [m] depths closer than this are the same depth
@@ -92,6 +94,41 @@ class MTRRTScript:
             lengths = np.where(np.isfinite(arcs.length[0]), arcs.length[0], lengths)
         ranked = sorted((float(arcs.length[0, c]), j) for c, j in enumerate(order) if ok[0, c])
         return [j for _, j in ranked]
+
+    def _choose_trunk(self, paths: list, j: int) -> tuple:
+        """
+        Keep the trunk that leaves the least to insert (the preoperative MT-RRT's choice).
+
+        Each of the shortest forest paths is scored by its length, the single arcs its
+        retraction states give to the other unvisited targets (greedily, deepest state
+        first, closest target first) and the entry distance of the targets left over.
+        """
+        paths = paths[:max(1, self._cfg.trunk_candidates)]
+        others = sorted(self._unvisited - {j})
+        if not others:
+            return paths[0]
+        now = self._targets.predict(self._t_next)
+        goals = np.array([self._goal_at(k, self._entry_distance(now[k])) for k in others])
+        states = [retraction_states(p, self._cfg.retraction_spacing) for p in paths]
+        arcs, ok = single_arcs(np.concatenate(states), goals, self._kappa_reach(),
+                               self._arcs.checker(), self._planar, self._scene.max_turn)
+        lengths = np.where(ok, arcs.length, np.inf)
+        offsets = np.cumsum([0] + [len(s) for s in states])
+        best = None
+        for c, path in enumerate(paths):
+            score = sum(a.length for a in path)
+            left = set(range(len(others)))
+            for row in range(offsets[c], offsets[c + 1]):
+                for col in np.argsort(lengths[row], kind='stable'):
+                    if not np.isfinite(lengths[row, col]):
+                        break
+                    if col in left:
+                        left.discard(col)
+                        score += float(lengths[row, col])
+            score += sum(self._entry_distance(goals[k]) for k in left)
+            if best is None or score < best[0]:
+                best = (score, path)
+        return best[1]
 
     def _open(self) -> bool:
         """Whether targets are left: unvisited, or approached and not verified yet."""

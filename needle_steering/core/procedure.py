@@ -85,8 +85,8 @@ from .entry_choice import entry_starts, has_entry_choice, nearest_entry
 from .final_approach import aim_beyond, final_arc, HorizonError, plan_end, ReachVerifier
 from .kinematics import arc_points, arc_to_point, arc_transform, interval_profile, make_pose
 from .mt_rrt_script import DEPTH_EPS as _EPS_D, Goal, MTRRTScript
-from .multi_target import entry_pose, retraction_states
-from .rrt import RRTConfig, single_arcs
+from .multi_target import entry_pose
+from .rrt import RRTConfig
 from .steering_law import CurvatureBudget
 from .target_motion import MotionPredictor, reference_point, translated
 from .tip_estimation import (command_motion, Issued, planarize, Run, TipEstimator, turn,
@@ -775,41 +775,6 @@ class ReplanningProcedure(MTRRTScript):
             return self._final_approach(j, self._targets.predict(self._t_next + self._delta)[j],
                                         rest)
         return self._step_along(self._plan, self._share(rest, left))
-
-    def _choose_trunk(self, paths: list, j: int) -> tuple:
-        """
-        Keep the trunk that leaves the least to insert (the preoperative MT-RRT's choice).
-
-        Each of the shortest forest paths is scored by its length, the single arcs its
-        retraction states give to the other unvisited targets (greedily, deepest state
-        first, closest target first) and the entry distance of the targets left over.
-        """
-        paths = paths[:max(1, self._cfg.trunk_candidates)]
-        others = sorted(self._unvisited - {j})
-        if not others:
-            return paths[0]
-        now = self._targets.predict(self._t_next)
-        goals = np.array([self._goal_at(k, self._entry_distance(now[k])) for k in others])
-        states = [retraction_states(p, self._cfg.retraction_spacing) for p in paths]
-        arcs, ok = single_arcs(np.concatenate(states), goals, self._kappa_reach(),
-                               self._arcs.checker(), self._planar, self._scene.max_turn)
-        lengths = np.where(ok, arcs.length, np.inf)
-        offsets = np.cumsum([0] + [len(s) for s in states])
-        best = None
-        for c, path in enumerate(paths):
-            score = sum(a.length for a in path)
-            left = set(range(len(others)))
-            for row in range(offsets[c], offsets[c + 1]):
-                for col in np.argsort(lengths[row], kind='stable'):
-                    if not np.isfinite(lengths[row, col]):
-                        break
-                    if col in left:
-                        left.discard(col)
-                        score += float(lengths[row, col])
-            score += sum(self._entry_distance(goals[k]) for k in left)
-            if best is None or score < best[0]:
-                best = (score, path)
-        return best[1]
 
     def _commit(self, goal: Goal, rest: float) -> int:
         """
