@@ -19,18 +19,16 @@ from __future__ import annotations
 
 from dataclasses import replace
 import math
-from typing import Callable, TYPE_CHECKING
+from typing import Callable
 
 import numpy as np
 
 from .kinematics import arc_local_position, arc_to_point, arc_transform, reachable
+from .procedure_config import ProcedureConfig
 from .rrt import PathArc, Problem, RRTConfig, RRTResult, st_rrt
 from .scene import ObstacleSet
 from .steering_law import turn_then_straight
 from .validity import ArcChecker
-
-if TYPE_CHECKING:   # only for the annotation: procedure imports this module
-    from .procedure import ProcedureConfig
 
 
 def plan_length(arcs: list | None) -> float:
