@@ -72,7 +72,7 @@ from .rosenv import (add_network_arguments, child_environment, choose_domain_id,
                      clock_topic, environment, init_ros, network_environment, qualify)
 from .processes import (batch_scheduling, cpu_seconds, describe_exit, NodeProcess,
                         process_age_s, stop_processes, stop_server, STOP_GRACE_S)
-from .respawn import DEFAULT_MAX_RESTARTS, Respawner, RestartFailed
+from .respawn import DEFAULT_MAX_RESTARTS, REJOIN_RETRY_S, Respawner, RestartFailed
 from .run_graph import RunGraph
 from .run_plan import default_params_file, load_params_file, seconds_to_ns, timer_plan
 
@@ -191,6 +191,7 @@ class RunConfig:
     stall_timeout_s: float = GATE_TIMEOUT_S
     world: str | None = None        # a world preset overriding the scene's (truth nodes only)
     max_restarts: int = DEFAULT_MAX_RESTARTS  # per respawnable node (respawn.py); 0: none
+    rejoin_retry_s: float = REJOIN_RETRY_S  # a restarted node not back by then: again
     foxglove_port: int | None = None  # serve the run live to Foxglove (live.py); None: no
     foxglove_host: str = '127.0.0.1'
     spawn: bool = False             # each node a fresh interpreter, not a preloaded fork
@@ -450,7 +451,8 @@ class ClosedLoopRun:
                 self.respawn = Respawner(config.specs, config.max_restarts, self._start_node,
                                          gated=config.gated,
                                          rejoin_timeout_s=config.startup_timeout_s,
-                                         namespace=config.namespace)
+                                         namespace=config.namespace,
+                                         retry_s=config.rejoin_retry_s)
                 self.graph.matches = MatchWatcher(driver)
                 self.respawn.attach(driver, self.graph.matches)
                 self._attach_monitors(driver)

@@ -34,13 +34,20 @@ Every death and restart goes out on `/needle/events` (so the bag has it) and in 
 
 `stamp` is the simulated time the death was seen, and the time the new process was seen in the
 graph (the same in a lockstep run: the clock held). A death that is not restarted has
-`"restart": null` and ends the run.
+`"restart": null` and ends the run. A new process that has not rejoined within `retry_s`
+(`--rejoin-retry`) is killed and started again while restarts remain, a restart of its own:
+
+    {"event": "node_died", "node": "ultrasound_tracker", "stamp": 57.04,
+     "exit": "did not rejoin within 20 s: killed", "restart": 2, "max_restarts": 3}
+
+after a WARN status that names what it still lacked (its endpoints in the graph, its matches).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+import signal
 import time
 
 RESPAWNABLE = ('ultrasound_tracker', 'curvature_estimator')
@@ -54,6 +61,9 @@ CLOCK_TOPIC = '/clock'
 POLL_S = 0.05  # wall [s] between looks at the graph while a node rejoins
 PEER_GRACE_S = 10.0  # wall [s] the other nodes' side of a rejoin may take to be seen
 RECORD_WAIT_S = 2.0  # wall [s] the last node_died event may take to reach the recorder
+# Wall [s] a restarted node has to rejoin before it is killed and started again (while restarts
+# remain): a healthy one takes 1-5 s on a loaded 2-core machine.
+REJOIN_RETRY_S = 20.0
 
 
 @dataclass
@@ -119,12 +129,15 @@ class Respawner:
     :param start: (spec, extra -p parameters, log file name) -> a started NodeProcess
     :param gated: lockstep run: `restart` waits until the new process is in the graph
     :param rejoin_timeout_s: wall seconds a restarted node has to join the graph
+    :param retry_s: wall seconds after which a restarted node that has not rejoined is killed
+        and restarted again, while restarts remain (lockstep)
     :param namespace: the run's namespace (its nodes', topics' and clock's: rosenv.qualify)
     """
 
     def __init__(self, specs: Sequence, max_restarts: int, start: Callable,
                  gated: bool = True, rejoin_timeout_s: float = 60.0,
-                 respawnable: Sequence[str] = RESPAWNABLE, namespace: str = '/') -> None:
+                 respawnable: Sequence[str] = RESPAWNABLE, namespace: str = '/',
+                 retry_s: float = REJOIN_RETRY_S) -> None:
         """Keep the run's specs and limits; nothing is published before `attach`."""
         self.specs = {spec.name: spec for spec in specs}
         self._all_specs = list(specs)
@@ -132,6 +145,7 @@ class Respawner:
         self._start = start
         self._gated = gated
         self._rejoin_timeout_s = rejoin_timeout_s
+        self._retry_s = retry_s
         self._respawnable = set(respawnable)
         self._namespace = namespace
         from .ros.graph import SPECS  # the nodes that report their matches (ros/matches.py)
@@ -191,35 +205,65 @@ class Respawner:
         """
         Start a new process for dead `process`; in a lockstep run, wait until it has rejoined.
 
+        A new process that has not rejoined within `retry_s` while restarts remain is killed
+        and started again (a restart of its own: node_died, exit `did not rejoin ...`); the
+        last one allowed has the whole `rejoin_timeout_s`.
+
         :returns: the new NodeProcess
         :raises RestartFailed: it did not rejoin within the timeout (lockstep)
-
         """
         from .processes import describe_exit
         name = process.name
-        record = Restart(name, stamp_s, describe_exit(code), self.restarts(name) + 1,
-                         died_wall=time.monotonic())
-        self.history.append(record)
-        self._publish_died(record)
-        ghosts = self._endpoint_gids(name)  # the dead process's, until their lease ends
-        if self._matches is not None:
-            self._matches.forget(name)  # its last report was the dead process's
-        extra = resume_parameters(name, self._all_specs, self._driver.latest)
-        new = self._start(self.specs[name], extra, f'{name}.restart{record.restart}.log')
-        record.pid = new.pid
-        self._pending.append((record, new, ghosts))
-        if self._gated:
-            deadline = time.monotonic() + self._rejoin_timeout_s
-            # A new process that dies at once is the caller's next death to handle.
-            while not self.poll() and new.poll() is None:
-                if time.monotonic() > deadline:
-                    raise RestartFailed(f'node {name} restarted ({record.restart} of '
-                                        f'{self.max_restarts}) but did not rejoin within '
-                                        f'{self._rejoin_timeout_s:g} s')
-                # The new node's time source needs /clock (best effort): repeat it.
-                self._driver.wait(lambda: False, POLL_S)
-                self._driver.repeat_clock()
-        return new
+        exit = describe_exit(code)
+        ghosts: dict[tuple[str, str], set[bytes]] = {}
+        while True:
+            record = Restart(name, stamp_s, exit, self.restarts(name) + 1,
+                             died_wall=time.monotonic())
+            self.history.append(record)
+            self._publish_died(record)
+            # The dead process's endpoints, until their lease ends (and a stuck one's).
+            for key, gids in self._endpoint_gids(name).items():
+                ghosts[key] = ghosts.get(key, set()) | gids
+            if self._matches is not None:
+                self._matches.forget(name)  # its last report was the dead process's
+            self._own_matched.pop(name, None)
+            extra = resume_parameters(name, self._all_specs, self._driver.latest)
+            new = self._start(self.specs[name], extra, f'{name}.restart{record.restart}.log')
+            record.pid = new.pid
+            self._pending.append((record, new, ghosts))
+            if not self._gated or self._rejoin(record, new, ghosts):
+                return new
+            # Stuck (a new process that never joins, seen once in ~15 runs of the suite on a
+            # loaded machine): another one starts where this one would have.
+            new.signal(signal.SIGKILL)
+            new.wait(RECORD_WAIT_S)
+            self._pending = [entry for entry in self._pending if entry[1] is not new]
+            exit = f'did not rejoin within {self._retry_s:g} s: killed'
+
+    def _rejoin(self, record: Restart, new, ghosts) -> bool:
+        """
+        Wait until `new` has rejoined (or died: the caller's next death); False if stuck.
+
+        :raises RestartFailed: the last restart allowed did not rejoin within the timeout
+        """
+        last = record.restart >= self.max_restarts
+        limit_s = self._rejoin_timeout_s if last else min(self._retry_s, self._rejoin_timeout_s)
+        deadline = time.monotonic() + limit_s
+        while not self.poll() and new.poll() is None:
+            if time.monotonic() > deadline:
+                missing = '; '.join(self._missing(record.node, ghosts)[:3])
+                if not last:
+                    self._status('WARN', f'node {record.node} restarted ({record.restart} of '
+                                         f'{self.max_restarts}) but did not rejoin within '
+                                         f'{limit_s:g} s ({missing}): restarting it again')
+                    return False
+                raise RestartFailed(f'node {record.node} restarted ({record.restart} of '
+                                    f'{self.max_restarts}) but did not rejoin within '
+                                    f'{limit_s:g} s: {missing}')
+            # The new node's time source needs /clock (best effort): repeat it.
+            self._driver.wait(lambda: False, POLL_S)
+            self._driver.repeat_clock()
+        return True
 
     def wait_limit(self, timeout_s: float, sim_time_s: float, delta_s: float) -> float:
         """
@@ -271,6 +315,17 @@ class Respawner:
 
     def _endpoint_gids(self, name: str) -> dict[tuple[str, str], set[bytes]]:
         return {key: self._gids(name, *key) for key in self._endpoints(name)}
+
+    def _missing(self, name: str, ghosts: Mapping[tuple[str, str], set[bytes]]) -> list[str]:
+        """Return what a restarted node's rejoining still waits for (the graph, its matches)."""
+        missing = [f'no new {kind} {topic} in the graph' for kind, topic in self._endpoints(name)
+                   if not self._gids(name, kind, topic) - ghosts.get((kind, topic), set())]
+        if not missing and self._matches is not None and name in self._reporting:
+            from .ros.qos import TOPIC_TYPES
+            missing = (self._matches.unmatched(self._all_specs, TOPIC_TYPES, [name])
+                       or self._matches.peers_rejoined(name, self._all_specs, TOPIC_TYPES,
+                                                       self._reporting))
+        return missing or ['nothing seen missing']
 
     def _rejoined(self, name: str, ghosts: Mapping[tuple[str, str], set[bytes]]) -> bool:
         if not all(self._gids(name, *key) - ghosts.get(key, set())

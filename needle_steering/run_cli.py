@@ -22,7 +22,7 @@ from .cmdline import BadInput, check_output, int_arg, positive_float, resolve_sc
 from .orchestrator import (ClosedLoopRun, DEFAULT_TIMEOUT_S, GATE_TIMEOUT_S, node_specs,
                            RunConfig, RunOutcome, SCHEDULING, STARTUP_TIMEOUT_S)
 from .processes import describe_exit, start_server
-from .respawn import DEFAULT_MAX_RESTARTS
+from .respawn import DEFAULT_MAX_RESTARTS, REJOIN_RETRY_S
 from .rosenv import add_network_arguments, choose_domain_id
 from .ros.graph import TRACKER_STATUS
 from .run_plan import default_params_file, load_params_file
@@ -72,6 +72,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar='N', help='restart a dead ultrasound_tracker or '
                         'curvature_estimator process at most N times each, the clock holding '
                         'meanwhile (default: %(default)s; 0: any death stops the run)')
+    parser.add_argument('--rejoin-retry', type=positive_float, default=REJOIN_RETRY_S,
+                        metavar='S', help='wall seconds a restarted node has to rejoin the '
+                        'graph before it is killed and restarted again, while --respawn '
+                        'allows (lockstep; default: %(default)g)')
     parser.add_argument('--foxglove', type=int_arg(0, 65535), nargs='?', const=8765,
                         metavar='PORT', help='serve the run live to the Foxglove app over a '
                         'WebSocket on PORT (default 8765; 0: any free port), the topics and '
@@ -136,7 +140,8 @@ def run(args: argparse.Namespace) -> int:
         discovery_range=args.discovery_range, static_peers=args.static_peers,
         namespace=args.namespace, specs=tuple(specs), gated=not args.free_run,
         startup_timeout_s=args.startup_timeout, stall_timeout_s=args.stall_timeout,
-        world=args.world, max_restarts=args.respawn, foxglove_port=args.foxglove,
+        world=args.world, max_restarts=args.respawn, rejoin_retry_s=args.rejoin_retry,
+        foxglove_port=args.foxglove,
         foxglove_host=args.foxglove_host, spawn=args.spawn, scheduling=args.scheduling)
     closed_loop = ClosedLoopRun(config, progress=sys.stderr)
     where = '' if args.namespace == '/' else f' under {args.namespace}'

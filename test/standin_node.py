@@ -10,13 +10,15 @@ targets one per interval, then procedure_done.
 Parameters: `die_at` [s] (SIGKILL itself at that simulated time; not when restarted with
 `resume`), `deadline_misses` (what the replanner stand-in reports in /diagnostics),
 `silent_from`/`silent_to` [s] (no gate messages in between), `skip_endpoint` (a topic of the
-spec it does not offer). It prints its environment on its first line (the tests read the node
-log).
+spec it does not offer), `hang_once` (a file: a stand-in restarted with `resume` that finds none
+creates it, then hangs before it offers any endpoint, as a restarted process that never
+rejoins). It prints its environment on its first line (the tests read the node log).
 """
 
 import os
 import signal
 import sys
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
@@ -49,6 +51,11 @@ class StandInNode(Node):
         # A stand-in tracker restarted by the orchestrator (respawn.py) does not die again.
         if self.declare_parameter('resume', False).value:
             self._die_at = -1.0
+            hang_once = self.declare_parameter('hang_once', '').value
+            if hang_once and not os.path.exists(hang_once):
+                open(hang_once, 'w').close()
+                while True:  # until the orchestrator kills it
+                    time.sleep(1.0)
         self._misses = self.declare_parameter('deadline_misses', 0).value
         self._silent = (self.declare_parameter('silent_from', -1.0).value,
                         self.declare_parameter('silent_to', -1.0).value)

@@ -74,6 +74,29 @@ def test_dead_tracker_is_restarted_while_the_clock_holds(tmp_path):
 
 
 @pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+def test_a_restarted_tracker_that_never_rejoins_is_restarted_again(tmp_path):
+    bag = tmp_path / 'bag'
+    hung = tmp_path / 'hung'
+    # The first restarted stand-in hangs before it offers an endpoint; the next one does not.
+    params = {'ultrasound_tracker': {'die_at': 1.5, 'hang_once': str(hung)}}
+    result = run_cli([str(SCENE), '--record', str(bag), '--rejoin-retry', '5']
+                     + standin_args(params, tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert hung.exists()
+    events = node_events(bag)
+    first, *stuck, restarted = events
+    assert first['exit'] == 'killed by SIGKILL' and first['restart'] == 1
+    # The hung one, and any other not back within 5 s on a loaded machine: killed, again.
+    assert stuck and all(e['event'] == 'node_died' for e in stuck)
+    assert {e['exit'] for e in stuck} == {'did not rejoin within 5 s: killed'}
+    assert [e['restart'] for e in stuck] == list(range(2, len(stuck) + 2))
+    assert restarted['event'] == 'node_restarted' and restarted['restart'] == len(stuck) + 1
+    assert {e['stamp'] for e in events} == {2.0}  # lockstep: the clock held throughout
+    assert 'restarting it again' in orchestrator_statuses(bag)[1][1]
+    assert 'targets reached 2/2' in result.stdout
+
+
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S)
 def test_restarts_are_limited_then_the_run_stops(tmp_path):
     bag = tmp_path / 'bag'
     # The stand-in estimator dies again as soon as it sees the clock past die_at.
@@ -159,13 +182,16 @@ def test_killed_tracker_restarts_and_the_run_is_the_in_process_run(
     bag, stderr = run_and_kill('ultrasound_tracker', tmp_path, ros_context, spin, wait_for)
     assert 'fell silent' not in stderr, stderr  # the clock waited for the restart, not longer
     report = bag_report(bag)
-    assert [e['event'] for e in report['node_events']] == ['node_died', 'node_restarted']
+    events = report['node_events']
+    # A restarted process that did not rejoin in time is killed and restarted (respawn.py).
+    assert ([e['event'] for e in events]
+            == ['node_died'] * (len(events) - 1) + ['node_restarted']), events
     contents = read_bag(bag)  # complete: closed by its recorder
     assert not contents.recovered
     stamps = sorted({m.message.header.stamp.sec * 10**9 + m.message.header.stamp.nanosec
                      for m in contents.topic('/needle/tip_pose')})
     assert stamps == [k * 40_000_000 for k in range(len(stamps))]  # no sample lost
-    log = (bag / 'logs' / 'ultrasound_tracker.restart1.log').read_text()
+    log = (bag / 'logs' / f'ultrasound_tracker.restart{events[-1]["restart"]}.log').read_text()
     assert 'resumed at sample' in log
     simulated = report_from_record(run_closed_loop(load_scene(SCENE), strategy='multi',
                                                    seed=SEED, delta=1.0))
