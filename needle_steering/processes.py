@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 import contextlib
+import faulthandler
 import multiprocessing
 import os
 from pathlib import Path
@@ -39,6 +40,7 @@ PRELOAD = ('needle_steering.ros.insertion_device_node',
            'needle_steering.cli')
 
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
+DUMP_SIGNAL = signal.SIGUSR1  # a node process writes every thread's Python stack to its log
 
 
 def describe_exit(code: int) -> str:
@@ -174,6 +176,8 @@ def _run_node(module: str, args: list[str], env: dict[str, str], log_path: str,
     os.close(null)
     for stream in (sys.stdout, sys.stderr):
         stream.reconfigure(write_through=True)  # PYTHONUNBUFFERED is read at start only
+    # Where a node that never joins is stuck, into its log (respawn.py sends it before SIGKILL).
+    faulthandler.register(DUMP_SIGNAL, file=sys.stderr, all_threads=True)
     os.environ.clear()
     os.environ.update(env)
     sys.argv = [module, *args]

@@ -41,6 +41,8 @@ graph (the same in a lockstep run: the clock held). A death that is not restarte
      "exit": "did not rejoin within 20 s: killed", "restart": 2, "max_restarts": 3}
 
 after a WARN status that names what it still lacked (its endpoints in the graph, its matches).
+Before the SIGKILL it gets SIGUSR1, on which a node writes every thread's Python stack to its
+log (faulthandler: processes.py, node_main.run_node): where it was stuck.
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ RECORD_WAIT_S = 2.0  # wall [s] the last node_died event may take to reach the r
 # Wall [s] a restarted node has to rejoin before it is killed and started again (while restarts
 # remain): a healthy one takes 1-5 s on a loaded 2-core machine.
 REJOIN_RETRY_S = 20.0
+DUMP_WAIT_S = 1.0  # wall [s] a stuck node has to write its stacks before it is killed
 
 
 @dataclass
@@ -235,6 +238,9 @@ class Respawner:
                 return new
             # Stuck (a new process that never joins, seen once in ~15 runs of the suite on a
             # loaded machine): another one starts where this one would have.
+            from .processes import DUMP_SIGNAL
+            new.signal(DUMP_SIGNAL)  # its threads' stacks into its log: where it is stuck
+            new.wait(DUMP_WAIT_S)
             new.signal(signal.SIGKILL)
             new.wait(RECORD_WAIT_S)
             self._pending = [entry for entry in self._pending if entry[1] is not new]

@@ -15,6 +15,7 @@ creates it, then hangs before it offers any endpoint, as a restarted process tha
 rejoins). It prints its environment on its first line (the tests read the node log).
 """
 
+import faulthandler
 import os
 import signal
 import sys
@@ -153,6 +154,7 @@ def main() -> None:
     """Print the environment, then spin until SIGINT."""
     print('env ' + ' '.join(f'{key}={os.environ.get(key, "")}' for key in (
         'ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE', 'AMENT_PREFIX_PATH')), flush=True)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # as the nodes (node_main.run_node)
     rclpy.init(args=sys.argv)
     node = StandInNode()
     try:

@@ -93,6 +93,9 @@ def test_a_restarted_tracker_that_never_rejoins_is_restarted_again(tmp_path):
     assert restarted['event'] == 'node_restarted' and restarted['restart'] == len(stuck) + 1
     assert {e['stamp'] for e in events} == {2.0}  # lockstep: the clock held throughout
     assert 'restarting it again' in orchestrator_statuses(bag)[1][1]
+    # Before it was killed, the stuck process wrote where it was (SIGUSR1: faulthandler).
+    stuck_log = (bag / 'logs' / 'ultrasound_tracker.restart1.log').read_text()
+    assert 'standin_node.py' in stuck_log and 'in __init__' in stuck_log, stuck_log
     assert 'targets reached 2/2' in result.stdout
 
 

@@ -1,5 +1,8 @@
 """The jazzy-style main() shared by the four nodes, and their parameter helpers."""
 
+import faulthandler
+import signal
+import sys
 import time
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -213,6 +216,8 @@ def run_node(node_class, name: str, args=None) -> int:
 
     :returns: 0, or 2 after one error line (no traceback) on a bad parameter or scene
     """
+    # SIGUSR1: every thread's Python stack into the log (a restart that never rejoins: respawn.py).
+    faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
     rclpy.init(args=args)
     node = None
     try:
