@@ -64,7 +64,7 @@ POLL_S = 0.05  # wall [s] between looks at the graph while a node rejoins
 PEER_GRACE_S = 10.0  # wall [s] the other nodes' side of a rejoin may take to be seen
 RECORD_WAIT_S = 2.0  # wall [s] the last node_died event may take to reach the recorder
 # Wall [s] a restarted node has to rejoin before it is killed and started again (while restarts
-# remain): a healthy one takes 1-5 s on a loaded 2-core machine.
+# remain): a healthy one took 0.4-4.5 s on a loaded 2-core machine.
 REJOIN_RETRY_S = 20.0
 DUMP_WAIT_S = 1.0  # wall [s] a stuck node has to write its stacks before it is killed
 
@@ -244,7 +244,8 @@ class Respawner:
             new.signal(signal.SIGKILL)
             new.wait(RECORD_WAIT_S)
             self._pending = [entry for entry in self._pending if entry[1] is not new]
-            exit = f'did not rejoin within {self._retry_s:g} s: killed'
+            limit_s = min(self._retry_s, self._rejoin_timeout_s)
+            exit = f'did not rejoin within {limit_s:g} s: killed'
 
     def _rejoin(self, record: Restart, new, ghosts) -> bool:
         """
