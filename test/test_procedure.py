@@ -254,6 +254,18 @@ def test_curvature_budget_gives_up_only_beyond_the_spread_of_its_estimates():
     assert budget.optimistic() > budget.high() > budget.plan()
 
 
+def test_curvature_kept_back_after_misses_stops_growing_after_three():
+    from needle_steering.core.steering_law import CurvatureBudget
+    budget = CurvatureBudget(20.0, 30.0, 0.1, (0.03, 0.2), 2.0, 0.95)
+    for k in range(4):
+        budget.observe(float(k), 15.0)
+    plan = budget.plan()
+    assert [budget.reach(n) / plan for n in range(5)] == pytest.approx(
+        [1.0, 0.9, 0.81, 0.729, 0.729])
+    # Ten misses for the target's motion leave a branch as much as three did.
+    assert budget.reach(10) == pytest.approx(budget.reach(3))
+
+
 def test_motion_predictor_identifies_a_breathing_motion():
     rng = np.random.default_rng(2)
     centre = np.array([[0.01, 0.0, 0.05], [0.0, -0.01, 0.07]])

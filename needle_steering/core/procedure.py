@@ -719,10 +719,14 @@ class ReplanningProcedure(MTRRTScript):
         else:
             # Nothing reaches the target: go on bending toward it only while that still ends
             # within half the accepted error, else give this approach up (it would cut tissue
-            # for a miss).
+            # for a miss). The target it misses is a prediction, seconds ahead, that the next
+            # ones move by their own error: an approach is not given up for a miss within
+            # that (`HorizonError`; biopsy-3d-7-hard, 1.6 mm: 45 aborts in seeds 0-5, most
+            # 14-18 mm from the target missing it by 0.5-1 mm).
             # The plan is the whole arc: its length is what is left to insert (a plan one
             # step long made the next interval the final approach, 10 to 40 mm short).
-            tolerance = 0.5 * self._cfg.reach_fraction * self._scene.target_radius
+            tolerance = (0.5 * self._cfg.reach_fraction * self._scene.target_radius
+                         + self._horizon.rms())
             arcs, miss = self._closest_arc(self._x_nest, target, self._curv.high(), 1.2 * rest)
             if miss > tolerance:
                 # The tissue may bend more than estimated, by the estimates' spread: an

@@ -59,7 +59,10 @@ class ProcedureConfig:
     :param jump: a tracked position this far from the robust fit is an outlier [m]
     :param max_rotation_jump: a tracked orientation this far from the robust mean is an
         outlier [rad]
-    :param max_attempts: a target missed or aborted this often is left to a trunk of its own
+    :param max_attempts: a target missed or aborted this often is left to a trunk of its own;
+        until then it is tried again from the retraction states of the branch that missed
+        it, a few millimetres back rather than a trunk from the entry (biopsy-3d-7-hard
+        seeds 0-9, 3 -> 10: 38 -> 46 of 70 reached)
     :param max_entry_failures: a target is given up when this many insertions of it from
         the entry missed or were aborted (with a final approach hitting about half the time
         in the clinical world, 3 gave up 27 of 350 targets, biopsy-3d-7-clinical seeds 0-49)
@@ -123,7 +126,7 @@ class ProcedureConfig:
     max_age_s: float | None = None
     jump: float = 0.003
     max_rotation_jump: float = math.radians(20.0)
-    max_attempts: int = 3
+    max_attempts: int = 10
     max_entry_failures: int = 5
     reach_fraction: float = 0.75
     motion_model: str = 'auto'

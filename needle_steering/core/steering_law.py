@@ -24,6 +24,7 @@ import numpy as np
 from .duty_cycle import DutyCycleModel
 
 _EPS_D = 1e-7   # [m] lengths below this are no motion
+_REACH_MISSES = 3   # misses after which a branch keeps no more curvature back
 
 
 class CurvatureBudget:
@@ -100,8 +101,14 @@ class CurvatureBudget:
         return self.low() * (1.0 - self.reserve())
 
     def reach(self, attempts: int = 0) -> float:
-        """Return the curvature a new branch may count on: each earlier miss keeps 10 % more."""
-        return self.plan() * 0.9 ** attempts
+        """
+        Return the curvature a new branch may count on: each earlier miss keeps 10 % more.
+
+        Up to three misses: a target missed for its motion's prediction, not for the
+        curvature, would otherwise be left to trunks from the entry (after ten misses a
+        branch could count on 35 % of the plan's curvature).
+        """
+        return self.plan() * 0.9 ** min(attempts, _REACH_MISSES)
 
     def high(self) -> float:
         """Return the curvature corrections may use: kappa_low, up to the estimate's reserve."""
