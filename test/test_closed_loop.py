@@ -148,3 +148,21 @@ def test_2d_closed_loop_reaches_every_target_of_prostate_10():
     assert max(errors.values()) <= scene.target_radius
     # The tip stays in the plane of the scene.
     assert np.abs(record.true_tip[:, 0, 3]).max() <= 1e-9
+
+
+def test_hard_world_retries_a_missed_target_from_its_branch():
+    # biopsy-3d-7-hard seed 9: 2 of 7 in 600 s when every miss kept 10 % more curvature
+    # back and three misses sent a target to trunks from the entry; all 7 now.
+    scene = _load('biopsy-3d-7-hard')
+    record = run_closed_loop(scene, 'multi', 9)
+    errors = _check_record(record, scene)
+    assert sorted(errors) == sorted(scene.target_names())
+    values = np.array(list(errors.values()))
+    assert values.mean() <= 1e-3 and values.max() <= 2e-3
+    assert record.retries > 0 and record.duration_s < 600.0
+    misses = {}
+    for event in record.events:
+        if event.event == 'target_missed':
+            misses[event.target] = misses.get(event.target, 0) + 1
+    # A target missed more than three times was reached all the same.
+    assert max(misses.values()) > 3
