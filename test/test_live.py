@@ -153,7 +153,10 @@ def listening_addresses(pid: int, port: int | None = None) -> set[str]:
     """Return the local addresses of the process's listening TCP sockets (IPv4 and IPv6)."""
     inodes = set()
     for fd in Path(f'/proc/{pid}/fd').iterdir():
-        target = os.readlink(fd) if fd.is_symlink() else ''
+        try:
+            target = os.readlink(fd)
+        except (FileNotFoundError, OSError):
+            continue  # closed since the listing (another thread's file)
         if target.startswith('socket:['):
             inodes.add(target[8:-1])
     addresses = set()
