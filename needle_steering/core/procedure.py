@@ -54,6 +54,8 @@ The parts it is made of, one responsibility each:
 - `arc_solving`: the paths a replan chooses from (the single arc, turn-then-straight, the
   previous plan repaired, the closest arc, ST-IRRT problems), checked against the
   obstacles predicted for the next interval;
+- `arrival`: when the tip reaches a moving target (the arrival fixed, respiratory gating),
+  how the remaining length is shared over the intervals and how long the last one is;
 - `mt_rrt_script`: the MT-RRT_3D script (5.4), which target next and from which retraction
   state;
 - `procedure_config`: the parameters (`ProcedureConfig`) and the runs that chose them;
@@ -80,6 +82,7 @@ import time
 import numpy as np
 
 from .arc_solving import ArcSolver, path_arcs, plan_length
+from .arrival import ArrivalTiming
 from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasurement
 from .duty_cycle import DutyCycleModel
 from .entry_choice import entry_starts, has_entry_choice, nearest_entry
@@ -195,6 +198,8 @@ class ReplanningProcedure(MTRRTScript):
                                     cfg.verify_window_s, self._delta, cfg.lead_after,
                                     cfg.lead_noise, cfg.max_lead)
         self._horizon = HorizonError(cfg.verify_window_s)
+        self._arrival = ArrivalTiming(cfg, self._step, self._delta, self._targets,
+                                      self._horizon, self._curv)
         self._approach_depth = 0.0
         self._done = False
         self._issued_insert = False
@@ -534,44 +539,9 @@ class ReplanningProcedure(MTRRTScript):
         """Curvature a new branch to target j may count on: each miss keeps 10 % more back."""
         return self._curv.reach(0 if j is None else int(self._attempts[j]))
 
-    def _intervals_for(self, length: float) -> int:
-        """Intervals needed to insert `length` [m], the last `_final_length` long."""
-        return max(1, int(math.ceil((length - self._final_length()) / self._step + 1.0
-                                    - 1e-9)))
-
-    def _final_length(self) -> float:
-        """
-        Return how long the last interval of an insertion is [m].
-
-        Its one arc, planned against the target predicted about 2 s ahead, corrects kappa
-        l^2 / 2 sideways; long enough for `stretch_sigmas` times the root mean square error
-        those predictions turned out to have (`HorizonError`), between v Delta and
-        `final_stretch` v Delta. A long last interval also carries the error of kappa_max
-        further (with final_stretch 2 always, the ideal world's mean error rose from 0.14
-        to 0.17 mm); an even share (v Delta) corrects only 0.2 mm at kappa 15 1/m, so
-        that the clinical world's final approaches mostly fell back on the plan made an
-        interval earlier, against a prediction 3 s ahead.
-        """
-        sigma = self._horizon.rms()
-        kappa = max(self._curv.final(), 1e-6)
-        length = math.sqrt(2.0 * self._cfg.stretch_sigmas * sigma / kappa)
-        return min(max(length, self._step), self._cfg.final_stretch * self._step)
-
-    def _share(self, rest: float, left: int) -> float:
-        """
-        Return the next interval's length when `left` intervals share `rest` [m].
-
-        The last one is kept `_final_length` long.
-        """
-        if left <= 1:
-            return rest
-        per = (rest - self._final_length()) / (left - 1)
-        return per if per >= 0.5 * self._step else rest / left
-
     def _goal_at(self, j: int, length: float) -> np.ndarray:
         """Target j predicted when a path of `length` [m] from X_nest would reach it."""
-        arrival = self._t_next + self._intervals_for(length) * self._delta
-        return self._targets.predict(arrival)[j]
+        return self._arrival.goal_at(j, length, self._t_next)
 
     _length = staticmethod(plan_length)
 
@@ -636,8 +606,8 @@ class ReplanningProcedure(MTRRTScript):
             self._x_nest = aim
         self._plan = _Plan(j, trunk, self._x_nest, arcs)
         rest = self._length(arcs)
-        left = self._commit(goal, rest)
-        if left != self._intervals_for(1.05 * distance):
+        left = self._arrival.commit(goal, rest, self._t_next)
+        if left != self._arrival.intervals_for(1.05 * distance):
             # The plan aimed at where the target is after a guess of the intervals; re-aim
             # it at where it is at the arrival now fixed.
             better = self._replan(self._plan, self._targets.predict(
@@ -648,49 +618,7 @@ class ReplanningProcedure(MTRRTScript):
         if left == 1:
             return self._final_approach(j, self._targets.predict(self._t_next + self._delta)[j],
                                         rest)
-        return self._step_along(self._plan, self._share(rest, left))
-
-    def _commit(self, goal: Goal, rest: float) -> int:
-        """
-        Return the intervals left until the tip reaches the target, fixing the arrival time.
-
-        A target moves up to 3 mm/s, so the position aimed at depends on when the tip gets
-        there. Re-deciding that instant every interval (from the remaining length) lets it
-        toggle by one interval, and the aimed position by millimetres, from one plan to the
-        next. So an insertion fixes its arrival instant when it starts and the remaining
-        intervals share the remaining length (the speed adapts); it is fixed again only
-        when that would change the speed by more than half.
-
-        Respiratory gating: a breathing target is where it is least certain while it moves
-        fastest (breathing varies cycle by cycle, and the tip can correct only a fraction of
-        a millimetre sideways in its last interval), so the arrival may be put off by up to
-        `gate_max_wait` intervals, inserting slower, to an instant at which the target is
-        predicted slower than `gate_speed`, or at least a quarter slower than at the
-        earliest arrival (the ends of a breath).
-        """
-        if goal.arrival is not None:
-            left = max(1, int(round((goal.arrival - self._t_next) / self._delta)) + 1)
-            # The intervals before the last share what the last's stretch leaves: an even
-            # share put the check's edge where two intervals are left (15 mm), and the
-            # arrival re-fixed there moved the target aimed at by millimetres.
-            share = (rest - self._final_length()) / max(left - 1, 1)
-            if left == 1 or (0.5 * self._step <= rest / left and share <= 1.5 * self._step):
-                return left
-        left = self._still_arrival(goal.target, self._intervals_for(rest), rest)
-        goal.arrival = self._t_next + (left - 1) * self._delta
-        return left
-
-    def _still_arrival(self, j: int, earliest: int, rest: float) -> int:
-        """Return the intervals to arrival that `_commit`'s gating chooses."""
-        if self._targets.count == 0 or self._cfg.gate_max_wait <= 0:
-            return earliest
-        options = [k for k in range(earliest, earliest + self._cfg.gate_max_wait + 1)
-                   if k == earliest or rest / k >= 0.5 * self._step]
-        speeds = [self._target_speed(j, self._t_next + k * self._delta) for k in options]
-        best = int(np.argmin(speeds))
-        if speeds[0] <= self._cfg.gate_speed or speeds[0] <= 1.25 * speeds[best]:
-            return earliest
-        return options[best]
+        return self._step_along(self._plan, self._arrival.share(rest, left))
 
     def _insertion_step(self, goal: Goal) -> IntervalCommand | None:
         """Replan from X_nest toward the target and issue the next interval's command."""
@@ -704,7 +632,7 @@ class ReplanningProcedure(MTRRTScript):
         soon = soon_all[j]
         rest = self._length(previous.arcs) if previous else float(
             arc_to_point(self._x_nest, soon, self._planar).length)
-        left = self._commit(goal, rest)
+        left = self._arrival.commit(goal, rest, self._t_next)
         target = self._targets.predict(self._t_next + left * self._delta)[j]
         if left == 1:
             return self._final_approach(j, target, max(rest, self._step), previous)
@@ -736,13 +664,8 @@ class ReplanningProcedure(MTRRTScript):
             if miss > tolerance or arcs is None or arcs[0][0] <= 0.0:
                 return None
             self._plan = _Plan(j, False, self._x_nest, arcs)
-        return self._step_along(self._plan, self._share(self._length(self._plan.arcs), left))
-
-    def _target_speed(self, j: int, t: float) -> float:
-        """Return the predicted speed of target j at time t [m/s]."""
-        h = 0.1
-        return float(np.linalg.norm(self._targets.predict(t + h)[j]
-                                    - self._targets.predict(t - h)[j])) / (2.0 * h)
+        return self._step_along(self._plan,
+                                self._arrival.share(self._length(self._plan.arcs), left))
 
     def _keep_previous(self, previous: _Plan, target: np.ndarray, rest: float) -> bool:
         """Whether the previous plan, re-anchored at X_nest, is clear and still good enough."""
@@ -799,7 +722,7 @@ class ReplanningProcedure(MTRRTScript):
         lead = self._reach.lead()
         goal = aim_beyond(self._x_nest, goal, lead)
         # The plan's rest is short by an interval the device refused: the chord counts too.
-        longest = 1.2 * max(rest, self._final_length(),
+        longest = 1.2 * max(rest, self._arrival.final_length(),
                             float(np.linalg.norm(goal - self._x_nest[:3, 3])))
         previous_end = (plan_end(previous.start, previous.arcs)
                         if previous is not None and previous.arcs else None)

@@ -37,7 +37,7 @@ class ProcedureConfig:
         max_entry_failures 5: reached 323/350 -> 342/350, insertion 80.7 -> 76.6 cm)
     :param stretch_sigmas: the last interval is long enough to correct this many times the
         root mean square error of the targets' predictions 2 s ahead, as measured
-        (`ReplanningProcedure._final_length`), within v Delta and `final_stretch` v Delta
+        (`ArrivalTiming.final_length`), within v Delta and `final_stretch` v Delta
     :param goal_radius: goal region of the replanning ST-IRRT [m]; its connect-to-goal aims
         at the target's centre
     :param rrt: forest of each interval's ST-IRRT and of a new branch
@@ -91,7 +91,7 @@ class ProcedureConfig:
     :param verify_window_s: a final approach is verified against the target samples within
         this of its end [s]
     :param gate_speed: a moving target is approached when it is predicted this slow at the
-        arrival [m/s] (respiratory gating, `ReplanningProcedure._commit`)
+        arrival [m/s] (respiratory gating, `ArrivalTiming.commit`)
     :param gate_max_wait: the most intervals an arrival is put off for that (0, the
         default: no gating; with 3 the ideal biopsy runs' mean error fell from 0.12 to
         0.09 mm on seeds 0-3, but on seeds 4 and 31 an approach re-aimed at the later
