@@ -543,13 +543,6 @@ class ReplanningProcedure(MTRRTScript):
         """Target j predicted when a path of `length` [m] from X_nest would reach it."""
         return self._arrival.goal_at(j, length, self._t_next)
 
-    _length = staticmethod(plan_length)
-
-    def _closest_arc(self, start: np.ndarray, goal: np.ndarray, kappa: float,
-                     max_length: float) -> tuple[list | None, float]:
-        """Return the arc ending nearest the goal (`ArcSolver.closest_arc`)."""
-        return self._arcs.closest_arc(start, goal, kappa, max_length)
-
     def _repaired(self, goal: np.ndarray, kappa: float) -> list | None:
         """Return the latest plan from X_nest, its last arc re-solved (`ArcSolver.repaired`)."""
         plan = self._plan
@@ -605,7 +598,7 @@ class ReplanningProcedure(MTRRTScript):
             self._est.shaft.reset(aim, self._roll_nest)
             self._x_nest = aim
         self._plan = _Plan(j, trunk, self._x_nest, arcs)
-        rest = self._length(arcs)
+        rest = plan_length(arcs)
         left = self._arrival.commit(goal, rest, self._t_next)
         if left != self._arrival.intervals_for(1.05 * distance):
             # The plan aimed at where the target is after a guess of the intervals; re-aim
@@ -614,7 +607,7 @@ class ReplanningProcedure(MTRRTScript):
                 self._t_next + left * self._delta)[j], rest)
             if better is not None:
                 self._plan = _Plan(j, trunk, self._x_nest, better)
-                rest = self._length(better)
+                rest = plan_length(better)
         if left == 1:
             return self._final_approach(j, self._targets.predict(self._t_next + self._delta)[j],
                                         rest)
@@ -630,7 +623,7 @@ class ReplanningProcedure(MTRRTScript):
         soon_all = self._targets.predict(self._t_next + self._delta)
         self._horizon.predicted(self._t_next + self._delta, soon_all)
         soon = soon_all[j]
-        rest = self._length(previous.arcs) if previous else float(
+        rest = plan_length(previous.arcs) if previous else float(
             arc_to_point(self._x_nest, soon, self._planar).length)
         left = self._arrival.commit(goal, rest, self._t_next)
         target = self._targets.predict(self._t_next + left * self._delta)[j]
@@ -655,17 +648,18 @@ class ReplanningProcedure(MTRRTScript):
             # step long made the next interval the final approach, 10 to 40 mm short).
             tolerance = (0.5 * self._cfg.reach_fraction * self._scene.target_radius
                          + self._horizon.rms())
-            arcs, miss = self._closest_arc(self._x_nest, target, self._curv.high(), 1.2 * rest)
+            arcs, miss = self._arcs.closest_arc(self._x_nest, target, self._curv.high(),
+                                                1.2 * rest)
             if miss > tolerance:
                 # The tissue may bend more than estimated, by the estimates' spread: an
                 # abort cuts 10-40 mm for nothing when it does (biopsy-3d-7-hard).
-                arcs, miss = self._closest_arc(self._x_nest, target, self._curv.optimistic(),
-                                               1.2 * rest)
+                arcs, miss = self._arcs.closest_arc(self._x_nest, target,
+                                                    self._curv.optimistic(), 1.2 * rest)
             if miss > tolerance or arcs is None or arcs[0][0] <= 0.0:
                 return None
             self._plan = _Plan(j, False, self._x_nest, arcs)
         return self._step_along(self._plan,
-                                self._arrival.share(self._length(self._plan.arcs), left))
+                                self._arrival.share(plan_length(self._plan.arcs), left))
 
     def _keep_previous(self, previous: _Plan, target: np.ndarray, rest: float) -> bool:
         """Whether the previous plan, re-anchored at X_nest, is clear and still good enough."""
@@ -714,7 +708,7 @@ class ReplanningProcedure(MTRRTScript):
                                             self._arcs.turn_then_straight(
                                                 self._x_nest, target, kappa_hi))
                           if arcs is not None]
-        return min(candidates, key=self._length) if candidates else None
+        return min(candidates, key=plan_length) if candidates else None
 
     def _final_approach(self, j: int, goal: np.ndarray, rest: float,
                         previous: _Plan | None = None) -> IntervalCommand:
@@ -747,7 +741,7 @@ class ReplanningProcedure(MTRRTScript):
         a short hard turn is not overshot into a zig-zag.
         """
         self._display = (plan.start, list(plan.arcs))
-        step = min(step, self._length(plan.arcs))
+        step = min(step, plan_length(plan.arcs))
         pose, rest, arcs = plan.start, step, list(plan.arcs)
         while arcs and arcs[0][0] <= rest + _EPS_D:
             length, curvature, phi = arcs.pop(0)
