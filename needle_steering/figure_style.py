@@ -10,10 +10,10 @@ the functions, so importing this module never loads it.
 from __future__ import annotations
 
 import os
-from pathlib import Path
-import tempfile
 
 import numpy as np
+
+from .core.plan import write_file_atomic
 
 DPI = 200
 CM = 100.0             # tick labels in cm, data in m
@@ -61,18 +61,9 @@ def save_png_atomic(fig, placers: list, path: str | os.PathLike) -> None:
     fig.set_layout_engine('none')
     for place in placers:
         place()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix='.' + path.name, suffix='.tmp')
     try:
-        with os.fdopen(fd, 'wb') as f:
-            fig.savefig(f, format='png', dpi=DPI, bbox_inches='tight', pad_inches=0.05)
-            # mkstemp makes the file private; a figure is for everyone to read.
-            os.fchmod(f.fileno(), 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        write_file_atomic(path, lambda f: fig.savefig(f, format='png', dpi=DPI,
+                                                      bbox_inches='tight', pad_inches=0.05),
+                          binary=True)
     finally:
         fig.clear()

@@ -30,7 +30,7 @@ import time
 from .cmdline import BadInput, int_arg, RunFailure
 from .core.plan import write_json_atomic
 from .core.scene import SceneError
-from .core.scene_checks import load_strict_yaml
+from .core.scene_checks import describe, load_strict_yaml
 from .study_run import COLUMNS, format_cell, IDEAL, parse_row, RunTask, scene_from_text
 
 STRATEGIES = ('multi', 'sequential')
@@ -97,23 +97,9 @@ def read_text(path: str) -> str:
                                f'{exc.start})') from None
 
 
-def _describe(value: object) -> str:
-    if value is None:
-        return 'null'
-    if isinstance(value, bool):
-        return f'bool {str(value).lower()}'
-    if isinstance(value, str):
-        return f'string {value!r}'
-    if isinstance(value, dict):
-        return 'a mapping'
-    if isinstance(value, list):
-        return f'a list of {len(value)}'
-    return repr(value)
-
-
 def _integer(value: object, path: str, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise SceneError(path, f'expected an integer, got {_describe(value)}')
+        raise SceneError(path, f'expected an integer, got {describe(value)}')
     if value < low:
         raise SceneError(path, f'must be at least {low}, got {value}')
     return value
@@ -123,14 +109,14 @@ def _names(value: object, path: str, allowed: tuple[str, ...] | None = None,
            noun: str = '') -> tuple[str, ...]:
     """Check a non-empty list of distinct non-empty strings (from `allowed` when given)."""
     if not isinstance(value, list):
-        raise SceneError(path, f'expected a list, got {_describe(value)}')
+        raise SceneError(path, f'expected a list, got {describe(value)}')
     if not value:
         raise SceneError(path, 'expected at least one entry')
     seen: dict[str, int] = {}
     for i, item in enumerate(value):
         if not isinstance(item, str) or not item:
             raise SceneError(f'{path}[{i}]', f'expected a non-empty string, got '
-                                             f'{_describe(item)}')
+                                             f'{describe(item)}')
         if allowed is not None and item not in allowed:
             raise SceneError(f'{path}[{i}]', f'unknown {noun} {item!r} '
                                              f'(allowed: {", ".join(allowed)})')
@@ -158,7 +144,7 @@ def parse_study(doc: object, source: str) -> dict:
     if doc is None:
         raise SceneError(source, 'empty study file')
     if not isinstance(doc, dict):
-        raise SceneError(source, f'expected a mapping at the top level, got {_describe(doc)}')
+        raise SceneError(source, f'expected a mapping at the top level, got {describe(doc)}')
     for key in doc:
         if key not in _TOP_KEYS:
             raise SceneError(str(key), f'unknown key (allowed: {", ".join(_TOP_KEYS)})')
@@ -167,14 +153,14 @@ def parse_study(doc: object, source: str) -> dict:
             raise SceneError(key, 'required key missing')
     name = doc.get('name', Path(source).stem)
     if not isinstance(name, str) or not name:
-        raise SceneError('name', f'expected a non-empty string, got {_describe(name)}')
+        raise SceneError('name', f'expected a non-empty string, got {describe(name)}')
     scenes = _names(doc['scenes'], 'scenes')
     worlds = _names(doc.get('worlds', [IDEAL]), 'worlds', known_worlds(), 'world')
     strategies = _names(doc.get('strategies', ['multi']), 'strategies', STRATEGIES,
                         'strategy')
     seeds = doc['seeds']
     if not isinstance(seeds, dict):
-        raise SceneError('seeds', f'expected a mapping {{start, count}}, got {_describe(seeds)}')
+        raise SceneError('seeds', f'expected a mapping {{start, count}}, got {describe(seeds)}')
     for key in seeds:
         if key not in ('start', 'count'):
             raise SceneError(f'seeds.{key}', 'unknown key (allowed: start, count)')
@@ -184,7 +170,7 @@ def parse_study(doc: object, source: str) -> dict:
     count = _integer(seeds['count'], 'seeds.count', 1)
     delta = doc.get('delta', 1.0)
     if isinstance(delta, bool) or not isinstance(delta, numbers.Real):
-        raise SceneError('delta', f'expected a number of seconds, got {_describe(delta)}')
+        raise SceneError('delta', f'expected a number of seconds, got {describe(delta)}')
     if not (delta > 0.0 and math.isfinite(delta)):
         raise SceneError('delta', f'must be a positive number of seconds, got {delta}')
     return {'name': name, 'scenes': scenes, 'worlds': worlds, 'strategies': strategies,

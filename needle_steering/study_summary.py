@@ -13,11 +13,11 @@ world in the order of the study file.
 from __future__ import annotations
 
 from collections.abc import Mapping
-import os
 from pathlib import Path
-import tempfile
 
 import numpy as np
+
+from .core.plan import write_file_atomic
 
 FIGURES = ('targeting-error.png', 'reach-rate.png')
 
@@ -118,16 +118,7 @@ def format_summary(study, rows: Mapping[tuple, dict]) -> str:
 
 def write_summary(path: Path, study, rows: Mapping[tuple, dict]) -> None:
     """Write summary.md whole or not at all."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix='.' + path.name, suffix='.tmp')
-    try:
-        with os.fdopen(fd, 'w', encoding='utf-8') as stream:
-            stream.write(format_summary(study, rows))
-            os.fchmod(stream.fileno(), 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_file_atomic(path, lambda stream: stream.write(format_summary(study, rows)))
 
 
 # --- Figures: the realism ladder -----------------------------------------------------------------

@@ -47,13 +47,18 @@ def test_horizon_error_is_zero_before_anything_was_seen():
     assert horizon.count == 0 and horizon.rms() == 0.0
 
 
-def test_reach_verifier_declares_reached_within_the_fraction_and_learns_the_lead():
-    cfg = ProcedureConfig()
-    verifier = ReachVerifier(0.001, cfg.reach_fraction, 0.2, 1.0, 1, 1.5e-4, 0.004)
+def _still_target() -> tuple:
+    """A verifier with the default reach fraction and a target seen still at 5 cm for 2.4 s."""
+    verifier = ReachVerifier(0.001, ProcedureConfig().reach_fraction, 0.2, 1.0, 1, 1.5e-4, 0.004)
     predictor = MotionPredictor('constant')
     target = np.array([0.0, 0.0, 0.05])
     for k in range(60):
         predictor.add(k / 25.0, target[None])
+    return verifier, predictor, target
+
+
+def test_reach_verifier_declares_reached_within_the_fraction_and_learns_the_lead():
+    verifier, predictor, target = _still_target()
     tip = np.eye(4)
     tip[:3, 3] = target - [0.0, 0.0, 0.0005]          # 0.5 mm short along the needle
     verifier.expect(0, 1.0, True, 0.0)
@@ -73,12 +78,7 @@ def test_reach_verifier_declares_reached_within_the_fraction_and_learns_the_lead
 def test_a_miss_far_along_the_needle_but_close_sideways_teaches_the_lead():
     # A target pushed 2.2 mm ahead: the miss is beyond two radii, but all of it is along
     # the needle; a far miss sideways teaches nothing.
-    cfg = ProcedureConfig()
-    verifier = ReachVerifier(0.001, cfg.reach_fraction, 0.2, 1.0, 1, 1.5e-4, 0.004)
-    predictor = MotionPredictor('constant')
-    target = np.array([0.0, 0.0, 0.05])
-    for k in range(60):
-        predictor.add(k / 25.0, target[None])
+    verifier, predictor, target = _still_target()
     tip = np.eye(4)
     tip[:3, 3] = target - [0.003, 0.0, 0.0]            # 3 mm aside
     verifier.expect(0, 1.0, True, 0.0)

@@ -9,12 +9,14 @@ plan against its scene by the four rules of docs/plan.md (validate_plan).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 import json
 import math
 import os
 from pathlib import Path
 import tempfile
+from typing import IO
 
 import numpy as np
 
@@ -229,23 +231,36 @@ def plan_from_dict(doc: dict) -> Plan:
         raise ValueError(f'malformed plan: {exc!r}') from exc
 
 
-def write_json_atomic(path: str | os.PathLike, doc: dict) -> None:
-    """Write JSON so that the file is either whole or not there (temp file, then rename)."""
+def write_file_atomic(path: str | os.PathLike, write: Callable[[IO], None],
+                      binary: bool = False) -> None:
+    """
+    Write a file so that it is either whole or not there (temp file, then rename).
+
+    :param write: writes the content to the open file
+    :param binary: open it 'wb' instead of 'w' (UTF-8)
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix='.' + path.name, suffix='.tmp')
     try:
         umask = os.umask(0)
         os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a plan is an ordinary file
-        with os.fdopen(fd, 'w') as f:
-            json.dump(doc, f, indent=1)
-            f.write('\n')
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; this is an ordinary file
+        with (os.fdopen(fd, 'wb') if binary else os.fdopen(fd, 'w', encoding='utf-8')) as f:
+            write(f)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_json_atomic(path: str | os.PathLike, doc: dict) -> None:
+    """Write JSON so that the file is either whole or not there (`write_file_atomic`)."""
+    def write(f: IO) -> None:
+        json.dump(doc, f, indent=1)
+        f.write('\n')
+    write_file_atomic(path, write)
 
 
 def write_plan(plan: Plan, path: str | os.PathLike) -> None:

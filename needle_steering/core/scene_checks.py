@@ -36,7 +36,7 @@ def _key(path: str, key: object) -> str:
     return f'{path}[{_show(key)}]'
 
 
-def _describe(value: object) -> str:
+def describe(value: object) -> str:
     """Name a YAML value's type for messages, with the value when it is short."""
     if value is None:
         return 'null'
@@ -132,7 +132,7 @@ def _mapping(value: object, path: str, required: tuple[str, ...] = (),
              optional: tuple[str, ...] = (), what: str = '') -> Mapping:
     """Check a mapping: no unknown keys, then no missing required keys."""
     if not isinstance(value, Mapping):
-        raise SceneError(path, f'expected a mapping, got {_describe(value)}')
+        raise SceneError(path, f'expected a mapping, got {describe(value)}')
     allowed = required + optional
     for key in value:
         if key not in allowed:
@@ -146,14 +146,14 @@ def _mapping(value: object, path: str, required: tuple[str, ...] = (),
 
 def _list(value: object, path: str) -> list:
     if not isinstance(value, (list, tuple)):
-        raise SceneError(path, f'expected a list, got {_describe(value)}')
+        raise SceneError(path, f'expected a list, got {describe(value)}')
     return list(value)
 
 
 def _number(value: object, path: str) -> float:
     """Return a finite number as float; bools and strings are not numbers."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise SceneError(path, f'expected a number, got {_describe(value)}')
+        raise SceneError(path, f'expected a number, got {describe(value)}')
     try:
         number = float(value)
     except OverflowError:
@@ -182,7 +182,7 @@ def _vector(value: object, path: str, n: int) -> np.ndarray:
     if isinstance(value, np.ndarray):
         value = value.tolist()
     if not isinstance(value, (list, tuple)):
-        raise SceneError(path, f'expected a list of {n} numbers, got {_describe(value)}')
+        raise SceneError(path, f'expected a list of {n} numbers, got {describe(value)}')
     if len(value) != n:
         raise SceneError(path, f'expected {n} numbers, got {len(value)}')
     return np.array([_number(item, f'{path}[{i}]') for i, item in enumerate(value)])
@@ -190,7 +190,7 @@ def _vector(value: object, path: str, n: int) -> np.ndarray:
 
 def _name(value: object, path: str) -> str:
     if not isinstance(value, str) or not value.strip():
-        raise SceneError(path, f'expected a non-empty string, got {_describe(value)}')
+        raise SceneError(path, f'expected a non-empty string, got {describe(value)}')
     return value
 
 

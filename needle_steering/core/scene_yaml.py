@@ -18,7 +18,7 @@ import numpy as np
 from .entry_scene import check_entry_outside_obstacles, parse_entry, parse_entry_direction
 from .scene import (Motion, MOTION_KINDS, Obstacle, OBSTACLE_KINDS, Scene, SceneError, Target,
                     Tissue, Tracking, Workspace)
-from .scene_checks import (_check_increasing, _check_inside, _describe, _lift, _list, _mapping,
+from .scene_checks import (_check_increasing, _check_inside, describe, _lift, _list, _mapping,
                            _name, _non_negative, _number, _positive, _show, _vector,
                            load_strict_yaml)
 from .world import check_preset, parse_world, with_keys
@@ -58,7 +58,7 @@ _TOP_OPTIONAL = ('target_radius', 'safety_margin', 'obstacles', 'tissue', 'track
 
 def _parse_motion(value: object, path: str, dimension: int) -> Motion:
     if not isinstance(value, Mapping):
-        raise SceneError(path, f'expected a mapping, got {_describe(value)}')
+        raise SceneError(path, f'expected a mapping, got {describe(value)}')
     if 'kind' not in value:
         raise SceneError(f'{path}.kind', 'required key missing')
     kind = value['kind']
@@ -74,7 +74,7 @@ def _parse_motion(value: object, path: str, dimension: int) -> Motion:
         phase = _number(value.get('phase', 0.0), f'{path}.phase')
         return Motion('sinusoid', amplitude=_lift(amplitude, dimension), period=period,
                       phase=phase)
-    shown = _show(kind) if isinstance(kind, str) else _describe(kind)
+    shown = _show(kind) if isinstance(kind, str) else describe(kind)
     raise SceneError(f'{path}.kind', f'unknown motion kind {shown} '
                                      f'(allowed: {", ".join(MOTION_KINDS)})')
 
@@ -172,12 +172,12 @@ def parse_scene(doc: object, source: str = '<scene>', world: str | None = None,
     if doc is None:
         raise SceneError(source, 'empty scene file')
     if not isinstance(doc, Mapping):
-        raise SceneError(source, f'expected a mapping at the top level, got {_describe(doc)}')
+        raise SceneError(source, f'expected a mapping at the top level, got {describe(doc)}')
     spec = _mapping(doc, '', _TOP_REQUIRED, _TOP_OPTIONAL)
     name = _name(spec['name'], 'name')
     dimension = spec['dimension']
     if isinstance(dimension, bool) or dimension not in (2, 3) or isinstance(dimension, float):
-        raise SceneError('dimension', f'expected 2 or 3, got {_describe(dimension)}')
+        raise SceneError('dimension', f'expected 2 or 3, got {describe(dimension)}')
 
     workspace = _mapping(spec['workspace'], 'workspace', ('min', 'max'))
     low = _vector(workspace['min'], 'workspace.min', dimension)

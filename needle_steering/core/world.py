@@ -21,7 +21,7 @@ import math
 import numbers
 
 from .scene import Obstacle, SceneError, Target, Tissue
-from .scene_checks import _describe, _mapping, _non_negative, _number, _positive
+from .scene_checks import describe, _mapping, _non_negative, _number, _positive
 
 PRESET_NAMES = ('ideal', 'clinical', 'hard')
 DEFAULT_PRESET = 'ideal'
@@ -170,7 +170,7 @@ def check_preset(name: object, path: str = 'world') -> str:
     :param path: the key path to name (`world` for the CLI's --world, `world.preset` in a file)
     """
     if not isinstance(name, str) or name not in PRESETS:
-        shown = repr(name) if isinstance(name, str) else _describe(name)
+        shown = repr(name) if isinstance(name, str) else describe(name)
         raise SceneError(path, f'unknown world preset {shown} (allowed: '
                                f'{", ".join(PRESET_NAMES)})')
     return name
@@ -178,7 +178,7 @@ def check_preset(name: object, path: str = 'world') -> str:
 
 def _dof(value: object, path: str) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value not in (5, 6):
-        raise SceneError(path, f'expected 5 or 6, got {_describe(value)}')
+        raise SceneError(path, f'expected 5 or 6, got {describe(value)}')
     return int(value)
 
 
