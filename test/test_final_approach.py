@@ -48,7 +48,7 @@ def test_horizon_error_is_zero_before_anything_was_seen():
 
 
 def _still_target() -> tuple:
-    """A verifier with the default reach fraction and a target seen still at 5 cm for 2.4 s."""
+    """Return a verifier (default reach fraction) and a target seen still at 5 cm for 2.4 s."""
     verifier = ReachVerifier(0.001, ProcedureConfig().reach_fraction, 0.2, 1.0, 1, 1.5e-4, 0.004)
     predictor = MotionPredictor('constant')
     target = np.array([0.0, 0.0, 0.05])
