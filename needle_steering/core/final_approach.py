@@ -166,6 +166,8 @@ class Verdict:
     from_entry: bool
     error: float                        # [m]
     reached: bool
+    along: float = 0.0                  # the target's offset along the tip's axis [m]
+    lateral: float = 0.0                # and across it [m]
 
 
 class ReachVerifier:
@@ -248,7 +250,7 @@ class ReachVerifier:
         if lateral <= 2.0 * self._radius and along <= self._max_lead:
             self.leads.append(approach.lead + along)
         return Verdict(approach.target, approach.end, approach.from_entry, error,
-                       error <= self._fraction * self._radius)
+                       error <= self._fraction * self._radius, along, lateral)
 
     def lead(self) -> float:
         """

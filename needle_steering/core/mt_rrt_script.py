@@ -42,6 +42,14 @@ class Goal:
     started: bool = False
     final_issued: bool = False
     arrival: float | None = None       # start of the final interval, once fixed [s]
+    intercept: bool = False            # the final approach waits for the target to pass
+    parked: float | None = None        # when the parked tip is still from, once issued [s]
+    passes: int = 0                    # the passes it waited for and missed
+    reached: bool = False              # a pass was verified reached
+    lead: float = 0.0                  # how far beyond the centre the parked tip aims [m]
+    nudge: float = 0.0                 # a move along the needle the next interval makes [m]
+    waited: int = 0                    # the intervals the parked tip has held
+    error: float | None = None         # the latest pass's estimated error [m]
 
 
 class MTRRTScript:

@@ -98,6 +98,9 @@ from .tip_estimation import (command_motion, Issued, planarize, Run, TipEstimato
 
 _EPS_T = 1e-6   # [s] stamps closer than this are the same instant
 _TAKE_BACK = 16  # commands back that not_executed looks (a replanner late by many intervals)
+_HORIZON_COUNT = 20  # predictions measured before their error decides an approach's kind
+_PASS_SAMPLES = 26   # instants of an interval searched for a target's pass
+_WAIT_PER_PASS = 4   # intervals a parked tip holds per pass before it stops waiting
 
 
 def entry_aim(event: Event) -> tuple[np.ndarray, np.ndarray | None]:
@@ -308,6 +311,14 @@ class ReplanningProcedure(MTRRTScript):
                 self._est.run.end is not None and abs(self._est.run.end - stamp) <= _EPS_T:
             self._est.run.end = None
         j = self._reach.take_back(stamp + self._delta)
+        goal = self._goal
+        if j is None and goal is not None and goal.parked is not None and \
+                abs(goal.parked - (stamp + self._delta)) <= _EPS_T:
+            if issued.cmd.kind == 'insert' and not goal.nudge and goal.passes == 0:
+                goal.parked = None
+                j = goal.target
+            else:
+                goal.parked = stamp + self._delta   # a nudge not made: the tip was still
         if j is not None:
             # Its final approach, not verified yet: approach the target again.
             self._unvisited.add(j)
@@ -393,12 +404,30 @@ class ReplanningProcedure(MTRRTScript):
         """Declare each final approach reached or missed (`ReachVerifier.verify`)."""
         for verdict in self._reach.verify(now, estimate, self._targets):
             j = verdict.target
+            goal = self._goal
+            parked = goal is not None and goal.parked is not None and goal.target == j
             if verdict.reached:
                 self._events.append(Event('target_reached', verdict.end, self._names[j],
                                           {'estimated_error_m': verdict.error}))
+                if parked:
+                    goal.reached = True
+                continue
+            if parked:
+                self._pass_missed(goal, verdict)
                 continue
             self._unvisited.add(j)
             self._failed(j, verdict.from_entry, 'missed', now, verdict.error)
+
+    def _pass_missed(self, goal: Goal, verdict) -> None:
+        """Count a pass the parked tip missed; one short along the needle moves it (`nudge`)."""
+        goal.passes += 1
+        goal.error = verdict.error
+        accept = self._cfg.reach_fraction * self._scene.target_radius
+        self._events.append(Event('pass_missed', verdict.end, self._names[goal.target],
+                                  {'estimated_error_m': verdict.error,
+                                   'along_m': verdict.along}))
+        if verdict.lateral <= accept and abs(verdict.along) > self._cfg.nudge_min:
+            goal.nudge = verdict.along
 
     # -- commands -----------------------------------------------------------------------------
 
@@ -483,6 +512,8 @@ class ReplanningProcedure(MTRRTScript):
                 self._outcome = 'done'
                 return None
             return self._issue('retract', min(self._retract_step, remaining))
+        if goal.final_issued and goal.parked is not None:
+            return self._wait_for_pass(goal)
         if goal.final_issued:
             self._outcome = 'approach'
             return None
@@ -541,7 +572,25 @@ class ReplanningProcedure(MTRRTScript):
 
     def _goal_at(self, j: int, length: float) -> np.ndarray:
         """Target j predicted when a path of `length` [m] from X_nest would reach it."""
+        if self._intercepts(j):
+            arrival = self._t_next + self._arrival.intervals_for(length) * self._delta
+            return self._targets.centre(arrival)[j]
         return self._arrival.goal_at(j, length, self._t_next)
+
+    def _intercepts(self, j: int) -> bool:
+        """Whether target j's final approach parks at its centre (`intercept_above`)."""
+        above = self._cfg.intercept_above
+        if above <= 0.0 or self._horizon.count < _HORIZON_COUNT or \
+                self._horizon.rms() <= above:
+            return False
+        breathing = self._targets.breathing()
+        return bool(breathing.size > j and breathing[j])
+
+    def _aim(self, goal: Goal, t: float) -> np.ndarray:
+        """Return where the goal's insertion aims for an arrival at t [s]."""
+        if goal.intercept:
+            return self._targets.centre(t)[goal.target]
+        return self._targets.predict(t)[goal.target]
 
     def _repaired(self, goal: np.ndarray, kappa: float) -> list | None:
         """Return the latest plan from X_nest, its last arc re-solved (`ArcSolver.repaired`)."""
@@ -552,6 +601,7 @@ class ReplanningProcedure(MTRRTScript):
     def _start_insertion(self, goal: Goal) -> IntervalCommand | None:
         """Plan a new insertion (from the entry or a retraction state) and issue its step."""
         j = goal.target
+        goal.intercept = self._intercepts(j)
         free = goal.from_entry and self._scene.entry_direction is None
         # With entry candidates or a region, a new insertion from the entry chooses its entry
         # point too: the trees start at the entry points in turn (scene.md, entry_choice).
@@ -603,14 +653,13 @@ class ReplanningProcedure(MTRRTScript):
         if left != self._arrival.intervals_for(1.05 * distance):
             # The plan aimed at where the target is after a guess of the intervals; re-aim
             # it at where it is at the arrival now fixed.
-            better = self._replan(self._plan, self._targets.predict(
-                self._t_next + left * self._delta)[j], rest)
+            better = self._replan(self._plan, self._aim(goal, self._t_next
+                                                        + left * self._delta), rest)
             if better is not None:
                 self._plan = _Plan(j, trunk, self._x_nest, better)
                 rest = plan_length(better)
         if left == 1:
-            return self._final_approach(j, self._targets.predict(self._t_next + self._delta)[j],
-                                        rest)
+            return self._final_approach(j, self._aim(goal, self._t_next + self._delta), rest)
         return self._step_along(self._plan, self._arrival.share(rest, left))
 
     def _insertion_step(self, goal: Goal) -> IntervalCommand | None:
@@ -626,7 +675,8 @@ class ReplanningProcedure(MTRRTScript):
         rest = plan_length(previous.arcs) if previous else float(
             arc_to_point(self._x_nest, soon, self._planar).length)
         left = self._arrival.commit(goal, rest, self._t_next)
-        target = self._targets.predict(self._t_next + left * self._delta)[j]
+        goal.intercept = goal.intercept or self._intercepts(j)
+        target = self._aim(goal, self._t_next + left * self._delta)
         if left == 1:
             return self._final_approach(j, target, max(rest, self._step), previous)
         arcs = self._replan(previous, target, rest)
@@ -726,10 +776,79 @@ class ReplanningProcedure(MTRRTScript):
         self._display = (self._x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
-        self._reach.expect(j, self._t_next + self._delta, self._goal.from_entry, lead)
+        if self._goal.intercept:
+            self._goal.parked = self._t_next + self._delta
+            self._goal.lead = lead
+        else:
+            self._reach.expect(j, self._t_next + self._delta, self._goal.from_entry, lead)
         self._unvisited.discard(j)
         self._approach_depth = self._depth_nest + length
         return self._issue('insert', length, phi, alpha)
+
+    def _wait_for_pass(self, goal: Goal) -> IntervalCommand | None:
+        """
+        Hold the parked tip until its target passes it, then verify that pass.
+
+        A breathing target passes its centre twice a breath, whatever the breath's depth and
+        rate, so a tip stopped there needs no prediction seconds ahead: within a hold, the
+        pass is predicted at most an interval (plus the tracker's latency) ahead, and that
+        instant is verified like a final approach's end (`ReachVerifier`). A pass missed
+        along the needle moves the tip by the shortfall (`nudge_min`); after
+        `intercept_passes` missed the approach is missed.
+        """
+        j = goal.target
+        now = self._t_next - self._delta
+        if goal.reached:
+            goal.parked = None
+            self._outcome = 'approach'
+            return None
+        if any(p.target == j for p in self._reach.pending):
+            return self._issue_hold()
+        if goal.passes >= self._cfg.intercept_passes:
+            goal.parked = None
+            self._unvisited.add(j)
+            self._failed(j, goal.from_entry, 'missed', now, goal.error)
+            self._outcome = 'approach'
+            return None
+        if goal.nudge:
+            along, goal.nudge = goal.nudge, 0.0
+            goal.lead += along
+            goal.parked = self._t_next + self._delta
+            if along > 0.0:
+                return self._issue('insert', along, 0.0, 1.0)
+            return self._issue('retract', min(-along, self._depth_nest))
+        if now >= goal.parked - _EPS_T:
+            goal.waited += 1
+            if goal.waited > _WAIT_PER_PASS * self._cfg.intercept_passes:
+                goal.passes = self._cfg.intercept_passes    # the target stopped passing
+            fire = self._next_pass(j, now)
+            accept = self._cfg.reach_fraction * self._scene.target_radius
+            if fire is not None and fire[1] <= accept:
+                self._reach.expect(j, fire[0], goal.from_entry, goal.lead)
+            elif fire is not None:
+                # Predicted to pass too far: a miss along the needle is nudged away.
+                goal.passes += 1
+                along, lateral = fire[2]
+                if lateral <= accept and abs(along) > self._cfg.nudge_min:
+                    goal.nudge = along
+        return self._issue_hold()
+
+    def _next_pass(self, j: int, now: float) -> tuple | None:
+        """
+        Return target j's predicted pass of the still tip within the interval from `now`.
+
+        :returns: (instant [s], distance [m], (along, across the tip's axis) [m]) of the
+            predicted distance's minimum, None when it is not inside the interval
+        """
+        stamps = now + np.linspace(0.0, self._delta, _PASS_SAMPLES)
+        offsets = self._targets.predict_many(stamps)[:, j] - self._x_nest[:3, 3]
+        distances = np.linalg.norm(offsets, axis=1)
+        k = int(np.argmin(distances))
+        if k == 0 or k == len(stamps) - 1:
+            return None
+        along = float(offsets[k] @ self._x_nest[:3, 2])
+        lateral = math.sqrt(max(float(distances[k]) ** 2 - along * along, 0.0))
+        return float(stamps[k]), float(distances[k]), (along, lateral)
 
     def _step_along(self, plan: _Plan, step: float) -> IntervalCommand:
         """

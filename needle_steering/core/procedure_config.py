@@ -88,6 +88,14 @@ class ProcedureConfig:
         the lead of final approaches [m] (`ReplanningProcedure._lead`)
     :param max_lead: the largest lead [m]
     :param lead_after: the near misses measured before final approaches take a lead
+    :param intercept_above: when the targets' predictions a final approach's horizon ahead
+        err by more than this (root mean square, `HorizonError`) [m], the final approach of
+        a breathing target stops the tip at the target's centre and waits there for the
+        target to pass (`ReplanningProcedure._wait_for_pass`); 0: never
+    :param intercept_passes: the passes a parked tip waits for before the approach counts
+        as missed
+    :param nudge_min: a pass missed along the needle by more than this [m] (and within the
+        accepted error sideways) moves the parked tip along its axis by the shortfall
     :param verify_window_s: a final approach is verified against the target samples within
         this of its end [s]
     :param gate_speed: a moving target is approached when it is predicted this slow at the
@@ -141,4 +149,7 @@ class ProcedureConfig:
     gate_max_wait: int = 0
     max_lead: float = 0.004
     verify_window_s: float = 0.2
+    intercept_above: float = 3e-4
+    intercept_passes: int = 3
+    nudge_min: float = 3e-4
     lead_after: int = 1

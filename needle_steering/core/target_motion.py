@@ -139,6 +139,36 @@ class MotionPredictor:
         self._ensure_fit()
         return self._evaluate(np.array([t]))[0] + self._bias
 
+    def predict_many(self, times: np.ndarray) -> np.ndarray:
+        """Return the points predicted at each of the times (m,) [s], (m, n, 3) [m]."""
+        if not self.count:
+            raise ValueError('no measurements')
+        self._ensure_fit()
+        return self._evaluate(np.asarray(times, dtype=float).reshape(-1)) + self._bias
+
+    def breathing(self) -> np.ndarray:
+        """Return which points move back and forth (a sinusoid fitted), (n,) bool."""
+        if not self.count:
+            return np.zeros(0, dtype=bool)
+        self._ensure_fit()
+        return np.array(self._fit[4], dtype=bool)
+
+    def centre(self, t: float) -> np.ndarray:
+        """
+        Return where the points oscillate about at time t [s], (n, 3) [m].
+
+        The fit without its sinusoid: a breathing point passes its centre twice a breath
+        whatever the breath's depth and rate; a point that does not breathe, its prediction.
+        """
+        out = self.predict(t)
+        t_ref, _, _, sinusoid, use, span = self._fit
+        if sinusoid is not None and np.any(use):
+            coef = sinusoid[1]
+            drift = min(float(t) - t_ref, span)
+            centre = coef[:, 0] + coef[:, 1] * drift + self._bias
+            out = np.where(use[:, None], centre, out)
+        return out
+
     def around(self, t: float, half_window: float) -> np.ndarray | None:
         """
         Return the points at time t [s] from the samples within `half_window` of it.
