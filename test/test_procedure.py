@@ -293,6 +293,36 @@ def test_motion_predictor_identifies_a_breathing_motion():
         MotionPredictor().predict(0.0)
 
 
+def test_motion_predictor_finds_the_centre_a_varying_breath_passes():
+    """Breaths of their own depth and rate pass one centre, which the fit finds."""
+    rng = np.random.default_rng(4)
+    centre = np.array([0.01, 0.0, 0.05])
+    axis = np.array([0.6, -0.8, 0.0]) * 3e-3
+    # Cycle by cycle: period 5 s x (0.8 .. 1.2), depth x (0.75 .. 1.25), as world.breathing.
+    starts, depths = [0.0], []
+    while starts[-1] < 40.0:
+        starts.append(starts[-1] + 5.0 * rng.uniform(0.8, 1.2))
+        depths.append(rng.uniform(0.75, 1.25))
+
+    def truth(t):
+        k = int(np.searchsorted(starts, t, side='right')) - 1
+        phase = 2.0 * np.pi * (t - starts[k]) / (starts[k + 1] - starts[k])
+        return np.array([centre + depths[k] * axis * np.sin(phase), [0.0, 0.01, 0.06]])
+
+    predictor = MotionPredictor()
+    for t in np.arange(0.0, 30.0, 0.04):
+        predictor.add(float(t), truth(t) + rng.normal(0.0, 2e-4, (2, 3)))
+    assert predictor.breathing().tolist() == [True, False]
+    found = predictor.centre(31.0)
+    assert np.linalg.norm(found[0] - centre) < 2e-4
+    # The still point's centre is its prediction; many instants at once as one by one.
+    np.testing.assert_allclose(found[1], predictor.predict(31.0)[1])
+    stamps = np.array([30.5, 31.0, 32.25])
+    np.testing.assert_allclose(predictor.predict_many(stamps),
+                               [predictor.predict(t) for t in stamps])
+    assert MotionPredictor().breathing().size == 0
+
+
 def test_a_pushed_target_is_seen_at_the_end_of_its_push_from_both_sides():
     """A push up to an instant: the samples around it show all of it, those before lag."""
     rng = np.random.default_rng(3)

@@ -814,9 +814,11 @@ class ReplanningProcedure(MTRRTScript):
             along, goal.nudge = goal.nudge, 0.0
             goal.lead += along
             goal.parked = self._t_next + self._delta
-            if along > 0.0:
+            if along < 0.0:
+                return self._issue('retract', min(-along, self._depth_nest))
+            if self._arcs.chain_valid(self._x_nest, [(along, 0.0, 0.0)], self._curv.high()):
                 return self._issue('insert', along, 0.0, 1.0)
-            return self._issue('retract', min(-along, self._depth_nest))
+            goal.lead -= along      # not clear of the obstacles: stay
         if now >= goal.parked - _EPS_T:
             goal.waited += 1
             if goal.waited > _WAIT_PER_PASS * self._cfg.intercept_passes:
