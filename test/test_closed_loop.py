@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from needle_steering.core.closed_loop import run_closed_loop, RunRecord, targeting_errors
+from needle_steering.core.procedure_config import ProcedureConfig
 from needle_steering.core.scene_yaml import load_scene, parse_scene
 
 SCENES = Path(__file__).resolve().parent.parent / 'config' / 'scenes'
@@ -148,6 +149,28 @@ def test_2d_closed_loop_reaches_every_target_of_prostate_10():
     assert max(errors.values()) <= scene.target_radius
     # The tip stays in the plane of the scene.
     assert np.abs(record.true_tip[:, 0, 3]).max() <= 1e-9
+
+
+def test_hard_world_waits_for_each_breathing_target_at_its_centre():
+    # biopsy-3d-7-hard seed 2: final approaches aimed at the target predicted 2 s ahead
+    # reached 4 of 7 in 600 s; parked at the centre, waiting for the passes, all 7.
+    scene = _load('biopsy-3d-7-hard')
+    record = run_closed_loop(scene, 'multi', 2)
+    errors = _check_record(record, scene)
+    assert sorted(errors) == sorted(scene.target_names())
+    values = np.array(list(errors.values()))
+    assert values.mean() <= 1e-3 and values.max() <= 2e-3
+    reached = [e for e in record.events if e.event == 'target_reached']
+    for event in reached:
+        # Declared at a pass chosen within a hold: the true tip still from the hold's start.
+        still = (record.stamps >= np.floor(event.stamp)) & (record.stamps <= event.stamp)
+        tips = record.true_tip[still, :3, 3]
+        assert still.sum() >= 1 and np.ptp(tips, axis=0).max() < 1e-9
+    assert sum(abs(e.stamp - round(e.stamp)) > 1e-6 for e in reached) >= 5
+    assert any(e.event == 'pass_missed' for e in record.events)
+    old = run_closed_loop(scene, 'multi', 2, config=ProcedureConfig(intercept_above=0.0))
+    assert len(targeting_errors(old)) < len(errors)
+    assert all(e.event != 'pass_missed' for e in old.events)
 
 
 def test_hard_world_retries_a_missed_target_from_its_branch():
