@@ -25,6 +25,7 @@ import math
 import numpy as np
 
 from .entry_choice import nearest_entry
+from .intercept import Parking
 from .multi_target import retraction_states
 from .rrt import single_arcs
 
@@ -42,14 +43,8 @@ class Goal:
     started: bool = False
     final_issued: bool = False
     arrival: float | None = None       # start of the final interval, once fixed [s]
-    intercept: bool = False            # the final approach waits for the target to pass
-    parked: float | None = None        # when the parked tip is still from, once issued [s]
-    passes: int = 0                    # the passes it waited for and missed
-    reached: bool = False              # a pass was verified reached
-    lead: float = 0.0                  # how far beyond the centre the parked tip aims [m]
-    nudge: float = 0.0                 # a move along the needle the next interval makes [m]
-    waited: int = 0                    # the intervals the parked tip has held
-    error: float | None = None         # the latest pass's estimated error [m]
+    intercept: bool = False            # the final approach parks at the target's centre
+    parking: Parking | None = None     # once parked, waiting for the target to pass
 
 
 class MTRRTScript:

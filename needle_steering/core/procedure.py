@@ -87,6 +87,7 @@ from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasuremen
 from .duty_cycle import DutyCycleModel
 from .entry_choice import entry_starts, has_entry_choice, nearest_entry
 from .final_approach import aim_beyond, final_arc, HorizonError, plan_end, ReachVerifier
+from .intercept import intercepts, next_pass, Parking
 from .kinematics import arc_points, arc_to_point, arc_transform, interval_profile, make_pose
 from .mt_rrt_script import DEPTH_EPS as _EPS_D, Goal, MTRRTScript
 from .multi_target import entry_pose
@@ -98,9 +99,6 @@ from .tip_estimation import (command_motion, Issued, planarize, Run, TipEstimato
 
 _EPS_T = 1e-6   # [s] stamps closer than this are the same instant
 _TAKE_BACK = 16  # commands back that not_executed looks (a replanner late by many intervals)
-_HORIZON_COUNT = 20  # predictions measured before their error decides an approach's kind
-_PASS_SAMPLES = 26   # instants of an interval searched for a target's pass
-_WAIT_PER_PASS = 4   # intervals a parked tip holds per pass before it stops waiting
 
 
 def entry_aim(event: Event) -> tuple[np.ndarray, np.ndarray | None]:
@@ -201,6 +199,7 @@ class ReplanningProcedure(MTRRTScript):
                                     cfg.verify_window_s, self._delta, cfg.lead_after,
                                     cfg.lead_noise, cfg.max_lead)
         self._horizon = HorizonError(cfg.verify_window_s)
+        self._accept = cfg.reach_fraction * scene.target_radius
         self._arrival = ArrivalTiming(cfg, self._step, self._delta, self._targets,
                                       self._horizon, self._curv)
         self._approach_depth = 0.0
@@ -311,14 +310,15 @@ class ReplanningProcedure(MTRRTScript):
                 self._est.run.end is not None and abs(self._est.run.end - stamp) <= _EPS_T:
             self._est.run.end = None
         j = self._reach.take_back(stamp + self._delta)
-        goal = self._goal
-        if j is None and goal is not None and goal.parked is not None and \
-                abs(goal.parked - (stamp + self._delta)) <= _EPS_T:
-            if issued.cmd.kind == 'insert' and not goal.nudge and goal.passes == 0:
-                goal.parked = None
-                j = goal.target
+        parking = self._goal.parking if self._goal is not None else None
+        if j is None and parking is not None and \
+                abs(parking.still_from - (stamp + self._delta)) <= _EPS_T:
+            if parking.waited == 0 and parking.passes == 0:
+                self._goal.parking = None       # the final approach itself
+                j = self._goal.target
             else:
-                goal.parked = stamp + self._delta   # a nudge not made: the tip was still
+                parking.still_from = stamp      # a nudge not made: the tip was still
+                parking.lead -= d_depth
         if j is not None:
             # Its final approach, not verified yet: approach the target again.
             self._unvisited.add(j)
@@ -405,29 +405,21 @@ class ReplanningProcedure(MTRRTScript):
         for verdict in self._reach.verify(now, estimate, self._targets):
             j = verdict.target
             goal = self._goal
-            parked = goal is not None and goal.parked is not None and goal.target == j
+            parking = goal.parking if goal is not None and goal.target == j else None
             if verdict.reached:
                 self._events.append(Event('target_reached', verdict.end, self._names[j],
                                           {'estimated_error_m': verdict.error}))
-                if parked:
-                    goal.reached = True
-                continue
-            if parked:
-                self._pass_missed(goal, verdict)
-                continue
-            self._unvisited.add(j)
-            self._failed(j, verdict.from_entry, 'missed', now, verdict.error)
-
-    def _pass_missed(self, goal: Goal, verdict) -> None:
-        """Count a pass the parked tip missed; one short along the needle moves it (`nudge`)."""
-        goal.passes += 1
-        goal.error = verdict.error
-        accept = self._cfg.reach_fraction * self._scene.target_radius
-        self._events.append(Event('pass_missed', verdict.end, self._names[goal.target],
-                                  {'estimated_error_m': verdict.error,
-                                   'along_m': verdict.along}))
-        if verdict.lateral <= accept and abs(verdict.along) > self._cfg.nudge_min:
-            goal.nudge = verdict.along
+                if parking is not None:
+                    parking.reached = True
+            elif parking is not None:
+                # A pass the parked tip missed: it waits for the next (`intercept`).
+                parking.missed(verdict, self._accept, self._cfg.nudge_min)
+                self._events.append(Event('pass_missed', verdict.end, self._names[j],
+                                          {'estimated_error_m': verdict.error,
+                                           'along_m': verdict.along}))
+            else:
+                self._unvisited.add(j)
+                self._failed(j, verdict.from_entry, 'missed', now, verdict.error)
 
     # -- commands -----------------------------------------------------------------------------
 
@@ -512,7 +504,7 @@ class ReplanningProcedure(MTRRTScript):
                 self._outcome = 'done'
                 return None
             return self._issue('retract', min(self._retract_step, remaining))
-        if goal.final_issued and goal.parked is not None:
+        if goal.final_issued and goal.parking is not None:
             return self._wait_for_pass(goal)
         if goal.final_issued:
             self._outcome = 'approach'
@@ -578,13 +570,8 @@ class ReplanningProcedure(MTRRTScript):
         return self._arrival.goal_at(j, length, self._t_next)
 
     def _intercepts(self, j: int) -> bool:
-        """Whether target j's final approach parks at its centre (`intercept_above`)."""
-        above = self._cfg.intercept_above
-        if above <= 0.0 or self._horizon.count < _HORIZON_COUNT or \
-                self._horizon.rms() <= above:
-            return False
-        breathing = self._targets.breathing()
-        return bool(breathing.size > j and breathing[j])
+        """Whether target j's final approach parks at its centre (`intercept.intercepts`)."""
+        return intercepts(self._cfg.intercept_above, self._horizon, self._targets, j)
 
     def _aim(self, goal: Goal, t: float) -> np.ndarray:
         """Return where the goal's insertion aims for an arrival at t [s]."""
@@ -777,8 +764,7 @@ class ReplanningProcedure(MTRRTScript):
         self._plan = None
         self._goal.final_issued = True
         if self._goal.intercept:
-            self._goal.parked = self._t_next + self._delta
-            self._goal.lead = lead
+            self._goal.parking = Parking(self._t_next + self._delta, lead)
         else:
             self._reach.expect(j, self._t_next + self._delta, self._goal.from_entry, lead)
         self._unvisited.discard(j)
@@ -786,71 +772,32 @@ class ReplanningProcedure(MTRRTScript):
         return self._issue('insert', length, phi, alpha)
 
     def _wait_for_pass(self, goal: Goal) -> IntervalCommand | None:
-        """
-        Hold the parked tip until its target passes it, then verify that pass.
-
-        A breathing target passes its centre twice a breath, whatever the breath's depth and
-        rate, so a tip stopped there needs no prediction seconds ahead: within a hold, the
-        pass is predicted at most an interval (plus the tracker's latency) ahead, and that
-        instant is verified like a final approach's end (`ReachVerifier`). A pass missed
-        along the needle moves the tip by the shortfall (`nudge_min`); after
-        `intercept_passes` missed the approach is missed.
-        """
-        j = goal.target
+        """Hold the parked tip for its target's pass (`intercept.Parking`); None when done."""
+        j, parking = goal.target, goal.parking
         now = self._t_next - self._delta
-        if goal.reached:
-            goal.parked = None
+        coming = (next_pass(self._targets, j, self._x_nest, now, self._delta)
+                  if now >= parking.still_from - _EPS_T else None)
+        action, value = parking.step(now, any(p.target == j for p in self._reach.pending),
+                                     coming, self._accept, self._cfg.nudge_min,
+                                     self._cfg.intercept_passes)
+        if action in ('reached', 'missed'):
+            goal.parking = None
+            if action == 'missed':
+                self._unvisited.add(j)
+                self._failed(j, goal.from_entry, 'missed', now, parking.error)
             self._outcome = 'approach'
             return None
-        if any(p.target == j for p in self._reach.pending):
-            return self._issue_hold()
-        if goal.passes >= self._cfg.intercept_passes:
-            goal.parked = None
-            self._unvisited.add(j)
-            self._failed(j, goal.from_entry, 'missed', now, goal.error)
-            self._outcome = 'approach'
-            return None
-        if goal.nudge:
-            along, goal.nudge = goal.nudge, 0.0
-            goal.lead += along
-            goal.parked = self._t_next + self._delta
-            if along < 0.0:
-                return self._issue('retract', min(-along, self._depth_nest))
-            if self._arcs.chain_valid(self._x_nest, [(along, 0.0, 0.0)], self._curv.high()):
-                return self._issue('insert', along, 0.0, 1.0)
-            goal.lead -= along      # not clear of the obstacles: stay
-        if now >= goal.parked - _EPS_T:
-            goal.waited += 1
-            if goal.waited > _WAIT_PER_PASS * self._cfg.intercept_passes:
-                goal.passes = self._cfg.intercept_passes    # the target stopped passing
-            fire = self._next_pass(j, now)
-            accept = self._cfg.reach_fraction * self._scene.target_radius
-            if fire is not None and fire[1] <= accept:
-                self._reach.expect(j, fire[0], goal.from_entry, goal.lead)
-            elif fire is not None:
-                # Predicted to pass too far: a miss along the needle is nudged away.
-                goal.passes += 1
-                along, lateral = fire[2]
-                if lateral <= accept and abs(along) > self._cfg.nudge_min:
-                    goal.nudge = along
+        if action == 'fire':
+            self._reach.expect(j, value, goal.from_entry, parking.lead)
+        elif action == 'nudge' and (value < 0.0 or self._arcs.chain_valid(
+                self._x_nest, [(value, 0.0, 0.0)], self._curv.high())):
+            # Along the needle by the shortfall (straight: full duty cycle), if clear.
+            parking.lead += value
+            parking.still_from = self._t_next + self._delta
+            if value < 0.0:
+                return self._issue('retract', min(-value, self._depth_nest))
+            return self._issue('insert', value, 0.0, 1.0)
         return self._issue_hold()
-
-    def _next_pass(self, j: int, now: float) -> tuple | None:
-        """
-        Return target j's predicted pass of the still tip within the interval from `now`.
-
-        :returns: (instant [s], distance [m], (along, across the tip's axis) [m]) of the
-            predicted distance's minimum, None when it is not inside the interval
-        """
-        stamps = now + np.linspace(0.0, self._delta, _PASS_SAMPLES)
-        offsets = self._targets.predict_many(stamps)[:, j] - self._x_nest[:3, 3]
-        distances = np.linalg.norm(offsets, axis=1)
-        k = int(np.argmin(distances))
-        if k == 0 or k == len(stamps) - 1:
-            return None
-        along = float(offsets[k] @ self._x_nest[:3, 2])
-        lateral = math.sqrt(max(float(distances[k]) ** 2 - along * along, 0.0))
-        return float(stamps[k]), float(distances[k]), (along, lateral)
 
     def _step_along(self, plan: _Plan, step: float) -> IntervalCommand:
         """
