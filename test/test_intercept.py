@@ -11,12 +11,12 @@ CENTRE = np.array([0.005, 0.0, 0.05])
 AXIS = np.array([0.0, 0.003, 0.0])      # +-3 mm across a needle along +z
 
 
-def _breathing(offset=(0.0, 0.0, 0.0), until=30.0):
-    """A target breathing across the needle's axis (5 s), its centre `offset` from the tip."""
+def _breathing(offset=(0.0, 0.0, 0.0), axis=AXIS, until=30.0):
+    """A target breathing along `axis` (5 s), its centre `offset` from CENTRE."""
     rng = np.random.default_rng(5)
     predictor = MotionPredictor()
     for t in np.arange(0.0, until, 0.04):
-        point = CENTRE + np.array(offset) + AXIS * np.sin(2.0 * np.pi * t / 5.0)
+        point = CENTRE + np.array(offset) + np.array(axis) * np.sin(2.0 * np.pi * t / 5.0)
         predictor.add(float(t), point[None] + rng.normal(0.0, 2e-4, (1, 3)))
     return predictor
 
@@ -32,6 +32,13 @@ def test_the_pass_of_the_centre_is_found_inside_its_interval_only():
     short = make_pose(np.eye(3), CENTRE - [0.0, 0.0, 0.001])
     coming = next_pass(predictor, 0, short, 32.0, 1.0)
     assert abs(coming.along - 1e-3) < 2.5e-4 and coming.lateral < 2.5e-4
+    # A tip 1.5 mm beyond a path at 45 degrees to the needle: closest at 1.1 mm, but the path
+    # crosses the needle's line 1.5 mm behind the tip, which a retraction reaches.
+    oblique = make_pose(np.eye(3), CENTRE)
+    tilted = _breathing(axis=(0.0, 0.003, 0.003), offset=(0.0, 0.0, -0.0015))
+    coming = next_pass(tilted, 0, oblique, 32.0, 1.0)
+    assert coming.distance > 0.9e-3
+    assert abs(coming.along + 1.5e-3) < 2.5e-4 and coming.lateral < 2.5e-4
 
 
 def test_a_parked_approach_fires_at_a_close_pass_and_nudges_a_far_one():

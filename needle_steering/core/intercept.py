@@ -22,8 +22,6 @@ Lengths [m], times [s].
 from __future__ import annotations
 
 from dataclasses import dataclass
-import math
-
 import numpy as np
 
 from .final_approach import HorizonError, Verdict
@@ -53,10 +51,10 @@ def intercepts(above: float, horizon: HorizonError, targets: MotionPredictor, j:
 class Pass:
     """A target's predicted closest pass of the still tip."""
 
-    stamp: float        # [s]
+    stamp: float        # the instant of the least distance [s]
     distance: float     # [m]
-    along: float        # the target's offset along the tip's axis [m]
-    lateral: float      # and across it [m]
+    along: float        # where it comes closest to the needle's axis line: ahead of the tip [m]
+    lateral: float      # and how close [m]
 
 
 def next_pass(targets: MotionPredictor, j: int, tip: np.ndarray, now: float,
@@ -73,9 +71,12 @@ def next_pass(targets: MotionPredictor, j: int, tip: np.ndarray, now: float,
     k = int(np.argmin(distances))
     if k == 0 or k == len(stamps) - 1:
         return None
-    along = float(offsets[k] @ tip[:3, 2])
-    lateral = math.sqrt(max(float(distances[k]) ** 2 - along * along, 0.0))
-    return Pass(float(stamps[k]), float(distances[k]), along, lateral)
+    # A move along the needle changes the distance at the pass, not the distance from the
+    # axis line where the target crosses it: that decides whether a nudge can help.
+    along = offsets @ tip[:3, 2]
+    across = np.sqrt(np.maximum(distances ** 2 - along ** 2, 0.0))
+    c = int(np.argmin(across))
+    return Pass(float(stamps[k]), float(distances[k]), float(along[c]), float(across[c]))
 
 
 @dataclass
