@@ -39,7 +39,10 @@ interval inserts exactly the single arc to the target (aimed off by what the dut
 straight spins miss), so that the tip stops at the target at the interval's end; once the
 target has been seen on both sides of that moment (an interval later) `target_reached` is
 declared, stamped with it, if the estimated tip then was within `reach_fraction` of the
-target radius of the target, else the target is missed and tried again later.
+target radius of the target, else the target is missed and tried again later. When the
+targets' predictions seconds ahead err (breaths that vary), a breathing target's insertion
+aims at its centre instead and its last interval parks the tip there, to wait for the
+target to pass (`intercept`).
 
 The parts it is made of, one responsibility each:
 
@@ -56,6 +59,8 @@ The parts it is made of, one responsibility each:
   obstacles predicted for the next interval;
 - `arrival`: when the tip reaches a moving target (the arrival fixed, respiratory gating),
   how the remaining length is shared over the intervals and how long the last one is;
+- `intercept`: the final approach of a breathing target that parks the tip at the target's
+  centre and waits for it to pass, when the predictions seconds ahead err;
 - `mt_rrt_script`: the MT-RRT_3D script (5.4), which target next and from which retraction
   state;
 - `procedure_config`: the parameters (`ProcedureConfig`) and the runs that chose them;

@@ -94,8 +94,9 @@ class ProcedureConfig:
         target to pass (`ReplanningProcedure._wait_for_pass`); 0: never
     :param intercept_passes: the passes a parked tip waits for before the approach counts
         as missed
-    :param nudge_min: a pass missed along the needle by more than this [m] (and within the
-        accepted error sideways) moves the parked tip along its axis by the shortfall
+    :param nudge_min: a pass gone by beyond the accepted error, whose target crosses the
+        needle's axis line within it and more than this [m] ahead or behind, moves the
+        parked tip along its axis to that crossing (`intercept.Parking`)
     :param verify_window_s: a final approach is verified against the target samples within
         this of its end [s]
     :param gate_speed: a moving target is approached when it is predicted this slow at the
