@@ -12,7 +12,7 @@ AXIS = np.array([0.0, 0.003, 0.0])      # +-3 mm across a needle along +z
 
 
 def _breathing(offset=(0.0, 0.0, 0.0), until=30.0):
-    """A target breathing across the needle's axis (5 s), its centre `offset` from the tip."""
+    """Return a predictor of a target breathing across the needle's axis (5 s), centre `offset`."""
     rng = np.random.default_rng(5)
     predictor = MotionPredictor()
     for t in np.arange(0.0, until, 0.04):
@@ -62,7 +62,7 @@ def test_a_target_that_stops_passing_ends_the_wait():
 
 
 def _horizon(predictor, error):
-    """The errors of predictions `error` [m] off the target's path, as measured."""
+    """Return the errors of predictions `error` [m] off the target's path, as measured."""
     horizon = HorizonError(0.2)
     for t in np.arange(5.0, 25.0, 0.5):
         seen = predictor.around(float(t), 0.2)
