@@ -33,7 +33,7 @@ def _controller_files():
     core = sorted((PACKAGE / 'core').glob('procedure*.py'))
     core += [PACKAGE / 'core' / f'{name}.py' for name in (
         'curvature_estimator', 'tip_estimation', 'target_motion', 'steering_law', 'torsion',
-        'duty_cycle', 'final_approach', 'arc_solving', 'arrival', 'mt_rrt_script')]
+        'duty_cycle', 'final_approach', 'arc_solving', 'arrival', 'commands', 'mt_rrt_script')]
     nodes = [PACKAGE / 'ros' / name for name in ('replanner_node.py',
                                                  'curvature_estimator_node.py')]
     return core + nodes

@@ -44,10 +44,11 @@ import math
 import numpy as np
 
 from .anatomy import Anatomy, TrueClearance
+from .commands import entry_aim
 from .curvature_estimator import CurvatureEstimator
 from .datatypes import AnatomyMeasurement, AppliedInterval, Event, IntervalCommand, TipMeasurement
 from .needle_sim import NeedleInTissue
-from .procedure import entry_aim, ProcedureConfig, ReplanningProcedure
+from .procedure import ProcedureConfig, ReplanningProcedure
 from .tracker import (DEFAULT_ORIENTATION_NOISE, TrackerConfig,  # noqa: F401 (re-exported)
                       TrackerSample, UltrasoundTracker)
 from .world import DROPOUT_STREAM, PLANNER_STREAM, TISSUE_STREAM, TRACKER_STREAM

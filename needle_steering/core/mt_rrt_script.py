@@ -86,11 +86,11 @@ class MTRRTScript:
         if not order:
             return []
         now_positions = self._targets.predict(self._t_next)[order]
-        lengths = np.linalg.norm(now_positions - self._x_nest[:3, 3], axis=1)
+        lengths = np.linalg.norm(now_positions - self._log.x_nest[:3, 3], axis=1)
         for _ in range(2):
             goals = np.array([self._goal_at(j, float(length))
                               for j, length in zip(order, lengths)])
-            arcs, ok = single_arcs(self._x_nest[None], goals, self._kappa_reach(),
+            arcs, ok = single_arcs(self._log.x_nest[None], goals, self._kappa_reach(),
                                    self._arcs.checker(), self._planar, self._scene.max_turn)
             ok &= np.array([arcs.curvature[0, c] <= self._kappa_reach(j) * (1.0 + 1e-9)
                             for c, j in enumerate(order)])

@@ -43,9 +43,12 @@ target radius of the target, else the target is missed and tried again later.
 
 The parts it is made of, one responsibility each:
 
-- `tip_estimation`: the commands issued, the shaft model and the smoother of tracked tip
-  poses (the tip state the controller knows), with the controller's motion model of an
-  interval;
+- `tip_estimation`: the record of the commands issued, the shaft model and the smoother of
+  tracked tip poses (the tip state the controller knows), with the controller's motion
+  model of an interval;
+- `commands`: the commands issued (`CommandLog`: the depth and roll each leaves, the base
+  rotation through the shaft's play, a new branch's start, the entry aim, a command the
+  device did not execute taken back) and X_nest predicted with the command in flight;
 - `target_motion`: the targets' and obstacles' motion predicted from their tracked history;
 - `steering_law`: how far kappa_max is trusted (kappa_low, the reserve) and the
   turn-then-straight path each interval replans;
@@ -83,29 +86,21 @@ import numpy as np
 
 from .arc_solving import ArcSolver, path_arcs, plan_length
 from .arrival import ArrivalTiming
+from .commands import CommandLog
 from .datatypes import AnatomyMeasurement, Event, IntervalCommand, TipMeasurement
 from .duty_cycle import DutyCycleModel
 from .entry_choice import entry_starts, has_entry_choice, nearest_entry
 from .final_approach import aim_beyond, final_arc, HorizonError, plan_end, ReachVerifier
 from .intercept import intercepts, next_pass, Parking
-from .kinematics import arc_points, arc_to_point, arc_transform, interval_profile, make_pose
+from .kinematics import arc_points, arc_to_point, arc_transform
 from .mt_rrt_script import DEPTH_EPS as _EPS_D, Goal, MTRRTScript
 from .multi_target import entry_pose
 from .procedure_config import ProcedureConfig
 from .steering_law import CurvatureBudget
 from .target_motion import MotionPredictor, reference_point, translated
-from .tip_estimation import (command_motion, Issued, planarize, Run, TipEstimator, turn,
-                             wrap_angle)
+from .tip_estimation import TipEstimator
 
 _EPS_T = 1e-6   # [s] stamps closer than this are the same instant
-_TAKE_BACK = 16  # commands back that not_executed looks (a replanner late by many intervals)
-
-
-def entry_aim(event: Event) -> tuple[np.ndarray, np.ndarray | None]:
-    """Return the (rotation (3, 3), entry point (3,) or None) an 'entry_aim' event asks for."""
-    position = event.extra.get('position')
-    return (np.array(event.extra['rotation'], dtype=float),
-            None if position is None else np.array(position, dtype=float))
 
 
 # --- Internal records -------------------------------------------------------------------------
@@ -184,12 +179,9 @@ class ReplanningProcedure(MTRRTScript):
                                  self._retract_step, self._planar)
         self._curv = CurvatureBudget(scene.kappa0, cfg.kappa_memory_s, cfg.kappa_quantile,
                                      cfg.reserve_bounds, cfg.reserve_gain, cfg.kappa_reserve)
-        self._seq = 0
-        self._roll = 0.0
-        self._depth_issued = 0.0
+        self._log = CommandLog(self._est, entry_pose(scene), self._delta, self._planar)
         self._plan: _Plan | None = None
         self._display: tuple[np.ndarray, list] | None = None
-        self._branches: list[list[np.ndarray]] = []
         self._goal: Goal | None = None
         self._outcome: str | None = None
         self._script = (self._script_multi() if strategy == 'multi'
@@ -204,13 +196,9 @@ class ReplanningProcedure(MTRRTScript):
                                       self._horizon, self._curv)
         self._approach_depth = 0.0
         self._done = False
-        self._issued_insert = False
         self._rrt_failed_at = -math.inf
         self._arcs = ArcSolver(scene.workspace, scene.safety_margin, scene.max_turn, cfg,
                                self._planar, self._predicted_obstacles, self._rng)
-        self._x_nest = entry_pose(scene)
-        self._depth_nest = 0.0
-        self._roll_nest = 0.0
         self._t_next = 0.0
         self._events: list[Event] = []
         self.replan_latencies: list[float] = []
@@ -247,7 +235,7 @@ class ReplanningProcedure(MTRRTScript):
 
     def tree_segments(self) -> list[np.ndarray]:
         """Return the executed tree as estimated: one (m, 3) polyline [m] per branch."""
-        return [np.array(b) for b in self._branches if len(b) >= 2]
+        return [np.array(b) for b in self._log.branches if len(b) >= 2]
 
     # -- messages in --------------------------------------------------------------------------
 
@@ -287,28 +275,12 @@ class ReplanningProcedure(MTRRTScript):
 
         :returns: the hold that replaces it (pass it as `update`'s in-flight command when it
             is that one), or None when no motion stamped `stamp` is among the last
-            `_TAKE_BACK` issued
+            `commands.TAKE_BACK` issued (`CommandLog.take_back`)
         """
-        newest = len(self._est.issued) - 1
-        index = next((i for i in range(newest, max(newest - _TAKE_BACK, -1), -1)
-                      if abs(self._est.issued[i].cmd.stamp - stamp) <= _EPS_T), None)
-        if index is None or self._est.issued[index].cmd.kind == 'hold':
+        taken = self._log.take_back(stamp)
+        if taken is None:
             return None
-        issued = self._est.issued[index]
-        before = self._est.issued[index - 1] if index > 0 else None
-        depth = before.depth_after if before else 0.0
-        roll = before.roll_after if before else 0.0
-        d_depth, d_roll = issued.depth_after - depth, issued.roll_after - roll
-        hold = IntervalCommand(issued.cmd.stamp, issued.cmd.duration, 'hold', seq=issued.cmd.seq)
-        self._est.issued[index] = Issued(hold, depth, roll)
-        for later in self._est.issued[index + 1:]:
-            later.depth_after -= d_depth
-            later.roll_after -= d_roll
-        self._depth_issued -= d_depth
-        self._roll -= d_roll
-        if issued.cmd.kind == 'retract' and self._est.run is not None and \
-                self._est.run.end is not None and abs(self._est.run.end - stamp) <= _EPS_T:
-            self._est.run.end = None
+        hold, d_depth = taken
         j = self._reach.take_back(stamp + self._delta)
         parking = self._goal.parking if self._goal is not None else None
         if j is None and parking is not None and \
@@ -356,14 +328,14 @@ class ReplanningProcedure(MTRRTScript):
         estimate, latest_ok = self._est.update(now, tip, self._curv.still)
         self._verify_reach(now, estimate)
         if self._done:
-            command = self._issue_hold()
+            command = self._log.hold(self._t_next)
         elif not (latest_ok and self._anatomy_ok(now, anatomy)) or self._targets.count == 0:
-            command = self._issue_hold()
-        elif not self._issued_insert and self._targets.span < self._cfg.warmup_s - _EPS_T:
+            command = self._log.hold(self._t_next)
+        elif not self._log.inserted and self._targets.span < self._cfg.warmup_s - _EPS_T:
             # Watch the anatomy move before the first insertion (see `warmup_s`).
-            command = self._issue_hold()
+            command = self._log.hold(self._t_next)
         else:
-            self._predict_nest(estimate, in_flight, now)
+            self._log.predict(estimate, in_flight, now, self._curv.still)
             command = self._next_command(in_flight)
         self.replan_latencies.append(time.perf_counter() - t0)
         return command, self._events
@@ -374,31 +346,6 @@ class ReplanningProcedure(MTRRTScript):
         if anatomy is None or not float(anatomy.stamp) >= now - self._est.max_age(now):
             return False
         return bool(np.all(np.isfinite(np.asarray(anatomy.targets, dtype=float))))
-
-    def _predict_nest(self, estimate: np.ndarray, in_flight: IntervalCommand | None,
-                      now: float) -> None:
-        """X_nest: the estimate moved by the command in flight with the latest kappa_max."""
-        self._x_nest, self._depth_nest, self._roll_nest = (
-            estimate, self._est.depth_now, self._est.roll_now)
-        if self._est.run is not None and self._est.run.covers(now):
-            self._est.shaft.record(self._est.depth_now, estimate, self._est.roll_now)
-            self._branches[-1].append(estimate[:3, 3].copy())
-        self._est.shaft.provisional = None
-        if in_flight is None or in_flight.kind == 'hold':
-            return
-        if in_flight.kind == 'insert':
-            issued = self._est.issued_for(in_flight)
-            tip_phi = in_flight.phi if issued is None else issued.turn
-            self._x_nest = (estimate @ turn(tip_phi)
-                            @ command_motion(in_flight, self._curv.still))
-            if self._planar:
-                self._x_nest = planarize(self._x_nest)
-            self._depth_nest = self._est.depth_now + in_flight.length
-            self._roll_nest = self._est.roll_now + tip_phi
-            self._est.shaft.provisional = (self._depth_nest, self._x_nest, self._roll_nest)
-        elif in_flight.kind == 'retract':
-            self._depth_nest = max(self._est.depth_now - in_flight.length, 0.0)
-            self._x_nest = self._est.shaft.pose(self._depth_nest, self._est.roll_now)
 
     def _verify_reach(self, now: float, estimate: np.ndarray) -> None:
         """Declare each final approach reached or missed (`ReachVerifier.verify`)."""
@@ -421,57 +368,7 @@ class ReplanningProcedure(MTRRTScript):
                 self._unvisited.add(j)
                 self._failed(j, verdict.from_entry, 'missed', now, verdict.error)
 
-    # -- commands -----------------------------------------------------------------------------
-
-    def _issue(self, kind: str, length: float = 0.0, phi: float = 0.0,
-               alpha: float = 0.0) -> IntervalCommand:
-        self._seq += 1
-        cmd = IntervalCommand(self._t_next, self._delta, kind, float(length), wrap_angle(phi),
-                              float(alpha), self._seq)
-        phases = []
-        tip_phi, sigma = cmd.phi, 0.0
-        torsion = self._est.torsion
-        if kind == 'insert':
-            # Plans are made for the tip; the base turns so that the tip turns so.
-            spinning = cmd.alpha >= 1e-3 and cmd.length > 0.0
-            base = torsion.base_rotation(cmd.phi, spinning, self._depth_nest)
-            sigma = torsion.sigma
-            torsion.depth_changed(self._depth_nest, self._depth_nest + cmd.length)
-            cmd = replace(cmd, phi=base)
-            self._issued_insert = True
-            if self._est.run is None or self._est.run.end is not None:
-                # A new branch from here: the shaft beyond is gone, its root is known.
-                self._est.shaft.truncate(self._depth_nest)
-                self._est.shaft.record(self._depth_nest, self._x_nest.copy(), self._roll_nest)
-                self._est.run = Run(self._t_next, self._x_nest.copy(), self._depth_nest)
-                self._est.estimate = (self._t_next, self._x_nest.copy())
-                self._branches.append([self._x_nest[:3, 3].copy()])
-            self._depth_issued = self._depth_nest + cmd.length
-            self._roll = self._roll_nest + tip_phi
-            phases = [p for p in interval_profile(cmd.length, cmd.alpha, 0.0, cmd.duration)
-                      if p.duration > 0.0]
-        elif kind == 'retract':
-            if self._est.run is not None and self._est.run.end is None:
-                self._est.run.end = cmd.stamp
-            self._depth_issued = self._depth_nest - cmd.length
-            torsion.depth_changed(self._depth_nest, max(self._depth_issued, 0.0))
-            self._roll = self._roll_nest
-        else:
-            self._depth_issued, self._roll = self._depth_nest, self._roll_nest
-        self._est.issued.append(Issued(cmd, self._depth_issued, self._roll, phases, tip_phi,
-                                       self._depth_nest, sigma))
-        if len(self._est.issued) > 4096:
-            self._est.issued = self._est.issued[-2048:]
-        return cmd
-
-    def _issue_hold(self) -> IntervalCommand:
-        ended = self._est.issued[-1] if self._est.issued else None
-        self._seq += 1
-        cmd = IntervalCommand(self._t_next, self._delta, 'hold', seq=self._seq)
-        depth = ended.depth_after if ended else 0.0
-        roll = ended.roll_after if ended else 0.0
-        self._est.issued.append(Issued(cmd, depth, roll))
-        return cmd
+    # -- the script's goals -------------------------------------------------------------------
 
     def _next_command(self, in_flight: IntervalCommand | None) -> IntervalCommand:
         """Advance the script until a goal yields a command."""
@@ -490,20 +387,20 @@ class ReplanningProcedure(MTRRTScript):
                 return command
             self._goal = None
         moving = in_flight is not None and in_flight.kind != 'hold'
-        if self._script_done and not moving and self._depth_nest <= _EPS_D and not self._done \
+        if self._script_done and not moving and self._log.depth_nest <= _EPS_D and not self._done \
                 and not self._reach.pending:
             self._done = True
             self._events.append(Event('procedure_done', self._t_next - self._delta))
-        return self._issue_hold()
+        return self._log.hold(self._t_next)
 
     def _goal_step(self, goal: Goal) -> IntervalCommand | None:
         """Return the goal's next command, or None with `_outcome` set when it is complete."""
         if goal.kind == 'retract':
-            remaining = self._depth_nest - goal.depth
+            remaining = self._log.depth_nest - goal.depth
             if remaining <= _EPS_D:
                 self._outcome = 'done'
                 return None
-            return self._issue('retract', min(self._retract_step, remaining))
+            return self._log.issue(self._t_next, 'retract', min(self._retract_step, remaining))
         if goal.final_issued and goal.parking is not None:
             return self._wait_for_pass(goal)
         if goal.final_issued:
@@ -582,7 +479,7 @@ class ReplanningProcedure(MTRRTScript):
     def _repaired(self, goal: np.ndarray, kappa: float) -> list | None:
         """Return the latest plan from X_nest, its last arc re-solved (`ArcSolver.repaired`)."""
         plan = self._plan
-        return None if plan is None else self._arcs.repaired(self._x_nest, plan.arcs,
+        return None if plan is None else self._arcs.repaired(self._log.x_nest, plan.arcs,
                                                              plan.trunk, goal, kappa)
 
     def _start_insertion(self, goal: Goal) -> IntervalCommand | None:
@@ -593,7 +490,7 @@ class ReplanningProcedure(MTRRTScript):
         # With entry candidates or a region, a new insertion from the entry chooses its entry
         # point too: the trees start at the entry points in turn (scene.md, entry_choice).
         choice = goal.from_entry and self._entry_choice
-        start = entry_pose(self._scene) if free else self._x_nest
+        start = entry_pose(self._scene) if free else self._log.x_nest
         now = self._targets.predict(self._t_next)[j]
         near = nearest_entry(self._scene, now) if choice else start[:3, 3]
         distance = float(np.linalg.norm(now - near))
@@ -626,15 +523,8 @@ class ReplanningProcedure(MTRRTScript):
             path = min(paths, key=lambda p: sum(a.length for a in p))
         arcs = [(a.length, a.curvature, a.phi) for a in path]
         if free or choice:
-            rotation, position = path[0].start[:3, :3], path[0].start[:3, 3]
-            aim = make_pose(rotation, position)
-            extra = {'rotation': rotation.tolist()}
-            if choice:
-                extra['position'] = position.tolist()
-            self._events.append(Event('entry_aim', self._t_next, None, extra))
-            self._est.shaft.reset(aim, self._roll_nest)
-            self._x_nest = aim
-        self._plan = _Plan(j, trunk, self._x_nest, arcs)
+            self._events.append(self._log.aim(path[0].start, self._t_next, choice))
+        self._plan = _Plan(j, trunk, self._log.x_nest, arcs)
         rest = plan_length(arcs)
         left = self._arrival.commit(goal, rest, self._t_next)
         if left != self._arrival.intervals_for(1.05 * distance):
@@ -643,7 +533,7 @@ class ReplanningProcedure(MTRRTScript):
             better = self._replan(self._plan, self._aim(goal, self._t_next
                                                         + left * self._delta), rest)
             if better is not None:
-                self._plan = _Plan(j, trunk, self._x_nest, better)
+                self._plan = _Plan(j, trunk, self._log.x_nest, better)
                 rest = plan_length(better)
         if left == 1:
             return self._final_approach(j, self._aim(goal, self._t_next + self._delta), rest)
@@ -660,7 +550,7 @@ class ReplanningProcedure(MTRRTScript):
         self._horizon.predicted(self._t_next + self._delta, soon_all)
         soon = soon_all[j]
         rest = plan_length(previous.arcs) if previous else float(
-            arc_to_point(self._x_nest, soon, self._planar).length)
+            arc_to_point(self._log.x_nest, soon, self._planar).length)
         left = self._arrival.commit(goal, rest, self._t_next)
         goal.intercept = goal.intercept or self._intercepts(j)
         target = self._aim(goal, self._t_next + left * self._delta)
@@ -668,12 +558,12 @@ class ReplanningProcedure(MTRRTScript):
             return self._final_approach(j, target, max(rest, self._step), previous)
         arcs = self._replan(previous, target, rest)
         if arcs is not None:
-            self._plan = _Plan(j, previous.trunk if previous else False, self._x_nest, arcs)
+            self._plan = _Plan(j, previous.trunk if previous else False, self._log.x_nest, arcs)
         elif previous is not None and self._keep_previous(previous, target, rest):
             # Close to the target the noise of a new estimate can ask for more curvature than
             # there is (2 e / d^2), and a target moving behind an obstacle's margin can leave
             # no new path: keep to the plan made earlier while it is clear.
-            self._plan = _Plan(j, previous.trunk, self._x_nest, list(previous.arcs))
+            self._plan = _Plan(j, previous.trunk, self._log.x_nest, list(previous.arcs))
         else:
             # Nothing reaches the target: go on bending toward it only while that still ends
             # within half the accepted error, else give this approach up (it would cut tissue
@@ -685,27 +575,27 @@ class ReplanningProcedure(MTRRTScript):
             # step long made the next interval the final approach, 10 to 40 mm short).
             tolerance = (0.5 * self._cfg.reach_fraction * self._scene.target_radius
                          + self._horizon.rms())
-            arcs, miss = self._arcs.closest_arc(self._x_nest, target, self._curv.high(),
+            arcs, miss = self._arcs.closest_arc(self._log.x_nest, target, self._curv.high(),
                                                 1.2 * rest)
             if miss > tolerance:
                 # The tissue may bend more than estimated, by the estimates' spread: an
                 # abort cuts 10-40 mm for nothing when it does (biopsy-3d-7-hard).
-                arcs, miss = self._arcs.closest_arc(self._x_nest, target,
+                arcs, miss = self._arcs.closest_arc(self._log.x_nest, target,
                                                     self._curv.optimistic(), 1.2 * rest)
             if miss > tolerance or arcs is None or arcs[0][0] <= 0.0:
                 return None
-            self._plan = _Plan(j, False, self._x_nest, arcs)
+            self._plan = _Plan(j, False, self._log.x_nest, arcs)
         return self._step_along(self._plan,
                                 self._arrival.share(plan_length(self._plan.arcs), left))
 
     def _keep_previous(self, previous: _Plan, target: np.ndarray, rest: float) -> bool:
         """Whether the previous plan, re-anchored at X_nest, is clear and still good enough."""
-        if not previous.arcs or not self._arcs.chain_valid(self._x_nest, previous.arcs,
+        if not previous.arcs or not self._arcs.chain_valid(self._log.x_nest, previous.arcs,
                                                            self._curv.high(), strict=False):
             return False
         if rest <= self._cfg.final_zone:
             return True
-        miss = float(np.linalg.norm(plan_end(self._x_nest, previous.arcs) - target))
+        miss = float(np.linalg.norm(plan_end(self._log.x_nest, previous.arcs) - target))
         return miss <= self._cfg.reach_fraction * self._scene.target_radius
 
     def _replan(self, previous: _Plan | None, target: np.ndarray, rest: float) -> list | None:
@@ -723,17 +613,17 @@ class ReplanningProcedure(MTRRTScript):
             repaired = self._repaired(target, kappa_plan)
             if repaired is not None:
                 return repaired
-        shortest = self._arcs.turn_then_straight(self._x_nest, target, kappa_plan)
+        shortest = self._arcs.turn_then_straight(self._log.x_nest, target, kappa_plan)
         if shortest is not None:
             return shortest
         candidates = [arcs for arcs in (self._repaired(target, kappa_plan),
-                                        self._arcs.single(self._x_nest, target, kappa_plan))
+                                        self._arcs.single(self._log.x_nest, target, kappa_plan))
                       if arcs is not None]
         # A forest that found nothing is not regrown for `rrt_retry_s` (the previous plan,
         # if clear, is followed meanwhile): at Delta = 0.1 s it would take most intervals.
         if self._budget > 0.0 and self._t_next >= self._rrt_failed_at + self._cfg.rrt_retry_s \
                 - _EPS_T:
-            result = self._arcs.rrt(self._arcs.problem(self._x_nest, target, kappa_plan),
+            result = self._arcs.rrt(self._arcs.problem(self._log.x_nest, target, kappa_plan),
                                     self._cfg.rrt, self._budget)
             if result.ok:
                 candidates.append([(a.length, a.curvature, a.phi) for a in result.arcs])
@@ -743,7 +633,7 @@ class ReplanningProcedure(MTRRTScript):
             kappa_hi = self._curv.high()
             candidates = [arcs for arcs in (self._repaired(target, kappa_hi),
                                             self._arcs.turn_then_straight(
-                                                self._x_nest, target, kappa_hi))
+                                                self._log.x_nest, target, kappa_hi))
                           if arcs is not None]
         return min(candidates, key=plan_length) if candidates else None
 
@@ -751,16 +641,16 @@ class ReplanningProcedure(MTRRTScript):
                         previous: _Plan | None = None) -> IntervalCommand:
         """Issue the last interval (`final_approach.final_arc`), aimed the lead beyond."""
         lead = self._reach.lead()
-        goal = aim_beyond(self._x_nest, goal, lead)
+        goal = aim_beyond(self._log.x_nest, goal, lead)
         # The plan's rest is short by an interval the device refused: the chord counts too.
         longest = 1.2 * max(rest, self._arrival.final_length(),
-                            float(np.linalg.norm(goal - self._x_nest[:3, 3])))
+                            float(np.linalg.norm(goal - self._log.x_nest[:3, 3])))
         previous_end = (plan_end(previous.start, previous.arcs)
                         if previous is not None and previous.arcs else None)
         length, curvature, phi, alpha = final_arc(
-            self._x_nest, goal, self._curv.final(), longest, previous_end, self._arcs.single,
+            self._log.x_nest, goal, self._curv.final(), longest, previous_end, self._arcs.single,
             self._arcs.closest_arc, self._curv, self._t_next, self._delta)
-        self._display = (self._x_nest, [(length, curvature, phi)])
+        self._display = (self._log.x_nest, [(length, curvature, phi)])
         self._plan = None
         self._goal.final_issued = True
         if self._goal.intercept:
@@ -768,14 +658,14 @@ class ReplanningProcedure(MTRRTScript):
         else:
             self._reach.expect(j, self._t_next + self._delta, self._goal.from_entry, lead)
         self._unvisited.discard(j)
-        self._approach_depth = self._depth_nest + length
-        return self._issue('insert', length, phi, alpha)
+        self._approach_depth = self._log.depth_nest + length
+        return self._log.issue(self._t_next, 'insert', length, phi, alpha)
 
     def _wait_for_pass(self, goal: Goal) -> IntervalCommand | None:
         """Hold the parked tip for its target's pass (`intercept.Parking`); None when done."""
         j, parking = goal.target, goal.parking
         now = self._t_next - self._delta
-        coming = (next_pass(self._targets, j, self._x_nest, now, self._delta)
+        coming = (next_pass(self._targets, j, self._log.x_nest, now, self._delta)
                   if now >= parking.still_from - _EPS_T else None)
         action, value = parking.step(now, any(p.target == j for p in self._reach.pending),
                                      coming, self._accept, self._cfg.nudge_min,
@@ -790,14 +680,14 @@ class ReplanningProcedure(MTRRTScript):
         if action == 'fire':
             self._reach.expect(j, value, goal.from_entry, parking.lead)
         elif action == 'nudge' and (value < 0.0 or self._arcs.chain_valid(
-                self._x_nest, [(value, 0.0, 0.0)], self._curv.high())):
+                self._log.x_nest, [(value, 0.0, 0.0)], self._curv.high())):
             # Along the needle by the shortfall (straight: full duty cycle), if clear.
             parking.lead += value
             parking.still_from = self._t_next + self._delta
             if value < 0.0:
-                return self._issue('retract', min(-value, self._depth_nest))
-            return self._issue('insert', value, 0.0, 1.0)
-        return self._issue_hold()
+                return self._log.issue(self._t_next, 'retract', min(-value, self._log.depth_nest))
+            return self._log.issue(self._t_next, 'insert', value, 0.0, 1.0)
+        return self._log.hold(self._t_next)
 
     def _step_along(self, plan: _Plan, step: float) -> IntervalCommand:
         """
@@ -825,6 +715,6 @@ class ReplanningProcedure(MTRRTScript):
         length = step
         plan.start, plan.arcs = pose, arcs
         alpha = self._curv.alpha_for(curvature, self._curv.low())
-        return self._issue('insert', length, phi, alpha)
+        return self._log.issue(self._t_next, 'insert', length, phi, alpha)
 
     # -- the procedure scripts ----------------------------------------------------------------

@@ -287,8 +287,8 @@ class TipEstimator:
     The smoother of tracked tip poses over the current insertion run (see the module).
 
     It keeps the commands issued (`issued`), the shaft model (`shaft`), the current run of
-    insertions (`run`) and the latest estimate (`estimate`: stamp, pose); the procedure
-    issues commands through it.
+    insertions (`run`) and the latest estimate (`estimate`: stamp, pose); the procedure's
+    command log (core.commands.CommandLog) issues commands into it.
     """
 
     def __init__(self, entry: np.ndarray, cfg, sigma_p: float, sigma_o: float,

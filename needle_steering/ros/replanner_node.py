@@ -64,9 +64,10 @@ from .conversions import (diagnostics_to_msg, duty_from_msg, event_to_msg,
 from .node_main import (declare_delta, declare_preoperative_scene, declare_seed, Endpoints,
                         float_range, read_only, run_node)
 from .qos import recording_qos, TOPIC_QOS
+from ..core.commands import entry_aim
 from ..core.datatypes import AnatomyMeasurement, IntervalCommand, TipMeasurement
 from ..core.kinematics import make_pose
-from ..core.procedure import entry_aim, ProcedureConfig, ReplanningProcedure
+from ..core.procedure import ProcedureConfig, ReplanningProcedure
 
 NODE_NAME = 'replanner'
 STRATEGIES = ('multi', 'sequential')
