@@ -91,9 +91,12 @@ class ProcedureConfig:
     :param intercept_above: when the targets' predictions a final approach's horizon ahead
         err by more than this (root mean square, `HorizonError`) [m], the final approach of
         a breathing target stops the tip at the target's centre and waits there for the
-        target to pass (`ReplanningProcedure._wait_for_pass`); 0: never
-    :param intercept_passes: the passes a parked tip waits for before the approach counts
-        as missed
+        target to pass (`core.intercept`); 0: never. Seeds 0-49: biopsy-3d-7-hard reached
+        293/350 -> 347/350, insertion 132.9 -> 58.1 cm; biopsy-3d-7-clinical mean error
+        0.485 -> 0.421 mm, insertion 55.1 -> 38.1 cm; the ideal world's predictions err by
+        about 0.1 mm, so its runs do not change
+    :param intercept_passes: the passes a parked tip waits for (missed, or predicted to go
+        by beyond the accepted error) before the approach counts as missed
     :param nudge_min: a pass gone by beyond the accepted error, whose target crosses the
         needle's axis line within it and more than this [m] ahead or behind, moves the
         parked tip along its axis to that crossing (`intercept.Parking`)
