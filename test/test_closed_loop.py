@@ -151,15 +151,21 @@ def test_2d_closed_loop_reaches_every_target_of_prostate_10():
     assert np.abs(record.true_tip[:, 0, 3]).max() <= 1e-9
 
 
-def test_hard_world_waits_for_each_breathing_target_at_its_centre():
-    # biopsy-3d-7-hard seed 2: final approaches aimed at the target predicted 2 s ahead
-    # reached 4 of 7 in 600 s; parked at the centre, waiting for the passes, all 7.
+def _hard_run_reaching_all(seed: int):
+    """Run biopsy-3d-7-hard; check every target reached within the hard bar's errors."""
     scene = _load('biopsy-3d-7-hard')
-    record = run_closed_loop(scene, 'multi', 2)
+    record = run_closed_loop(scene, 'multi', seed)
     errors = _check_record(record, scene)
     assert sorted(errors) == sorted(scene.target_names())
     values = np.array(list(errors.values()))
     assert values.mean() <= 1e-3 and values.max() <= 2e-3
+    return scene, record, errors
+
+
+def test_hard_world_waits_for_each_breathing_target_at_its_centre():
+    # biopsy-3d-7-hard seed 2: final approaches aimed at the target predicted 2 s ahead
+    # reached 4 of 7 in 600 s; parked at the centre, waiting for the passes, all 7.
+    scene, record, errors = _hard_run_reaching_all(2)
     reached = [e for e in record.events if e.event == 'target_reached']
     for event in reached:
         # Declared at a pass chosen within a hold: the true tip still from the hold's start.
@@ -176,12 +182,7 @@ def test_hard_world_waits_for_each_breathing_target_at_its_centre():
 def test_hard_world_retries_a_missed_target_from_its_branch():
     # biopsy-3d-7-hard seed 9: 2 of 7 in 600 s when every miss kept 10 % more curvature
     # back and three misses sent a target to trunks from the entry; all 7 now.
-    scene = _load('biopsy-3d-7-hard')
-    record = run_closed_loop(scene, 'multi', 9)
-    errors = _check_record(record, scene)
-    assert sorted(errors) == sorted(scene.target_names())
-    values = np.array(list(errors.values()))
-    assert values.mean() <= 1e-3 and values.max() <= 2e-3
+    _, record, _ = _hard_run_reaching_all(9)
     assert record.retries > 0 and record.duration_s < 600.0
     misses = {}
     for event in record.events:
