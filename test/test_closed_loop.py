@@ -180,9 +180,10 @@ def test_hard_world_waits_for_each_breathing_target_at_its_centre():
 
 
 def test_hard_world_retries_a_missed_target_from_its_branch():
-    # biopsy-3d-7-hard seed 9: 2 of 7 in 600 s when every miss kept 10 % more curvature
-    # back and three misses sent a target to trunks from the entry; all 7 now.
-    _, record, _ = _hard_run_reaching_all(9)
+    # biopsy-3d-7-hard: seed 9 reached 2 of 7 in 600 s when every miss kept 10 % more
+    # curvature back and three misses sent a target to trunks from the entry. Since the
+    # waiting at the centre seed 9 misses no target more than three times; seed 5 does.
+    _, record, _ = _hard_run_reaching_all(5)
     assert record.retries > 0 and record.duration_s < 600.0
     misses = {}
     for event in record.events:
