@@ -183,13 +183,12 @@ def test_in_process_and_ros_runs_agree(bag_report):
     assert (bag_report['strategy'], bag_report['seed']) == ('multi', SEED)
 
 
-@pytest.fixture(scope='module')
-def clinical_run(tmp_path_factory):
-    """Run the closed loop once in the clinical world; return (its bag report, the bag)."""
-    bag = tmp_path_factory.mktemp('integration-clinical') / 'bag'
+def _lockstep_run(tmp_path_factory, scene: Path, seed: int, world: str):
+    """Run the closed loop once in a world; return (its bag report, the bag)."""
+    bag = tmp_path_factory.mktemp(f'integration-{world}') / 'bag'
     result = subprocess.run(
-        [sys.executable, '-m', 'needle_steering.cli', 'run', str(SCENE), '--seed', str(SEED),
-         '--world', 'clinical', '--record', str(bag), '--stall-timeout', '120'],
+        [sys.executable, '-m', 'needle_steering.cli', 'run', str(scene), '--seed', str(seed),
+         '--world', world, '--record', str(bag), '--stall-timeout', '120'],
         capture_output=True, text=True, timeout=3 * RUN_TIMEOUT_S, cwd=ROOT)
     assert result.returncode == 0, result.stdout + result.stderr
     # An exact lockstep run (a gate that times out lets the clock go on without a node).
@@ -199,6 +198,41 @@ def clinical_run(tmp_path_factory):
     subprocess.run([sys.executable, '-m', 'needle_steering.cli', 'report', str(bag), '--json',
                     str(out)], check=True, capture_output=True, timeout=120, cwd=ROOT)
     return json.loads(out.read_text()), bag
+
+
+@pytest.fixture(scope='module')
+def clinical_run(tmp_path_factory):
+    """Run short-3d-2 once in the clinical world; return (its bag report, the bag)."""
+    return _lockstep_run(tmp_path_factory, SCENE, SEED, 'clinical')
+
+
+def _events(bag: Path) -> list[dict]:
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == '/needle/events']
+        return [json.loads(reader.deserialize(raw, c.msgtype).data)
+                for c, _, raw in reader.messages(connections=conns)]
+
+
+def test_a_hard_ros_run_that_waits_for_breathing_targets_is_the_in_process_run(
+        tmp_path_factory):
+    """biopsy-3d-7-hard seed 2: parked approaches, passes missed, nudges; the same run."""
+    scene = ROOT / 'config' / 'scenes' / 'biopsy-3d-7-hard.yaml'
+    bag_report, bag = _lockstep_run(tmp_path_factory, scene, 2, 'hard')
+    simulated = report_from_record(run_closed_loop(load_scene(scene), 'multi', 2, delta=1.0))
+    assert bag_report['world'] == simulated['world'] == 'hard'
+    assert (bag_report['duration_s'], bag_report['retries']) == (simulated['duration_s'],
+                                                                 simulated['retries'])
+    assert bag_report['insertion_length_m'] == pytest.approx(simulated['insertion_length_m'],
+                                                             abs=1e-9)
+    for ros, sim in zip(bag_report['targets'], simulated['targets']):
+        assert (ros['reached'], ros['reach_time_s']) == (sim['reached'], sim['reach_time_s'])
+        assert ros['error_m'] == pytest.approx(sim['error_m'], abs=1e-9)
+    assert all(t['reached'] for t in bag_report['targets'])
+    events = _events(bag)
+    assert any(e['event'] == 'pass_missed' for e in events)
+    # Reached at passes inside intervals, not at interval ends.
+    assert any(e['event'] == 'target_reached' and e['stamp'] != round(e['stamp'])
+               for e in events)
 
 
 def test_a_clinical_ros_run_is_the_in_process_run(clinical_run):
