@@ -25,6 +25,7 @@ import math
 import numpy as np
 
 from .entry_choice import nearest_entry
+from .intercept import Parking
 from .multi_target import retraction_states
 from .rrt import single_arcs
 
@@ -42,6 +43,8 @@ class Goal:
     started: bool = False
     final_issued: bool = False
     arrival: float | None = None       # start of the final interval, once fixed [s]
+    intercept: bool = False            # the final approach parks at the target's centre
+    parking: Parking | None = None     # once parked, waiting for the target to pass
 
 
 class MTRRTScript:
@@ -83,11 +86,11 @@ class MTRRTScript:
         if not order:
             return []
         now_positions = self._targets.predict(self._t_next)[order]
-        lengths = np.linalg.norm(now_positions - self._x_nest[:3, 3], axis=1)
+        lengths = np.linalg.norm(now_positions - self._log.x_nest[:3, 3], axis=1)
         for _ in range(2):
             goals = np.array([self._goal_at(j, float(length))
                               for j, length in zip(order, lengths)])
-            arcs, ok = single_arcs(self._x_nest[None], goals, self._kappa_reach(),
+            arcs, ok = single_arcs(self._log.x_nest[None], goals, self._kappa_reach(),
                                    self._arcs.checker(), self._planar, self._scene.max_turn)
             ok &= np.array([arcs.curvature[0, c] <= self._kappa_reach(j) * (1.0 + 1e-9)
                             for c, j in enumerate(order)])
