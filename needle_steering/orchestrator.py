@@ -59,6 +59,7 @@ from functools import partial
 import math
 import os
 from pathlib import Path
+import signal
 import sys
 import threading
 import time
@@ -79,6 +80,7 @@ from .run_plan import default_params_file, load_params_file, seconds_to_ns, time
 DEFAULT_TIMEOUT_S = 600.0      # simulated [s]; biopsy-3d-7-moving takes about 190 s
 STARTUP_TIMEOUT_S = 60.0       # wall [s] for the graph to connect (5 processes on 2 cores)
 GATE_TIMEOUT_S = 5.0           # wall [s] a silent node may hold the clock
+FIRST_BRING_UP_S = 15.0        # wall [s] for a managed node's first bring-up to be answered
 # The early step's most ticks: within the replanner's queue of tip poses (qos.TIP_QOS, 50).
 EARLY_TICKS_MAX = 40
 END_GRACE_S = 0.5              # wall [s] for the last step's messages after procedure_done
@@ -273,6 +275,7 @@ class ClosedLoopRun:
         self.plan = timer_plan(self.scene, self.params, config.delta_s, config.specs,
                                coarse=config.speed is None)
         self.processes: list[NodeProcess] = []
+        self._bring_up_restarted = False
         self.graph = RunGraph(config.specs, config.namespace, config.log_dir, self._wait)
         self._progress = Progress(progress, self.scene.target_names())
         self._progress_stream = progress
@@ -343,6 +346,32 @@ class ClosedLoopRun:
         argv = node_command(spec, own, self.config.params_file, self.config.namespace)
         return NodeProcess(spec, argv, self._env, self.config.log_dir / log_name,
                            spawn=self.config.spawn, batch=self.batch())
+
+    def _restart_unanswered(self, spec: NodeSpec, why: str) -> bool:
+        """
+        Restart a managed node whose bring-up went unanswered; False if it cannot be.
+
+        A node process that is in the graph but never answers its lifecycle services (seen
+        once in some 40 runs of the suite, as the restarted node that never rejoins of
+        respawn.py) is stuck before the run has begun: a new process is the same node. The
+        stuck one writes its threads' stacks to its log first (SIGUSR1). Once per run.
+        """
+        index = next((i for i, p in enumerate(self.processes) if p.name == spec.name), None)
+        if index is None or self._bring_up_restarted or self.processes[index].poll() is not None:
+            return False
+        from .processes import DUMP_SIGNAL
+        from .respawn import DUMP_WAIT_S, RECORD_WAIT_S
+        stuck = self.processes[index]
+        stuck.signal(DUMP_SIGNAL)
+        stuck.wait(DUMP_WAIT_S)
+        stuck.signal(signal.SIGKILL)
+        stuck.wait(RECORD_WAIT_S)
+        self._bring_up_restarted = True
+        self.processes[index] = self._start_node(spec, {}, f'{spec.name}.restart1.log')
+        self._write_processes()
+        print(f'WARN {spec.name}: {why}; restarted (its stacks: logs/{spec.name}.log)',
+              file=sys.stderr, flush=True)
+        return True
 
     def _write_processes(self) -> None:
         write_log_json(self.config.log_dir / 'processes.json',
@@ -574,9 +603,16 @@ class ClosedLoopRun:
             if managed:
                 self._phase(f'{spec.name}_in_graph')
                 try:
-                    self.graph.bring_up(driver, spec)
+                    self.graph.bring_up(driver, spec, FIRST_BRING_UP_S)
                 except RuntimeError as exc:
-                    return RunOutcome('not_connected', str(exc))
+                    if not self._restart_unanswered(spec, str(exc)):
+                        return RunOutcome('not_connected', str(exc))
+                    deadline = time.monotonic() + config.startup_timeout_s  # a new start
+                    try:
+                        self.graph.bring_up(driver, spec)
+                    except RuntimeError as again:
+                        return RunOutcome('not_connected',
+                                          f'{again} (restarted after: {exc})')
                 self._phase(f'{spec.name}_active')
         # Connected: the orchestrator's view of the graph is complete, and so is every node's
         # own (each endpoint matched with its peers, as the nodes report: ros/matches.py). A

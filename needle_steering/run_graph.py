@@ -14,12 +14,14 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 import contextlib
 from pathlib import Path
+import time
 
 from .cmdline import write_log_json
 from .ros.graph import NodeSpec
 from .rosenv import qualify
 
 TRANSITION_TIMEOUT_S = 30.0    # wall [s] for a managed node to answer a lifecycle transition
+RESEND_S = 5.0                 # wall [s] before an unanswered transition is asked again
 
 
 class RunGraph:
@@ -151,12 +153,45 @@ class RunGraph:
                 return False
         return None
 
-    def bring_up(self, driver, spec: NodeSpec) -> None:
+    def _transition(self, driver, change, get, transition, goal: int, timeout: float) -> bool:
+        """
+        Ask for a lifecycle transition until the node is in state `goal`; False if it is not.
+
+        A request or its response can be lost while discovery is still matching the service's
+        endpoints (`service_is_ready` also counts a killed process's server until its lease
+        ends), so an unanswered one is asked again every `RESEND_S`, after asking the state:
+        a transition refused or unanswered may have been made already.
+        """
+        from lifecycle_msgs.srv import ChangeState, GetState
+
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return False
+            future = change.call_async(ChangeState.Request(transition=transition))
+            answered = self._wait(driver, future.done, min(RESEND_S, left))
+            if answered and future.result().success:
+                return True
+            if not answered:
+                change.remove_pending_request(future)
+            state = get.call_async(GetState.Request())
+            if self._wait(driver, state.done, min(RESEND_S, max(deadline - time.monotonic(),
+                                                                0.0))):
+                if state.result().current_state.id == goal:
+                    return True
+                if answered:
+                    return False        # refused, and not there
+            else:
+                get.remove_pending_request(state)
+
+    def bring_up(self, driver, spec: NodeSpec, timeout: float = TRANSITION_TIMEOUT_S) -> None:
         """
         Configure and activate a managed node (lifecycle_msgs services), checking its state.
 
         Its ~/transition_event is recorded: the bag's recorder is matched with it first.
 
+        :param timeout: wall [s] for each step to be answered
         :raises NodeDied: a node process exited meanwhile
         :raises RuntimeError: a transition failed or was not answered
         """
@@ -164,7 +199,6 @@ class RunGraph:
         from lifecycle_msgs.srv import ChangeState, GetState
 
         events = self.qualified(f'/{spec.name}/transition_event')
-        timeout = TRANSITION_TIMEOUT_S
         if not self._wait(driver, lambda: driver.matched_publishers().get(events, 0) >= 1,
                           timeout):
             raise RuntimeError(f'{spec.name}: its transition_event did not match the recorder')
@@ -177,9 +211,8 @@ class RunGraph:
             steps = ((Transition.TRANSITION_CONFIGURE, State.PRIMARY_STATE_INACTIVE),
                      (Transition.TRANSITION_ACTIVATE, State.PRIMARY_STATE_ACTIVE))
             for transition, goal in steps:
-                future = change.call_async(ChangeState.Request(
-                    transition=Transition(id=transition)))
-                if not self._wait(driver, future.done, timeout) or not future.result().success:
+                if not self._transition(driver, change, get, Transition(id=transition), goal,
+                                        timeout):
                     raise RuntimeError(f'{spec.name}: lifecycle transition {transition} failed')
                 future = get.call_async(GetState.Request())
                 if not self._wait(driver, future.done, timeout):

@@ -284,6 +284,27 @@ def test_graph_wait_names_what_is_missing(tmp_path):
 
 @pytest.mark.ros
 @pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+def test_a_device_stuck_before_its_configure_answers_is_restarted(tmp_path, monkeypatch):
+    """The real run goes on with a new device process; the stuck one's stacks are logged."""
+    marker = tmp_path / 'hung'
+    monkeypatch.setenv('NEEDLE_HANG_ONCE', str(marker))
+    bag = tmp_path / 'bag'
+    result = run_cli([str(SCENE), '--seed', '1', '--record', str(bag), '--node',
+                      f'insertion_device={Path(__file__).resolve().parent / "hung_device.py"}'])
+    assert marker.exists()
+    assert result.returncode == 0, result.stderr
+    assert 'targets reached 2/2' in result.stdout
+    assert 'WARN insertion_device: insertion_device: lifecycle transition 1 failed' in \
+        result.stderr and 'restarted' in result.stderr
+    logs = bag / 'logs'
+    assert 'on_configure' in (logs / 'insertion_device.log').read_text()  # where it was stuck
+    assert (logs / 'insertion_device.restart1.log').exists()
+    pids = {p['name']: p['pid'] for p in json.loads((logs / 'processes.json').read_text())}
+    assert set(pids) == set(orch.NODE_NAMES)
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S)
 def test_node_death_stops_the_run_and_keeps_the_bag(tmp_path):
     from needle_steering.bagio import read_bag
 
