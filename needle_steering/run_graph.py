@@ -157,33 +157,40 @@ class RunGraph:
         """
         Ask for a lifecycle transition until the node is in state `goal`; False if it is not.
 
-        A request or its response can be lost while discovery is still matching the service's
-        endpoints (`service_is_ready` also counts a killed process's server until its lease
-        ends), so an unanswered one is asked again every `RESEND_S`, after asking the state:
-        a transition refused or unanswered may have been made already.
+        A request can be lost while discovery is still matching the service's endpoints
+        (`service_is_ready` also counts a killed process's server until its lease ends). So
+        an unanswered one is followed every `RESEND_S` by a question of the state, and asked
+        again only when the node answers that and is not there yet: a node busy with the
+        first request answers neither, and is left to finish it rather than queue copies.
         """
-        from lifecycle_msgs.srv import ChangeState, GetState
+        from lifecycle_msgs.srv import ChangeState
 
         deadline = time.monotonic() + timeout
+        future = change.call_async(ChangeState.Request(transition=transition))
         while True:
             left = deadline - time.monotonic()
             if left <= 0.0:
                 return False
-            future = change.call_async(ChangeState.Request(transition=transition))
-            answered = self._wait(driver, future.done, min(RESEND_S, left))
-            if answered and future.result().success:
+            if self._wait(driver, future.done, min(RESEND_S, left)):
+                return future.result().success or \
+                    self._state(driver, get, RESEND_S) == goal
+            state = self._state(driver, get, max(min(RESEND_S, deadline - time.monotonic()),
+                                                 0.0))
+            if state == goal:
                 return True
-            if not answered:
+            if state is not None:       # the request was lost: ask again
                 change.remove_pending_request(future)
-            state = get.call_async(GetState.Request())
-            if self._wait(driver, state.done, min(RESEND_S, max(deadline - time.monotonic(),
-                                                                0.0))):
-                if state.result().current_state.id == goal:
-                    return True
-                if answered:
-                    return False        # refused, and not there
-            else:
-                get.remove_pending_request(state)
+                future = change.call_async(ChangeState.Request(transition=transition))
+
+    def _state(self, driver, get, timeout: float) -> int | None:
+        """Return the node's lifecycle state id, None when it does not answer in `timeout`."""
+        from lifecycle_msgs.srv import GetState
+
+        future = get.call_async(GetState.Request())
+        if self._wait(driver, future.done, timeout):
+            return future.result().current_state.id
+        get.remove_pending_request(future)
+        return None
 
     def bring_up(self, driver, spec: NodeSpec, timeout: float = TRANSITION_TIMEOUT_S) -> None:
         """

@@ -66,6 +66,10 @@ def test_a_target_that_stops_passing_ends_the_wait():
     parking = Parking(still_from=0.0, lead=0.0)
     steps = [parking.step(float(t), False, None, 7.5e-4, 3e-4, 3)[0] for t in range(14)]
     assert steps[:12] == ['hold'] * 12 and steps[-1] == 'missed'
+    # The same 12 s at four updates a second (breaths pass every 2.5 s, whatever Delta).
+    parking = Parking(still_from=0.0, lead=0.0)
+    steps = [parking.step(0.25 * k, False, None, 7.5e-4, 3e-4, 3, 0.25)[0] for k in range(50)]
+    assert steps[:48] == ['hold'] * 48 and steps[-1] == 'missed'
 
 
 def _horizon(predictor, error):

@@ -305,6 +305,20 @@ def test_a_device_stuck_before_its_configure_answers_is_restarted(tmp_path, monk
 
 @pytest.mark.ros
 @pytest.mark.timeout(2 * RUN_TIMEOUT_S)
+def test_a_slow_configure_is_waited_for(tmp_path, monkeypatch):
+    """11 s: longer than two questions of the state (5 s each), shorter than the 15 s limit."""
+    monkeypatch.setenv('NEEDLE_SLOW_CONFIGURE_S', '11')
+    bag = tmp_path / 'bag'
+    result = run_cli([str(SCENE), '--seed', '1', '--record', str(bag), '--node',
+                      f'insertion_device={Path(__file__).resolve().parent / "slow_device.py"}'])
+    assert result.returncode == 0, result.stderr
+    assert 'targets reached 2/2' in result.stdout
+    assert 'WARN' not in result.stderr and 'restart' not in result.stderr
+    assert not (bag / 'logs' / 'insertion_device.restart1.log').exists()
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(2 * RUN_TIMEOUT_S)
 def test_node_death_stops_the_run_and_keeps_the_bag(tmp_path):
     from needle_steering.bagio import read_bag
 

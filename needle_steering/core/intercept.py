@@ -29,7 +29,7 @@ from .target_motion import MotionPredictor
 
 HORIZON_COUNT = 20  # predictions measured before their error decides an approach's kind
 PASS_SAMPLES = 26   # instants of an interval searched for a target's pass
-WAIT_PER_PASS = 4   # intervals a parked tip holds per pass before it stops waiting
+WAIT_PER_PASS_S = 4.0  # [s] a parked tip holds per pass before it stops waiting
 _EPS_T = 1e-6       # [s]
 
 
@@ -87,7 +87,7 @@ class Parking:
     :ivar still_from: when the tip is still from (the end of the last move) [s]
     :ivar lead: how far beyond the centre the tip stands, along the needle [m]
     :ivar passes: the passes missed or predicted to miss
-    :ivar waited: the updates it held still
+    :ivar waited: how long it has held still [s]
     :ivar nudge: the move along the needle asked for [m] (0: none)
     :ivar reached: a pass was verified within the target
     :ivar error: the latest missed pass's estimated error [m]
@@ -96,7 +96,7 @@ class Parking:
     still_from: float
     lead: float
     passes: int = 0
-    waited: int = 0
+    waited: float = 0.0
     nudge: float = 0.0
     reached: bool = False
     error: float | None = None
@@ -109,7 +109,7 @@ class Parking:
             self.nudge = verdict.along
 
     def step(self, now: float, verifying: bool, coming: Pass | None, accept: float,
-             nudge_min: float, max_passes: int) -> tuple[str, float]:
+             nudge_min: float, max_passes: int, delta: float = 1.0) -> tuple[str, float]:
         """
         Return what the parked approach does this update.
 
@@ -117,6 +117,7 @@ class Parking:
         :param verifying: a pass of this target is not verified yet
         :param coming: `next_pass` within the interval in flight (None: none there)
         :param accept: the accepted error [m]
+        :param delta: the interval [s]
         :returns: ('reached', 0), ('missed', 0), ('hold', 0), ('nudge', the move [m]) or
             ('fire', the pass's instant [s])
         """
@@ -131,8 +132,8 @@ class Parking:
             return 'nudge', along
         if now < self.still_from - _EPS_T:
             return 'hold', 0.0
-        self.waited += 1
-        if self.waited > WAIT_PER_PASS * max_passes:
+        self.waited += delta
+        if self.waited > WAIT_PER_PASS_S * max_passes + 1e-9:
             self.passes = max_passes        # the target stopped passing
         if coming is None:
             return 'hold', 0.0

@@ -674,7 +674,7 @@ class ReplanningProcedure(MTRRTScript):
                   if now >= parking.still_from - _EPS_T else None)
         action, value = parking.step(now, any(p.target == j for p in self._reach.pending),
                                      coming, self._accept, self._cfg.nudge_min,
-                                     self._cfg.intercept_passes)
+                                     self._cfg.intercept_passes, self._delta)
         if action in ('reached', 'missed'):
             goal.parking = None
             if action == 'missed':
@@ -684,7 +684,10 @@ class ReplanningProcedure(MTRRTScript):
             return None
         if action == 'fire':
             self._reach.expect(j, value, goal.from_entry, parking.lead)
-        elif action == 'nudge' and (value < 0.0 or self._arcs.chain_valid(
+            return self._log.hold(self._t_next)
+        # At most an interval's move (the device's speed limit), the rest at the next pass.
+        value = float(np.clip(value, -self._retract_step, self._step))
+        if action == 'nudge' and (value < 0.0 or self._arcs.chain_valid(
                 self._log.x_nest, [(value, 0.0, 0.0)], self._curv.high())):
             # Along the needle by the shortfall (straight: full duty cycle), if clear.
             parking.lead += value
