@@ -230,21 +230,6 @@ def run_node(node_class, name: str, args=None) -> int:
         pass
     finally:
         if node is not None:
-            destroy_node(node)
+            node.destroy_node()
         rclpy.try_shutdown()
     return 0
-
-
-def destroy_node(node) -> None:
-    """
-    Destroy `node` now, a lifecycle node's state machine with it.
-
-    rclpy's LifecycleNode.destroy_node leaves its state machine, which holds the rcl node, so
-    the node and its DDS participant lived on until the garbage collector freed them at the
-    interpreter's exit. A forked node process (processes.py) ends in os._exit, without that:
-    its participant's shared-memory segment stayed in /dev/shm (549 KB per run).
-    """
-    node.destroy_node()
-    state_machine = getattr(node, '_state_machine', None)  # rclpy.lifecycle.LifecycleNode
-    if state_machine is not None:
-        state_machine.destroy_when_not_in_use()
