@@ -68,14 +68,25 @@ def _check_record(record: RunRecord, scene) -> dict[str, float]:
     return targeting_errors(record)
 
 
-@pytest.mark.parametrize('seed', [0, 1])
-def test_biopsy_reaches_every_moving_target_accurately(seed):
-    scene = _load('biopsy-3d-7-moving')
+def _run_reaching_all(name: str, seed: int, mean: float, largest: float):
+    """Run a scene (multi); check every target reached within these errors [m]."""
+    scene = _load(name)
     record = run_closed_loop(scene, 'multi', seed)
     errors = _check_record(record, scene)
     assert sorted(errors) == sorted(scene.target_names())
     values = np.array(list(errors.values()))
-    assert values.mean() <= 5e-4 and values.max() <= 1e-3
+    assert values.mean() <= mean and values.max() <= largest
+    return scene, record, errors
+
+
+def _hard_run_reaching_all(seed: int):
+    """Run biopsy-3d-7-hard; check every target reached within the hard bar's errors."""
+    return _run_reaching_all('biopsy-3d-7-hard', seed, 1e-3, 2e-3)
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_biopsy_reaches_every_moving_target_accurately(seed):
+    _, record, _ = _run_reaching_all('biopsy-3d-7-moving', seed, 5e-4, 1e-3)
     # The tissue is banded: the true curvature per interval spans the bands (Fig. 5.4).
     assert record.kappa_true[:, 1].min() < 18.0 < 21.0 < record.kappa_true[:, 1].max()
     # Reinsertions from retraction states: the tree-like path of MT-RRT.
@@ -149,17 +160,6 @@ def test_2d_closed_loop_reaches_every_target_of_prostate_10():
     assert max(errors.values()) <= scene.target_radius
     # The tip stays in the plane of the scene.
     assert np.abs(record.true_tip[:, 0, 3]).max() <= 1e-9
-
-
-def _hard_run_reaching_all(seed: int):
-    """Run biopsy-3d-7-hard; check every target reached within the hard bar's errors."""
-    scene = _load('biopsy-3d-7-hard')
-    record = run_closed_loop(scene, 'multi', seed)
-    errors = _check_record(record, scene)
-    assert sorted(errors) == sorted(scene.target_names())
-    values = np.array(list(errors.values()))
-    assert values.mean() <= 1e-3 and values.max() <= 2e-3
-    return scene, record, errors
 
 
 def test_hard_world_waits_for_each_breathing_target_at_its_centre():
