@@ -61,8 +61,6 @@ class CommandLog:
         self._delta = float(delta)
         self._planar = planar
         self._seq = 0
-        self._roll = 0.0             # the tip roll the commands issued leave [rad]
-        self._depth_issued = 0.0     # the depth they leave [m]
         self._inserted = False
         self.x_nest = entry
         self.depth_nest = 0.0
@@ -136,20 +134,17 @@ class CommandLog:
                 est.run = Run(t_next, self.x_nest.copy(), depth)
                 est.estimate = (t_next, self.x_nest.copy())
                 self.branches.append([self.x_nest[:3, 3].copy()])
-            self._depth_issued = depth + cmd.length
-            self._roll = self.roll_nest + tip_phi
+            after, roll = depth + cmd.length, self.roll_nest + tip_phi
             phases = [p for p in interval_profile(cmd.length, cmd.alpha, 0.0, cmd.duration)
                       if p.duration > 0.0]
         elif kind == 'retract':
             if est.run is not None and est.run.end is None:
                 est.run.end = cmd.stamp
-            self._depth_issued = depth - cmd.length
-            torsion.depth_changed(depth, max(self._depth_issued, 0.0))
-            self._roll = self.roll_nest
+            after, roll = depth - cmd.length, self.roll_nest
+            torsion.depth_changed(depth, max(after, 0.0))
         else:
-            self._depth_issued, self._roll = depth, self.roll_nest
-        est.issued.append(Issued(cmd, self._depth_issued, self._roll, phases, tip_phi, depth,
-                                 sigma))
+            after, roll = depth, self.roll_nest
+        est.issued.append(Issued(cmd, after, roll, phases, tip_phi, depth, sigma))
         if len(est.issued) > 4096:
             est.issued = est.issued[-2048:]
         return cmd
@@ -210,8 +205,6 @@ class CommandLog:
         for later in record[index + 1:]:
             later.depth_after -= d_depth
             later.roll_after -= d_roll
-        self._depth_issued -= d_depth
-        self._roll -= d_roll
         run = self._est.run
         if issued.cmd.kind == 'retract' and run is not None and run.end is not None and \
                 abs(run.end - stamp) <= _EPS_T:

@@ -578,8 +578,7 @@ class ReplanningProcedure(MTRRTScript):
             # 14-18 mm from the target missing it by 0.5-1 mm).
             # The plan is the whole arc: its length is what is left to insert (a plan one
             # step long made the next interval the final approach, 10 to 40 mm short).
-            tolerance = (0.5 * self._cfg.reach_fraction * self._scene.target_radius
-                         + self._horizon.rms())
+            tolerance = 0.5 * self._accept + self._horizon.rms()
             arcs, miss = self._arcs.closest_arc(self._log.x_nest, target, self._curv.high(),
                                                 1.2 * rest)
             if miss > tolerance:
@@ -601,7 +600,7 @@ class ReplanningProcedure(MTRRTScript):
         if rest <= self._cfg.final_zone:
             return True
         miss = float(np.linalg.norm(plan_end(self._log.x_nest, previous.arcs) - target))
-        return miss <= self._cfg.reach_fraction * self._scene.target_radius
+        return miss <= self._accept
 
     def _replan(self, previous: _Plan | None, target: np.ndarray, rest: float) -> list | None:
         """
